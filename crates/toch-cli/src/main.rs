@@ -1,0 +1,40 @@
+//! `toch-cli`: the command-line front end of toch-rs.
+//!
+//! Subcommands are thin: they parse arguments, call the library crates, and print or
+//! write files. All logic lives in the crates below.
+
+mod inspect;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Refine hand-object interaction sequences with TOCH (ECCV 2022), in Rust.
+#[derive(Parser)]
+#[command(name = "toch-cli", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Report a mesh's topology and measures (after cleaning, unless --raw).
+    Inspect(inspect::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Inspect(args) => inspect::run(&args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            // One line: the error and its causes.
+            let chain: Vec<String> = e.chain().map(|c| c.to_string()).collect();
+            eprintln!("error: {}", chain.join(": "));
+            ExitCode::FAILURE
+        }
+    }
+}
