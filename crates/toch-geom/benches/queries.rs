@@ -94,6 +94,32 @@ fn bench_mesh(c: &mut Criterion, label: &str, mesh: &Mesh) {
             black_box(acc)
         })
     });
+    // The same rays through parry3d's own TriMesh ray cast, for comparison.
+    let parry =
+        parry3d::shape::TriMesh::new(mesh.vertices().to_vec(), mesh.faces().to_vec()).unwrap();
+    g.bench_function("ray_inward_through_parry3d", |b| {
+        use parry3d::query::{Ray, RayCast};
+        b.iter(|| {
+            let mut acc = 0.0f32;
+            for (p, n) in &q.surface {
+                let ray = Ray::new(*p + *n * 1e-4, -*n);
+                if let Some(h) = parry.cast_local_ray_and_get_normal(&ray, f32::MAX, false) {
+                    acc += h.time_of_impact;
+                }
+            }
+            black_box(acc)
+        })
+    });
+    // Occlusion form: any hit within 2 cm (TOCH's object check against p1).
+    g.bench_function("ray_any_hit_2cm", |b| {
+        b.iter(|| {
+            let mut hits = 0usize;
+            for (p, n) in &q.surface {
+                hits += bvh.ray_hits_within(*p + *n * 1e-4, -*n, 0.02) as usize;
+            }
+            black_box(hits)
+        })
+    });
     g.bench_function("ray_random_in_box", |b| {
         b.iter(|| {
             let mut hits = 0usize;

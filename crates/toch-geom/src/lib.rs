@@ -30,6 +30,7 @@
 //! assert_eq!(samples.points.len(), 100);
 //! ```
 
+mod bvh;
 mod clean;
 mod error;
 pub mod io;

@@ -2,11 +2,10 @@
 //! signed distance, and cheap refitting for deforming meshes.
 
 use glam::{DVec3, Vec3};
-use parry3d::bounding_volume::Aabb as ParryAabb;
-use parry3d::partitioning::{Bvh, BvhBuildStrategy};
-use parry3d::query::{PointQueryWithLocation, Ray};
+use parry3d::query::PointQueryWithLocation;
 use parry3d::shape::{TriMesh, TriMeshFlags};
 
+use crate::bvh::{PreparedRay, RayBvh};
 use crate::error::{GeomError, Result};
 use crate::mesh::Mesh;
 
@@ -61,26 +60,16 @@ impl ClosestPoint {
 ///
 /// Precision: f32 throughout. Ray-triangle tests use the watertight algorithm of Woop,
 /// Benthin & Wald (2013), so a ray through a shared edge or vertex always hits one of the
-/// triangles there; it never slips between them. Rays traverse a second parry3d `Bvh`
-/// whose leaf boxes are padded by [`LEAF_PAD`] × the mesh size: parry's slab test on
-/// the exact, flat box of an axis-aligned triangle can reject a ray that hits the
-/// triangle's edge (seen on a box: the ray slipped between two faces).
+/// triangles there; it never slips between them. Rays traverse this crate's own BVH
+/// (binned SAH, conservative slab tests): parry's was ~2× slower for rays, and its slab
+/// test on the exact, flat box of an axis-aligned triangle rejected a ray through that
+/// triangle's edge. Closest points and inside tests use parry3d.
 #[derive(Clone)]
 pub struct MeshBvh {
     /// Triangles, pseudo-normals and the BVH used for projections and inside tests.
     mesh: TriMesh,
-    /// The BVH used for ray casts, over padded triangle boxes.
-    ray_bvh: Bvh,
-    /// Padding of the ray BVH's leaf boxes, metres.
-    pad: f32,
-}
-
-/// Relative padding of the ray-cast BVH's leaf boxes (× the largest bounding-box extent).
-pub const LEAF_PAD: f32 = 1e-5;
-
-fn padded_leaf(v: &[Vec3], f: [u32; 3], pad: f32) -> ParryAabb {
-    let [a, b, c] = f.map(|k| v[k as usize]);
-    ParryAabb::new(a.min(b).min(c) - pad, a.max(b).max(c) + pad)
+    /// The BVH used for ray casts.
+    ray_bvh: RayBvh,
 }
 
 impl std::fmt::Debug for MeshBvh {
@@ -102,16 +91,8 @@ impl MeshBvh {
             TriMeshFlags::ORIENTED,
         )
         .map_err(|e| GeomError::InvalidMesh(format!("cannot build the BVH: {e:?}")))?;
-        let b = mesh.local_aabb();
-        let pad = (b.maxs - b.mins).max_element() * LEAF_PAD;
-        let (v, f) = (mesh.vertices(), mesh.indices());
-        let ray_bvh = Bvh::from_iter(
-            BvhBuildStrategy::Binned,
-            f.iter()
-                .enumerate()
-                .map(|(i, t)| (i, padded_leaf(v, *t, pad))),
-        );
-        Ok(MeshBvh { mesh, ray_bvh, pad })
+        let ray_bvh = RayBvh::new(mesh.vertices(), mesh.indices());
+        Ok(MeshBvh { mesh, ray_bvh })
     }
 
     /// Vertex positions currently in the hierarchy.
@@ -141,12 +122,8 @@ impl MeshBvh {
             )));
         }
         self.mesh.set_vertices(vertices);
-        let (v, f) = (self.mesh.vertices(), self.mesh.indices());
-        for (i, t) in f.iter().enumerate() {
-            self.ray_bvh
-                .insert_or_update_partially(padded_leaf(v, *t, self.pad), i as u32, 0.0);
-        }
-        self.ray_bvh.refit_without_opt();
+        self.ray_bvh
+            .refit(self.mesh.vertices(), self.mesh.indices());
         Ok(())
     }
 
@@ -158,31 +135,28 @@ impl MeshBvh {
         if !origin.is_finite() {
             return None;
         }
-        let ray = Ray::new(origin, dir);
-        let shear = ShearedRay::new(origin, dir);
-        let verts = self.mesh.vertices();
-        let faces = self.mesh.indices();
-        let (tri, t) = self.ray_bvh.cast_ray(&ray, max_distance, |i, best| {
-            let [a, b, c] = faces[i as usize];
-            shear
-                .intersect(
-                    verts[a as usize],
-                    verts[b as usize],
-                    verts[c as usize],
-                    best,
-                )
-                .map(|(t, _)| t)
-        })?;
-        let [a, b, c] = faces[tri as usize].map(|k| verts[k as usize]);
-        // Recompute the barycentrics of the winning triangle only.
-        let (_, bary) = shear.intersect(a, b, c, f32::MAX)?;
-        let normal = (b - a).cross(c - a);
+        let ray = PreparedRay::new(origin, dir);
+        let (tri, t, barycentric) = self.ray_bvh.first_hit(&ray, max_distance)?;
+        let [a, b, c] = self.faces()[tri as usize].map(|k| self.vertices()[k as usize]);
         Some(RayHit {
             distance: t,
             triangle: tri,
-            barycentric: bary,
-            back_face: normal.dot(dir) > 0.0,
+            barycentric,
+            back_face: (b - a).cross(c - a).dot(dir) > 0.0,
         })
+    }
+
+    /// Does the ray `origin + t·dir` hit anything with `0 ≤ t < max_distance`? Faster than
+    /// [`MeshBvh::ray_cast`] (stops at the first hit found, in any order): use it for
+    /// occlusion checks.
+    pub fn ray_hits_within(&self, origin: Vec3, dir: Vec3, max_distance: f32) -> bool {
+        let Some(dir) = dir.try_normalize() else {
+            return false;
+        };
+        origin.is_finite()
+            && self
+                .ray_bvh
+                .any_hit(&PreparedRay::new(origin, dir), max_distance)
     }
 
     /// Is `p` inside the closed surface? (Pseudo-normal test; see the type's docs.)
@@ -220,78 +194,6 @@ impl MeshBvh {
             min: b.mins,
             max: b.maxs,
         }
-    }
-}
-
-/// A ray prepared for the watertight ray-triangle test of Woop, Benthin & Wald (JCGT 2013).
-#[derive(Clone, Copy)]
-struct ShearedRay {
-    origin: Vec3,
-    k: [usize; 3],
-    shear: Vec3,
-}
-
-impl ShearedRay {
-    fn new(origin: Vec3, dir: Vec3) -> Self {
-        let ad = dir.abs();
-        let kz = if ad.x >= ad.y && ad.x >= ad.z {
-            0
-        } else if ad.y >= ad.z {
-            1
-        } else {
-            2
-        };
-        let mut kx = (kz + 1) % 3;
-        let mut ky = (kx + 1) % 3;
-        if dir[kz] < 0.0 {
-            std::mem::swap(&mut kx, &mut ky);
-        }
-        ShearedRay {
-            origin,
-            k: [kx, ky, kz],
-            shear: Vec3::new(dir[kx] / dir[kz], dir[ky] / dir[kz], 1.0 / dir[kz]),
-        }
-    }
-
-    /// Hit distance and barycentrics (on a, b, c) if the ray hits the triangle at
-    /// `0 ≤ t < max_t`. Double-sided.
-    #[inline]
-    fn intersect(&self, a: Vec3, b: Vec3, c: Vec3, max_t: f32) -> Option<(f32, [f32; 3])> {
-        let [kx, ky, kz] = self.k;
-        let s = self.shear;
-        let (a, b, c) = (a - self.origin, b - self.origin, c - self.origin);
-        let ax = a[kx] - s.x * a[kz];
-        let ay = a[ky] - s.y * a[kz];
-        let bx = b[kx] - s.x * b[kz];
-        let by = b[ky] - s.y * b[kz];
-        let cx = c[kx] - s.x * c[kz];
-        let cy = c[ky] - s.y * c[kz];
-        let mut u = cx * by - cy * bx;
-        let mut v = ax * cy - ay * cx;
-        let mut w = bx * ay - by * ax;
-        if u == 0.0 || v == 0.0 || w == 0.0 {
-            // On an edge in f32: decide in f64 so both neighbours agree.
-            let (ax, ay, bx, by, cx, cy) = (
-                ax as f64, ay as f64, bx as f64, by as f64, cx as f64, cy as f64,
-            );
-            u = (cx * by - cy * bx) as f32;
-            v = (ax * cy - ay * cx) as f32;
-            w = (bx * ay - by * ax) as f32;
-        }
-        if (u < 0.0 || v < 0.0 || w < 0.0) && (u > 0.0 || v > 0.0 || w > 0.0) {
-            return None;
-        }
-        let det = u + v + w;
-        if det == 0.0 {
-            return None;
-        }
-        let t_scaled = u * (s.z * a[kz]) + v * (s.z * b[kz]) + w * (s.z * c[kz]);
-        let t = t_scaled / det;
-        if !(t >= 0.0 && t < max_t) {
-            return None;
-        }
-        let inv = 1.0 / det;
-        Some((t, [u * inv, v * inv, w * inv]))
     }
 }
 
