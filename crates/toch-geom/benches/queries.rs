@@ -169,6 +169,21 @@ fn bench_refit(c: &mut Criterion) {
             bvh.update_vertices(v).unwrap();
         })
     });
+    // The parry3d part of the refit alone (its TriMesh refits its BVH and recomputes the
+    // pseudo-normals the inside test needs), to show where the refit time goes.
+    let mut parry = parry3d::shape::TriMesh::with_flags(
+        hand.vertices().to_vec(),
+        hand.faces().to_vec(),
+        parry3d::shape::TriMeshFlags::ORIENTED,
+    )
+    .unwrap();
+    g.bench_function("refit_parry3d_trimesh_part", |b| {
+        b.iter(|| {
+            flip = !flip;
+            let v = if flip { &moved[..] } else { hand.vertices() };
+            parry.set_vertices(v);
+        })
+    });
     g.finish();
 }
 
