@@ -33,7 +33,8 @@ fn main() -> ExitCode {
         Err(e) => {
             // One line: the error and its causes.
             let chain: Vec<String> = e.chain().map(|c| c.to_string()).collect();
-            eprintln!("error: {}", chain.join(": "));
+            let line = chain.join(": ").replace(['\n', '\r'], " ");
+            eprintln!("error: {line}");
             ExitCode::FAILURE
         }
     }
