@@ -178,3 +178,23 @@ fn bvh_distance_to_triangle(mesh: &toch_geom::Mesh, t: u32, p: Vec3) -> f32 {
         .unwrap()
         .distance
 }
+
+/// Solid voxelisation against trimesh's volume: at 1 mm pitch the voxel volume of a
+/// compact object is within 1 %.
+#[test]
+fn voxel_volume_matches_trimesh_volume() {
+    let r = reference();
+    for name in ["013_apple", "004_sugar_box", "061_foam_brick"] {
+        let m_ref = r.meshes.iter().find(|m| m.name == name).unwrap();
+        let raw = read_mesh(root().join(format!("fixtures/objects/{name}.ply"))).unwrap();
+        let (mesh, _) = clean(&raw).unwrap();
+        let spec = toch_geom::VoxelGridSpec::covering(&mesh.aabb(), 0.001).unwrap();
+        let v = toch_geom::voxelize(&mesh, &spec).volume_m3();
+        let rel = (v - m_ref.volume_m3).abs() / m_ref.volume_m3;
+        assert!(
+            rel < 0.01,
+            "{name}: voxel {v} vs trimesh {} ({rel:.4})",
+            m_ref.volume_m3
+        );
+    }
+}

@@ -119,14 +119,12 @@ pub fn read_ply(path: impl AsRef<Path>) -> Result<Mesh> {
 pub fn read_ply_bytes(bytes: &[u8], path: &Path) -> Result<Mesh> {
     let parser = Parser::<Element>::new();
     let mut reader = std::io::BufReader::new(bytes);
-    let ply = parser
-        .read_ply(&mut reader)
-        .map_err(|e| {
-            // ply-rs messages span several lines; keep ours to one.
-            let text = e.to_string();
-            let one_line: Vec<&str> = text.split_whitespace().collect();
-            GeomError::parse(path, format!("malformed PLY: {}", one_line.join(" ")))
-        })?;
+    let ply = parser.read_ply(&mut reader).map_err(|e| {
+        // ply-rs messages span several lines; keep ours to one.
+        let text = e.to_string();
+        let one_line: Vec<&str> = text.split_whitespace().collect();
+        GeomError::parse(path, format!("malformed PLY: {}", one_line.join(" ")))
+    })?;
 
     let vdef = ply
         .header
