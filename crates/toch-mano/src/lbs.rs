@@ -1,0 +1,285 @@
+//! The forward pass: shape blend → joints → pose blend → kinematic chain → skinning.
+//!
+//! Semantics match smplx's `lbs()` and manopth exactly: joints are regressed from the
+//! shaped rest vertices; the pose feature is `R − I` of the non-root joints (row-major);
+//! the root rotates about joint 0; translation is added last. All arithmetic is f64.
+
+use glam::{DMat3, DVec3};
+
+use crate::error::{ManoError, Result};
+use crate::model::HandModel;
+use crate::rotation::rodrigues;
+
+/// Whether the model's mean articulated pose is added to the given pose.
+///
+/// smplx calls this `flat_hand_mean` (`Flat` = `flat_hand_mean=True`). Datasets differ
+/// (GRAB/TOCH and HO-3D: `Flat`; DexYCB and smplx's default: `Model`), so there is no
+/// default: say which one your data uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PoseMean {
+    /// Nothing is added: zero pose is the flat template hand.
+    Flat,
+    /// The model's `hands_mean` is added.
+    Model,
+}
+
+/// The articulated (non-root) pose.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Articulation {
+    /// Axis-angle per non-root joint, 3(J − 1) values, radians.
+    AxisAngle(Vec<f64>),
+    /// Coefficients on the first k pose-PCA components (no whitening).
+    Pca(Vec<f64>),
+}
+
+/// Parameters of one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HandParams {
+    /// Root rotation, axis-angle (radians), about joint 0.
+    pub global_orient: DVec3,
+    /// Articulated pose.
+    pub articulation: Articulation,
+    /// Mean-pose convention (see [`PoseMean`]).
+    pub mean: PoseMean,
+    /// Shape coefficients (S values; fewer are zero-padded).
+    pub betas: Vec<f64>,
+    /// Translation added last, metres.
+    pub transl: DVec3,
+}
+
+impl HandParams {
+    /// The rest pose: zero rotation, zero shape, zero translation, flat mean.
+    pub fn rest(model: &HandModel) -> HandParams {
+        HandParams {
+            global_orient: DVec3::ZERO,
+            articulation: Articulation::AxisAngle(vec![0.0; model.articulated_len()]),
+            mean: PoseMean::Flat,
+            betas: vec![0.0; model.num_betas()],
+            transl: DVec3::ZERO,
+        }
+    }
+}
+
+/// Posed vertices and joints of one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HandOutput {
+    /// Posed vertices, metres.
+    pub vertices: Vec<DVec3>,
+    /// The J model joints (MANO order for MANO), metres.
+    pub joints: Vec<DVec3>,
+}
+
+/// Everything the forward pass computed for one frame, kept for the Jacobians.
+#[derive(Debug, Clone)]
+pub struct LbsState {
+    /// The output.
+    pub output: HandOutput,
+    /// Per-joint axis-angle actually used (root first), after PCA and mean.
+    pub(crate) theta: Vec<DVec3>,
+    /// Per-joint local rotations.
+    pub(crate) rot: Vec<DMat3>,
+    /// Rest joints of the shaped hand.
+    pub(crate) rest_joints: Vec<DVec3>,
+    /// Vertices after shape and pose blend shapes, before skinning.
+    pub(crate) v_posed: Vec<DVec3>,
+    /// World rotation of each joint.
+    pub(crate) g_rot: Vec<DMat3>,
+    /// World position of each joint (without the final translation).
+    pub(crate) g_pos: Vec<DVec3>,
+    /// Blended skinning rotation per vertex, Σ_j w_ij G_j.R.
+    pub(crate) blend_rot: Vec<DMat3>,
+    /// Whether the articulation was given as PCA coefficients (and how many).
+    pub(crate) pca_len: Option<usize>,
+}
+
+impl HandModel {
+    /// Resolves the articulated axis-angle pose (3(J − 1) values) of `params`.
+    pub fn articulated_pose(&self, params: &HandParams) -> Result<Vec<f64>> {
+        let n = self.articulated_len();
+        let mut pose = match &params.articulation {
+            Articulation::AxisAngle(a) => {
+                if a.len() != n {
+                    return Err(ManoError::InvalidParams(format!(
+                        "hand_pose has {} values, the model needs 3 × {} = {n}",
+                        a.len(),
+                        self.num_joints() - 1
+                    )));
+                }
+                a.clone()
+            }
+            Articulation::Pca(c) => {
+                let k = self.num_pca_components();
+                if c.len() > k {
+                    return Err(ManoError::InvalidParams(format!(
+                        "{} PCA coefficients given, the model has {k} components",
+                        c.len()
+                    )));
+                }
+                let mut pose = vec![0.0; n];
+                for (ci, coeff) in c.iter().enumerate() {
+                    let row = &self.p.pca_components[ci * n..(ci + 1) * n];
+                    for (p, r) in pose.iter_mut().zip(row) {
+                        *p += coeff * r;
+                    }
+                }
+                pose
+            }
+        };
+        if params.mean == PoseMean::Model {
+            for (p, m) in pose.iter_mut().zip(&self.p.pca_mean) {
+                *p += m;
+            }
+        }
+        Ok(pose)
+    }
+
+    fn check(&self, params: &HandParams) -> Result<()> {
+        if params.betas.len() > self.num_betas() {
+            return Err(ManoError::InvalidParams(format!(
+                "{} betas given, the model has {}",
+                params.betas.len(),
+                self.num_betas()
+            )));
+        }
+        let finite = params.global_orient.is_finite()
+            && params.transl.is_finite()
+            && params.betas.iter().all(|b| b.is_finite())
+            && match &params.articulation {
+                Articulation::AxisAngle(a) | Articulation::Pca(a) => {
+                    a.iter().all(|x| x.is_finite())
+                }
+            };
+        if !finite {
+            return Err(ManoError::InvalidParams("NaN or infinite parameter".into()));
+        }
+        Ok(())
+    }
+
+    /// Posed vertices and joints of one frame.
+    pub fn forward(&self, params: &HandParams) -> Result<HandOutput> {
+        Ok(self.forward_state(params)?.output)
+    }
+
+    /// Forward pass over many frames, in parallel; output order matches input order.
+    pub fn forward_batch(&self, params: &[HandParams]) -> Result<Vec<HandOutput>> {
+        use rayon::prelude::*;
+        params.par_iter().map(|p| self.forward(p)).collect()
+    }
+
+    /// The forward pass, keeping the intermediate values the Jacobians need.
+    pub fn forward_state(&self, params: &HandParams) -> Result<LbsState> {
+        self.check(params)?;
+        let nj = self.num_joints();
+        let s = self.num_betas();
+        let v = self.num_vertices();
+        let betas: Vec<f64> = (0..s)
+            .map(|k| params.betas.get(k).copied().unwrap_or(0.0))
+            .collect();
+
+        // 1. Shape blend shapes.
+        let mut v_shaped = self.p.v_template.clone();
+        if betas.iter().any(|b| *b != 0.0) {
+            for (i, vs) in v_shaped.iter_mut().enumerate() {
+                for c in 0..3 {
+                    let row = &self.p.shapedirs[(i * 3 + c) * s..(i * 3 + c + 1) * s];
+                    vs[c] += row.iter().zip(&betas).map(|(d, b)| d * b).sum::<f64>();
+                }
+            }
+        }
+
+        // 2. Joints regressed from the shaped rest vertices.
+        let rest_joints: Vec<DVec3> = self
+            .regressor_rows
+            .iter()
+            .map(|row| row.iter().map(|(k, w)| v_shaped[*k as usize] * *w).sum())
+            .collect();
+
+        // 3. Rotations.
+        let articulated = self.articulated_pose(params)?;
+        let mut theta = Vec::with_capacity(nj);
+        theta.push(params.global_orient);
+        for k in 0..nj - 1 {
+            theta.push(DVec3::new(
+                articulated[3 * k],
+                articulated[3 * k + 1],
+                articulated[3 * k + 2],
+            ));
+        }
+        let rot: Vec<DMat3> = theta.iter().map(|t| rodrigues(*t)).collect();
+
+        // 4–5. Pose blend shapes from (R − I) of the non-root joints, row-major.
+        let mut v_posed = v_shaped;
+        if self.has_posedirs {
+            let np = 9 * (nj - 1);
+            let mut feature = vec![0.0; np];
+            for (k, r) in rot.iter().enumerate().skip(1) {
+                let m = r.transpose().to_cols_array(); // rows of R
+                for (e, val) in m.iter().enumerate() {
+                    let id = if e % 4 == 0 { 1.0 } else { 0.0 };
+                    feature[9 * (k - 1) + e] = val - id;
+                }
+            }
+            for (i, vp) in v_posed.iter_mut().enumerate() {
+                for c in 0..3 {
+                    let row = &self.p.posedirs[(i * 3 + c) * np..(i * 3 + c + 1) * np];
+                    vp[c] += row.iter().zip(&feature).map(|(d, f)| d * f).sum::<f64>();
+                }
+            }
+        }
+
+        // 6. Kinematic chain: the root rotates about joint 0.
+        let mut g_rot = Vec::with_capacity(nj);
+        let mut g_pos = Vec::with_capacity(nj);
+        for k in 0..nj {
+            match self.p.parents[k] {
+                -1 => {
+                    g_rot.push(rot[k]);
+                    g_pos.push(rest_joints[k]);
+                }
+                par => {
+                    let par = par as usize;
+                    g_rot.push(g_rot[par] * rot[k]);
+                    g_pos.push(g_pos[par] + g_rot[par] * (rest_joints[k] - rest_joints[par]));
+                }
+            }
+        }
+
+        // 7–8. Linear blend skinning with the rest pose removed; translation last.
+        let mut vertices = Vec::with_capacity(v);
+        let mut blend_rot = Vec::with_capacity(v);
+        for (i, vp) in v_posed.iter().enumerate() {
+            let mut m = DMat3::ZERO;
+            let mut t = DVec3::ZERO;
+            for &(k, w) in &self.skin[i] {
+                let k = k as usize;
+                m += g_rot[k] * w;
+                t += (g_pos[k] - g_rot[k] * rest_joints[k]) * w;
+            }
+            vertices.push(m * *vp + t + params.transl);
+            blend_rot.push(m);
+        }
+        let joints = g_pos.iter().map(|p| *p + params.transl).collect();
+        Ok(LbsState {
+            output: HandOutput { vertices, joints },
+            theta,
+            rot,
+            rest_joints,
+            v_posed,
+            g_rot,
+            g_pos,
+            blend_rot,
+            pca_len: match &params.articulation {
+                Articulation::Pca(c) => Some(c.len()),
+                Articulation::AxisAngle(_) => None,
+            },
+        })
+    }
+
+    /// The J model joints followed by the 5 fingertip vertices (thumb, index, middle,
+    /// ring, pinky): J + 5 points. See [`crate::joints`] for 21-joint orders.
+    pub fn joints_with_tips(&self, out: &HandOutput) -> Vec<DVec3> {
+        let mut j = out.joints.clone();
+        j.extend(self.p.fingertips.iter().map(|t| out.vertices[*t as usize]));
+        j
+    }
+}
