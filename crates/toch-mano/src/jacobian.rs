@@ -67,17 +67,18 @@ impl LbsState {
                 model.shapedirs_joints[base + 2 * s + b],
             )
         };
-        let mut d = vec![vec![DVec3::ZERO; s]; nj];
+        let mut d: Vec<Vec<DVec3>> = Vec::with_capacity(nj);
         for j in 0..nj {
-            for b in 0..s {
-                d[j][b] = match model.p.parents[j] {
+            let row = (0..s)
+                .map(|b| match model.p.parents[j] {
                     -1 => sj(j, b),
                     p => {
                         let p = p as usize;
                         d[p][b] + self.g_rot[p] * (sj(j, b) - sj(p, b))
                     }
-                };
-            }
+                })
+                .collect();
+            d.push(row);
         }
         d
     }

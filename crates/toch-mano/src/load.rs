@@ -322,7 +322,10 @@ fn chumpy_value(v: &Value) -> Result<Dense, String> {
 
 /// A scipy sparse matrix (csc/csr; `data`, `indices`, `indptr`, `_shape`) or a dense
 /// array, as (shape, (row, col, value) triplets). Duplicates are kept (they add up).
-fn sparse_or_dense(v: &Value) -> Result<((usize, usize), Vec<(u32, u32, f64)>), String> {
+/// A matrix shape and its non-zero (row, column, value) entries.
+type Triplets = ((usize, usize), Vec<(u32, u32, f64)>);
+
+fn sparse_or_dense(v: &Value) -> Result<Triplets, String> {
     if let Value::Build { obj, state } = v
         && let Value::Object { class, .. } = obj.as_ref()
         && let Some((module, name)) = class.as_global()

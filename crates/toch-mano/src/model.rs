@@ -130,7 +130,7 @@ impl HandModel {
         check_len("posedirs", p.posedirs.len(), v * 3 * 9 * (j - 1))?;
         check_len("weights", p.weights.len(), v * j)?;
         check_len("pca_mean", p.pca_mean.len(), 3 * (j - 1))?;
-        if p.pca_components.len() % (3 * (j - 1)).max(1) != 0 {
+        if !p.pca_components.len().is_multiple_of((3 * (j - 1)).max(1)) {
             return Err(fail(format!(
                 "pca_components has {} values, not a multiple of {}",
                 p.pca_components.len(),

@@ -1,5 +1,6 @@
 //! Properties of the forward pass and analytic Jacobians (against central finite
 //! differences in f64) on a synthetic model.
+#![allow(clippy::needless_range_loop)] // index loops mirror the maths here
 
 mod common;
 
