@@ -4,6 +4,7 @@
 //! write files. All logic lives in the crates below.
 
 mod inspect;
+mod mano;
 
 use std::process::ExitCode;
 
@@ -21,12 +22,15 @@ struct Cli {
 enum Command {
     /// Report a mesh's topology and measures (after cleaning, unless --raw).
     Inspect(inspect::Args),
+    /// Evaluate a hand model (MANO or the built-in hand) on parameters from an .npz.
+    Mano(mano::Args),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Inspect(args) => inspect::run(&args),
+        Command::Mano(args) => mano::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
