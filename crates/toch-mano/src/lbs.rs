@@ -92,6 +92,27 @@ pub struct LbsState {
     pub(crate) pca_len: Option<usize>,
 }
 
+/// Dot product with four independent accumulators: the compiler can then use SIMD lanes
+/// (a single running sum forces strict sequential order). The order is fixed, so results
+/// are deterministic.
+#[inline]
+pub(crate) fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut acc = [0.0f64; 4];
+    let chunks = n / 4;
+    for k in 0..chunks {
+        for l in 0..4 {
+            acc[l] += a[4 * k + l] * b[4 * k + l];
+        }
+    }
+    let mut tail = 0.0;
+    for k in 4 * chunks..n {
+        tail += a[k] * b[k];
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}
+
 impl HandModel {
     /// Resolves the articulated axis-angle pose (3(J − 1) values) of `params`.
     pub fn articulated_pose(&self, params: &HandParams) -> Result<Vec<f64>> {
@@ -182,7 +203,7 @@ impl HandModel {
             for (i, vs) in v_shaped.iter_mut().enumerate() {
                 for c in 0..3 {
                     let row = &self.p.shapedirs[(i * 3 + c) * s..(i * 3 + c + 1) * s];
-                    vs[c] += row.iter().zip(&betas).map(|(d, b)| d * b).sum::<f64>();
+                    vs[c] += dot(row, &betas);
                 }
             }
         }
@@ -222,7 +243,7 @@ impl HandModel {
             for (i, vp) in v_posed.iter_mut().enumerate() {
                 for c in 0..3 {
                     let row = &self.p.posedirs[(i * 3 + c) * np..(i * 3 + c + 1) * np];
-                    vp[c] += row.iter().zip(&feature).map(|(d, f)| d * f).sum::<f64>();
+                    vp[c] += dot(row, &feature);
                 }
             }
         }
