@@ -105,9 +105,55 @@ fn ci() -> Result<()> {
     layers::check()?;
     golden_fixtures_present()?;
     // Every test target, golden tests included, plus doc tests.
-    cargo(&["test", "--workspace", "--locked"])?;
+    let (passed, failed) = cargo_test_counted(&["test", "--workspace", "--locked"])?;
     eprintln!("\nci: all checks passed");
+    println!("tests: {passed} passed, {failed} failed");
     Ok(())
+}
+
+/// Runs `cargo test …`, echoing its output, and adds up its `test result:` lines.
+fn cargo_test_counted(args: &[&str]) -> Result<(u64, u64)> {
+    use std::io::{BufRead, BufReader};
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    eprintln!("\n==> cargo {}", args.join(" "));
+    let mut child = Command::new(&cargo)
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .with_context(|| format!("cannot run {cargo}"))?;
+    let (mut passed, mut failed) = (0u64, 0u64);
+    for line in BufReader::new(child.stdout.take().expect("piped")).lines() {
+        let line = line?;
+        println!("{line}");
+        if let Some(rest) = line.strip_prefix("test result: ") {
+            let num = |key: &str| {
+                rest.split(';')
+                    .find_map(|part| {
+                        part.trim().strip_suffix(key).map(|n| {
+                            n.trim()
+                                .trim_start_matches("ok. ")
+                                .trim_start_matches("FAILED. ")
+                                .parse::<u64>()
+                                .unwrap_or(0)
+                        })
+                    })
+                    .unwrap_or(0)
+            };
+            passed += num("passed");
+            failed += num("failed");
+        }
+    }
+    let status = child.wait()?;
+    if !status.success() {
+        bail!(
+            "`cargo {}` failed ({status}): {passed} passed, {failed} failed",
+            args.join(" ")
+        );
+    }
+    if passed == 0 {
+        bail!("`cargo {}` ran no test", args.join(" "));
+    }
+    Ok((passed, failed))
 }
 
 /// Golden tests must never pass by skipping: their fixtures are committed, and CI checks

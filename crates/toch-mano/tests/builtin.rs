@@ -74,3 +74,64 @@ fn shape_directions_are_orthogonal_and_size_scales_the_hand() {
     let r = MeshReport::of(&m.sealed_mesh(&out.vertices).unwrap());
     assert!(r.watertight);
 }
+
+/// The MANO_LEFT bug: a left model whose shapedirs carry the right hand's x sign is
+/// detected and fixed on load (and kept as is when the fix is switched off).
+#[test]
+fn left_shapedirs_bug_is_detected_and_fixed() {
+    use toch_formats::{Array, Npz};
+    use toch_mano::LoadOptions;
+    let left = HandModel::builtin(Side::Right).unwrap().mirrored();
+    let p = left.parts();
+    let (nv, s) = (left.num_vertices(), left.num_betas());
+    let mut buggy = p.shapedirs.clone();
+    for i in 0..nv {
+        for b in 0..s {
+            buggy[i * 3 * s + b] *= -1.0;
+        }
+    }
+    let mut z = Npz::new();
+    let flat: Vec<f64> = p.v_template.iter().flat_map(|v| v.to_array()).collect();
+    z.insert("v_template", Array::from_f64(&[nv, 3], &flat).unwrap());
+    z.insert("shapedirs", Array::from_f64(&[nv, 3, s], &buggy).unwrap());
+    let f: Vec<i64> = p.faces.iter().flat_map(|t| t.map(|k| k as i64)).collect();
+    z.insert("f", Array::from_i64(&[p.faces.len(), 3], &f).unwrap());
+    let mut reg = vec![0.0; 16 * nv];
+    for (j, v, w) in &p.j_regressor {
+        reg[*j as usize * nv + *v as usize] += w;
+    }
+    z.insert("J_regressor", Array::from_f64(&[16, nv], &reg).unwrap());
+    z.insert("weights", Array::from_f64(&[nv, 16], &p.weights).unwrap());
+    let mut kin: Vec<i64> = p.parents.iter().map(|x| *x as i64).collect();
+    kin.extend(0..16);
+    z.insert("kintree_table", Array::from_i64(&[2, 16], &kin).unwrap());
+    let tips: Vec<i64> = p.fingertips.iter().map(|t| *t as i64).collect();
+    z.insert("fingertips", Array::from_i64(&[5], &tips).unwrap());
+    z.insert("side", Array::from_text("left"));
+    let fixed = HandModel::from_npz(&z, "buggy_left.npz", None, LoadOptions::default()).unwrap();
+    assert_eq!(fixed.parts().shapedirs, p.shapedirs);
+    assert!(
+        fixed.warnings().iter().any(|w| w.contains("MANO_LEFT")),
+        "{:?}",
+        fixed.warnings()
+    );
+    let kept = HandModel::from_npz(
+        &z,
+        "buggy_left.npz",
+        None,
+        LoadOptions {
+            fix_left_shapedirs: false,
+            ..LoadOptions::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(kept.parts().shapedirs, buggy);
+    // A correct left model is left alone.
+    let mut good = z.clone();
+    good.insert(
+        "shapedirs",
+        Array::from_f64(&[nv, 3, s], &p.shapedirs).unwrap(),
+    );
+    let same = HandModel::from_npz(&good, "left.npz", None, LoadOptions::default()).unwrap();
+    assert_eq!(same.parts().shapedirs, p.shapedirs);
+}

@@ -112,3 +112,38 @@ fn forward_matches_smplx_pca_with_model_mean() {
     let expected = Npz::read(dir().join("expected.npz")).unwrap();
     compare(&load("mano_py3.pkl"), &expected, true);
 }
+
+#[test]
+fn official_layout_seals_to_779_vertices_and_1554_faces() {
+    let m = load("mano_py2.pkl");
+    assert_eq!(m.wrist_ring().map(|r| r.len()), Some(16));
+    let out = m.forward(&HandParams::rest(&m)).unwrap();
+    let sealed = m.sealed_mesh(&out.vertices).unwrap();
+    assert_eq!((sealed.num_vertices(), sealed.num_faces()), (779, 1554));
+    assert_eq!(m.fingertips(), toch_mano::MANO_FINGERTIPS);
+}
+
+#[test]
+fn broken_and_hostile_model_files_are_errors() {
+    let bytes = std::fs::read(dir().join("mano_py2.pkl")).unwrap();
+    for cut in [0, 2, 100, bytes.len() / 2, bytes.len() - 1] {
+        let e =
+            HandModel::from_pickle_bytes(&bytes[..cut], "cut.pkl", None, LoadOptions::default())
+                .unwrap_err();
+        assert!(e.to_string().contains("cut.pkl"), "{e}");
+    }
+    // A global that is not on MANO's allow-list, where `numpy.dtype` should be.
+    let mut evil = bytes.clone();
+    let at = evil
+        .windows(12)
+        .position(|w| w == b"cnumpy\ndtype")
+        .unwrap();
+    evil.splice(at..at + 12, b"cposix\nsystem".iter().copied())
+        .for_each(drop);
+    let e =
+        HandModel::from_pickle_bytes(&evil, "evil.pkl", None, LoadOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("posix.system"), "{e}");
+    // A well-formed pickle of the wrong shape.
+    let e = HandModel::load(dir().join("expected.npz"), LoadOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("v_template"), "{e}");
+}
