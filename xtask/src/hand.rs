@@ -1,6 +1,7 @@
 //! `cargo xtask import-hand`: the built-in hand, converted from the MIT-licensed WebXR
 //! generic hand (npm `@webxr-input-profiles/assets@1.0.20`,
-//! `dist/profiles/generic-hand/{right,left}.glb`) into the MANO model structure.
+//! `dist/profiles/generic-hand/right.glb`) into the MANO model structure; the left model
+//! is its exact mirror.
 //!
 //! What the conversion does (documented in `fixtures/hand/README.md`):
 //! 1. vertices merged by exact position (1360 → 1159; the surface is then closed);
@@ -99,15 +100,29 @@ const FINGERS: [[usize; 3]; 5] = [[13, 14, 15], [1, 2, 3], [4, 5, 6], [10, 11, 1
 
 pub fn import(from: &Path, out: &Path) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    for side in ["right", "left"] {
-        let glb = find(from, &format!("{side}.glb"))?;
-        let (npz, summary) = convert(&glb, side)?;
+    let glb = find(from, "right.glb")?;
+    let (mut npz, summary) = convert(&glb, "right")?;
+    let right = toch_mano::HandModel::from_npz(&npz, "builtin_right", None, Default::default())?;
+    // The left hand is the exact mirror of the right: one topology and vertex order for
+    // both, as with MANO, so that TOCH's canonical (right-hand) space serves both sides.
+    // (left.glb has another vertex order and is not used.)
+    let mut left = right.mirrored().to_npz();
+    left.insert(
+        "name",
+        Array::from_text("builtin-webxr-generic-hand-left-v1"),
+    );
+    for z in [&mut npz, &mut left] {
+        z.insert("licence", Array::from_text(LICENCE));
+    }
+    for (side, z) in [("right", &npz), ("left", &left)] {
         let dst = out.join(format!("builtin_{side}.npz"));
-        npz.write(&dst)?;
+        z.write(&dst)?;
         println!("{side}: {summary} -> {}", dst.display());
     }
     Ok(())
 }
+
+const LICENCE: &str = "Derived from the WebXR generic hand, @webxr-input-profiles/assets 1.0.20, MIT License, Copyright (c) 2019 Amazon";
 
 fn find(dir: &Path, name: &str) -> Result<PathBuf> {
     let mut stack = vec![dir.to_path_buf()];
@@ -300,10 +315,6 @@ fn convert(glb: &Path, side: &str) -> Result<(Npz, String)> {
     npz.insert(
         "name",
         Array::from_text(&format!("builtin-webxr-generic-hand-{side}-v1")),
-    );
-    npz.insert(
-        "licence",
-        Array::from_text("Derived from the WebXR generic hand, @webxr-input-profiles/assets 1.0.20, MIT License, Copyright (c) 2019 Amazon"),
     );
     let extent = mesh.aabb().extents();
     let summary = format!(

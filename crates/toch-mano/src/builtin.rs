@@ -2,7 +2,8 @@
 //! the binary so that everything runs without a MANO licence and without a network.
 //!
 //! Source: the WebXR generic hand (npm `@webxr-input-profiles/assets` 1.0.20,
-//! `dist/profiles/generic-hand/{right,left}.glb`, MIT License, Copyright (c) 2019 Amazon),
+//! `dist/profiles/generic-hand/right.glb`, MIT License, Copyright (c) 2019 Amazon; the left
+//! model is the right one mirrored, so both share one topology),
 //! converted by `cargo xtask import-hand` (see `fixtures/hand/README.md`): 1,159 vertices,
 //! 2,314 faces, a closed surface (no wrist ring to seal), MANO's 16 joints and kinematic
 //! tree, skin weights folded from the glTF skin, an exact sparse joint regressor, and ten

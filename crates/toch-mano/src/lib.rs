@@ -23,6 +23,7 @@ mod load;
 pub mod mirror;
 mod model;
 pub mod rotation;
+mod save;
 mod seal;
 
 pub use error::{ManoError, Result};

@@ -135,3 +135,24 @@ fn left_shapedirs_bug_is_detected_and_fixed() {
     let same = HandModel::from_npz(&good, "left.npz", None, LoadOptions::default()).unwrap();
     assert_eq!(same.parts().shapedirs, p.shapedirs);
 }
+
+#[test]
+fn left_is_the_mirror_of_right_and_npz_round_trips() {
+    use toch_mano::LoadOptions;
+    let right = HandModel::builtin(Side::Right).unwrap();
+    let left = HandModel::builtin(Side::Left).unwrap();
+    let mirrored = right.mirrored();
+    assert_eq!(left.parts().v_template, mirrored.parts().v_template);
+    assert_eq!(left.parts().faces, mirrored.parts().faces);
+    assert_eq!(left.parts().shapedirs, mirrored.parts().shapedirs);
+    let back = HandModel::from_npz(&right.to_npz(), "x", None, LoadOptions::default()).unwrap();
+    let (a, b) = (back.parts(), right.parts());
+    assert_eq!(
+        (&a.v_template, &a.faces, &a.shapedirs, &a.weights),
+        (&b.v_template, &b.faces, &b.shapedirs, &b.weights)
+    );
+    assert_eq!(
+        (a.side, &a.name, a.fingertips),
+        (b.side, &b.name, b.fingertips)
+    );
+}
