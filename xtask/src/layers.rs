@@ -23,7 +23,10 @@ pub const ALLOWED: &[(&str, &[&str])] = &[
         "toch-data",
         &["toch-geom", "toch-mano", "toch-field", "toch-formats"],
     ),
-    ("toch-eval", &["toch-geom", "toch-mano", "toch-formats"]),
+    (
+        "toch-eval",
+        &["toch-geom", "toch-mano", "toch-field", "toch-formats"],
+    ),
     (
         "toch",
         &[

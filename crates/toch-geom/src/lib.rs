@@ -47,7 +47,7 @@ pub use error::{GeomError, Result};
 pub use glam;
 pub use io::{read_mesh, write_mesh};
 pub use mesh::{Aabb, Mesh};
-pub use query::{ClosestPoint, MeshBvh, RayHit, barycentric, from_barycentric};
+pub use query::{ClosestPoint, MeshBvh, RayHit, RayMesh, barycentric, from_barycentric};
 pub use sample::{SurfaceSamples, sample_surface};
 pub use topology::MeshReport;
 pub use voxel::{VoxelGrid, VoxelGridSpec, voxelize};

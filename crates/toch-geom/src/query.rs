@@ -68,8 +68,96 @@ impl ClosestPoint {
 pub struct MeshBvh {
     /// Triangles, pseudo-normals and the BVH used for projections and inside tests.
     mesh: TriMesh,
-    /// The BVH used for ray casts.
-    ray_bvh: RayBvh,
+    /// Ray casts (this crate's BVH).
+    rays: RayMesh,
+}
+
+/// A triangle mesh prepared for ray casts only: this crate's BVH (see [`MeshBvh`] for
+/// its guarantees), cheap to refit. Use it for a deforming mesh when only rays are
+/// needed (no closest points or pseudo-normal inside tests, which cost a parry3d refit).
+#[derive(Clone, Debug)]
+pub struct RayMesh {
+    vertices: Vec<Vec3>,
+    faces: Vec<[u32; 3]>,
+    bvh: RayBvh,
+}
+
+impl RayMesh {
+    /// Builds the BVH. Triangle ids and vertex order are those of `mesh`.
+    pub fn new(mesh: &Mesh) -> RayMesh {
+        RayMesh {
+            vertices: mesh.vertices().to_vec(),
+            faces: mesh.faces().to_vec(),
+            bvh: RayBvh::new(mesh.vertices(), mesh.faces()),
+        }
+    }
+
+    /// Current vertex positions.
+    pub fn vertices(&self) -> &[Vec3] {
+        &self.vertices
+    }
+
+    /// Triangles.
+    pub fn faces(&self) -> &[[u32; 3]] {
+        &self.faces
+    }
+
+    /// Moves the vertices (same count) and refits the boxes; the tree structure is kept,
+    /// so results depend only on the structure built by [`RayMesh::new`] and the current
+    /// vertices (not on earlier updates).
+    pub fn update_vertices(&mut self, vertices: &[Vec3]) -> Result<()> {
+        check_vertices(vertices, self.vertices.len())?;
+        self.vertices.copy_from_slice(vertices);
+        self.bvh.refit(&self.vertices, &self.faces);
+        Ok(())
+    }
+
+    /// First hit of the ray `origin + t·dir`, `0 ≤ t < max_distance` (metres; `dir` is
+    /// normalised here). Both front and back faces count. `None` when nothing is hit, or
+    /// when `dir` is zero or the input is not finite.
+    pub fn ray_cast(&self, origin: Vec3, dir: Vec3, max_distance: f32) -> Option<RayHit> {
+        let dir = dir.try_normalize()?;
+        if !origin.is_finite() {
+            return None;
+        }
+        let ray = PreparedRay::new(origin, dir);
+        let (tri, t, barycentric) = self.bvh.first_hit(&ray, max_distance)?;
+        let [a, b, c] = self.faces[tri as usize].map(|k| self.vertices[k as usize]);
+        Some(RayHit {
+            distance: t,
+            triangle: tri,
+            barycentric,
+            back_face: (b - a).cross(c - a).dot(dir) > 0.0,
+        })
+    }
+
+    /// Does the ray hit anything with `0 ≤ t < max_distance`? Stops at the first hit
+    /// found, in any order: use it for occlusion checks.
+    pub fn ray_hits_within(&self, origin: Vec3, dir: Vec3, max_distance: f32) -> bool {
+        let Some(dir) = dir.try_normalize() else {
+            return false;
+        };
+        origin.is_finite()
+            && self
+                .bvh
+                .any_hit(&PreparedRay::new(origin, dir), max_distance)
+    }
+}
+
+fn check_vertices(vertices: &[Vec3], expected: usize) -> Result<()> {
+    if vertices.len() != expected {
+        return Err(GeomError::InvalidArgument(format!(
+            "{} vertices given to a BVH of {expected}",
+            vertices.len()
+        )));
+    }
+    if let Some(i) = vertices.iter().position(|v| !v.is_finite()) {
+        return Err(GeomError::InvalidArgument(format!(
+            "vertex {i} is not finite: {:?}",
+            vertices[i].to_array()
+        )));
+    }
+    Ok(())
 }
 
 impl std::fmt::Debug for MeshBvh {
@@ -91,8 +179,11 @@ impl MeshBvh {
             TriMeshFlags::ORIENTED,
         )
         .map_err(|e| GeomError::InvalidMesh(format!("cannot build the BVH: {e:?}")))?;
-        let ray_bvh = RayBvh::new(mesh.vertices(), mesh.indices());
-        Ok(MeshBvh { mesh, ray_bvh })
+        let rays = RayMesh::new(&Mesh::new(
+            mesh.vertices().to_vec(),
+            mesh.indices().to_vec(),
+        )?);
+        Ok(MeshBvh { mesh, rays })
     }
 
     /// Vertex positions currently in the hierarchy.
@@ -108,22 +199,8 @@ impl MeshBvh {
     /// Moves the vertices (same count, same faces) and refits the hierarchy and the
     /// pseudo-normals. Much cheaper than building a new `MeshBvh`.
     pub fn update_vertices(&mut self, vertices: &[Vec3]) -> Result<()> {
-        if vertices.len() != self.mesh.vertices().len() {
-            return Err(GeomError::InvalidArgument(format!(
-                "{} vertices given to a BVH of {}",
-                vertices.len(),
-                self.mesh.vertices().len()
-            )));
-        }
-        if let Some(i) = vertices.iter().position(|v| !v.is_finite()) {
-            return Err(GeomError::InvalidArgument(format!(
-                "vertex {i} is not finite: {:?}",
-                vertices[i].to_array()
-            )));
-        }
+        self.rays.update_vertices(vertices)?;
         self.mesh.set_vertices(vertices);
-        self.ray_bvh
-            .refit(self.mesh.vertices(), self.mesh.indices());
         Ok(())
     }
 
@@ -131,32 +208,19 @@ impl MeshBvh {
     /// normalised here). Both front and back faces count. `None` when nothing is hit, or
     /// when `dir` is zero or the input is not finite.
     pub fn ray_cast(&self, origin: Vec3, dir: Vec3, max_distance: f32) -> Option<RayHit> {
-        let dir = dir.try_normalize()?;
-        if !origin.is_finite() {
-            return None;
-        }
-        let ray = PreparedRay::new(origin, dir);
-        let (tri, t, barycentric) = self.ray_bvh.first_hit(&ray, max_distance)?;
-        let [a, b, c] = self.faces()[tri as usize].map(|k| self.vertices()[k as usize]);
-        Some(RayHit {
-            distance: t,
-            triangle: tri,
-            barycentric,
-            back_face: (b - a).cross(c - a).dot(dir) > 0.0,
-        })
+        self.rays.ray_cast(origin, dir, max_distance)
     }
 
     /// Does the ray `origin + t·dir` hit anything with `0 ≤ t < max_distance`? Faster than
     /// [`MeshBvh::ray_cast`] (stops at the first hit found, in any order): use it for
     /// occlusion checks.
     pub fn ray_hits_within(&self, origin: Vec3, dir: Vec3, max_distance: f32) -> bool {
-        let Some(dir) = dir.try_normalize() else {
-            return false;
-        };
-        origin.is_finite()
-            && self
-                .ray_bvh
-                .any_hit(&PreparedRay::new(origin, dir), max_distance)
+        self.rays.ray_hits_within(origin, dir, max_distance)
+    }
+
+    /// The ray-casting part alone.
+    pub fn rays(&self) -> &RayMesh {
+        &self.rays
     }
 
     /// Is `p` inside the closed surface? (Pseudo-normal test; see the type's docs.)

@@ -1,0 +1,23 @@
+//! TOCH fields: object-centric hand correspondences (Zhou et al., ECCV 2022, §3.1).
+//!
+//! For object surface points `o` with normals `n` and a posed hand, a TOCH field stores
+//! per point a flag `c`, a signed distance `d` along ±n to the first hand hit (negative:
+//! `o` is inside the hand) and the hit's location `y` on the canonical hand template.
+//!
+//! - [`FieldComputer`] computes fields frame by frame (parallel, deterministic).
+//! - [`TochField`] holds them and reads/writes `.npz`; [`TochField::targets`] gives the
+//!   fitting targets `o + d·n`, [`CanonicalTemplate::project`] the Proj_Y projection.
+//! - [`Sequence`] is the interaction-sequence file format shared by all crates above
+//!   (`docs/FORMATS.md`).
+//!
+//! This crate does not train, fit or evaluate; it computes and stores fields.
+
+mod canonical;
+mod error;
+mod field;
+mod sequence;
+
+pub use canonical::{CanonicalSpace, CanonicalTemplate, TOCH_MANO_CENTRE, TOCH_MANO_SCALE};
+pub use error::{FieldError, Result};
+pub use field::{FieldComputer, FieldConfig, ObjectPoints, TochField};
+pub use sequence::Sequence;

@@ -1,0 +1,333 @@
+//! The interaction-sequence file shared by every crate that reads or writes motions
+//! (`docs/FORMATS.md`): per-frame hand parameters and object poses, in metres, with
+//! `world = R·v + t` (column vectors).
+
+use std::path::Path;
+
+use glam::{DMat3, DVec3};
+use toch_formats::{Array, Npz};
+use toch_mano::rotation::rodrigues;
+use toch_mano::{Articulation, HandModel, HandParams, PoseMean, Side};
+
+use crate::error::{FieldError, Result};
+
+/// A hand-object interaction sequence.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sequence {
+    /// Root rotation per frame, axis-angle (radians), about the model's joint 0.
+    pub hand_global_orient: Vec<DVec3>,
+    /// Articulated pose per frame, axis-angle, 3(J − 1) values each (no mean added).
+    pub hand_pose: Vec<Vec<f64>>,
+    /// Hand translation per frame, metres.
+    pub hand_transl: Vec<DVec3>,
+    /// Hand shape, shared by all frames.
+    pub hand_betas: Vec<f64>,
+    /// Which hand.
+    pub side: Side,
+    /// Object rotation per frame, axis-angle: world = R(orient)·v + transl.
+    pub obj_global_orient: Vec<DVec3>,
+    /// Object translation per frame, metres.
+    pub obj_transl: Vec<DVec3>,
+    /// Frames per second.
+    pub fps: f64,
+    /// Optional posed hand vertices per frame (world, metres), as written by fitting.
+    pub hand_verts: Option<Vec<Vec<DVec3>>>,
+    /// Optional posed joints (J + 5 with tips) per frame (world, metres).
+    pub hand_joints: Option<Vec<Vec<DVec3>>>,
+    /// Optional per-frame, per-hand-vertex contact flags from the generator.
+    pub contact: Option<Array>,
+}
+
+impl Sequence {
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.hand_transl.len()
+    }
+
+    /// True for a sequence of no frames.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Checks lengths and values against each other and against `model` if given.
+    pub fn validate(&self, model: Option<&HandModel>) -> Result<()> {
+        let t = self.len();
+        let mismatch = |m: String| FieldError::Mismatch(m);
+        for (name, n) in [
+            ("hand_global_orient", self.hand_global_orient.len()),
+            ("hand_pose", self.hand_pose.len()),
+            ("obj_global_orient", self.obj_global_orient.len()),
+            ("obj_transl", self.obj_transl.len()),
+        ] {
+            if n != t {
+                return Err(mismatch(format!(
+                    "{name} has {n} frames, hand_transl has {t}"
+                )));
+            }
+        }
+        if !(self.fps.is_finite() && self.fps > 0.0) {
+            return Err(mismatch(format!("fps must be positive, got {}", self.fps)));
+        }
+        let finite = self
+            .hand_global_orient
+            .iter()
+            .chain(&self.hand_transl)
+            .chain(&self.obj_global_orient)
+            .chain(&self.obj_transl)
+            .all(|v| v.is_finite())
+            && self
+                .hand_pose
+                .iter()
+                .flatten()
+                .chain(&self.hand_betas)
+                .all(|x| x.is_finite());
+        if !finite {
+            return Err(mismatch(
+                "the sequence contains NaN or infinite values".into(),
+            ));
+        }
+        if let Some(m) = model {
+            if let Some((f, p)) = self
+                .hand_pose
+                .iter()
+                .enumerate()
+                .find(|(_, p)| p.len() != m.articulated_len())
+            {
+                return Err(mismatch(format!(
+                    "frame {f}: hand_pose has {} values, the hand model needs {}",
+                    p.len(),
+                    m.articulated_len()
+                )));
+            }
+            if self.hand_betas.len() > m.num_betas() {
+                return Err(mismatch(format!(
+                    "hand_betas has {} values, the hand model has {}",
+                    self.hand_betas.len(),
+                    m.num_betas()
+                )));
+            }
+            if let Some(v) = &self.hand_verts
+                && let Some(frame) = v.iter().find(|f| f.len() != m.num_vertices())
+            {
+                return Err(mismatch(format!(
+                    "hand_verts has {} vertices per frame, the hand model has {}",
+                    frame.len(),
+                    m.num_vertices()
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// The model parameters of frame `f`.
+    pub fn hand_params(&self, f: usize) -> HandParams {
+        HandParams {
+            global_orient: self.hand_global_orient[f],
+            articulation: Articulation::AxisAngle(self.hand_pose[f].clone()),
+            mean: PoseMean::Flat,
+            betas: self.hand_betas.clone(),
+            transl: self.hand_transl[f],
+        }
+    }
+
+    /// Object rotation of frame `f`.
+    pub fn object_rotation(&self, f: usize) -> DMat3 {
+        rodrigues(self.obj_global_orient[f])
+    }
+
+    /// Posed hand vertices of every frame, in world coordinates.
+    pub fn hand_vertices_world(&self, model: &HandModel) -> Result<Vec<Vec<DVec3>>> {
+        self.validate(Some(model))?;
+        if model.side() != self.side {
+            return Err(FieldError::Mismatch(format!(
+                "the sequence is a {} hand, the model a {} hand",
+                self.side.as_str(),
+                model.side().as_str()
+            )));
+        }
+        let params: Vec<HandParams> = (0..self.len()).map(|f| self.hand_params(f)).collect();
+        Ok(model
+            .forward_batch(&params)?
+            .into_iter()
+            .map(|o| o.vertices)
+            .collect())
+    }
+
+    /// Posed hand vertices of every frame in the object's frame: `Rᵀ (v − t)`.
+    pub fn hand_vertices_object_frame(&self, model: &HandModel) -> Result<Vec<Vec<DVec3>>> {
+        let world = self.hand_vertices_world(model)?;
+        Ok(world
+            .into_iter()
+            .enumerate()
+            .map(|(f, vs)| {
+                let rt = self.object_rotation(f).transpose();
+                let t = self.obj_transl[f];
+                vs.into_iter().map(|v| rt * (v - t)).collect()
+            })
+            .collect())
+    }
+
+    /// Reads a sequence file.
+    pub fn read(path: impl AsRef<Path>) -> Result<Sequence> {
+        let path = path.as_ref();
+        let name = path.display().to_string();
+        let npz = Npz::read(path).map_err(|e| FieldError::Format {
+            path: name.clone(),
+            source: e,
+        })?;
+        Self::from_npz(&npz, &name)
+    }
+
+    /// Reads a sequence from an in-memory archive; `name` is used in messages.
+    pub fn from_npz(npz: &Npz, name: &str) -> Result<Sequence> {
+        let invalid = |m: String| FieldError::Invalid {
+            path: name.to_string(),
+            message: m,
+        };
+        let rows = |key: &str, width: Option<usize>| -> Result<Vec<Vec<f64>>> {
+            let a = npz.require(key).map_err(|e| invalid(e.to_string()))?;
+            let v = a.to_f64().map_err(|e| invalid(format!("`{key}`: {e}")))?;
+            match (a.shape.as_slice(), width) {
+                ([t, w], Some(want)) if *w == want => {
+                    Ok(v.chunks_exact(want).map(<[f64]>::to_vec).take(*t).collect())
+                }
+                ([t, w], None) if *w > 0 => {
+                    Ok(v.chunks_exact(*w).map(<[f64]>::to_vec).take(*t).collect())
+                }
+                ([0, _], _) => Ok(vec![]),
+                (s, Some(want)) => Err(invalid(format!(
+                    "`{key}` has shape {s:?}, expected (T, {want})"
+                ))),
+                (s, None) => Err(invalid(format!("`{key}` has shape {s:?}, expected (T, D)"))),
+            }
+        };
+        let vec3s = |key: &str| -> Result<Vec<DVec3>> {
+            Ok(rows(key, Some(3))?
+                .into_iter()
+                .map(|r| DVec3::new(r[0], r[1], r[2]))
+                .collect())
+        };
+        let scalar = |key: &str| -> Result<f64> {
+            let a = npz.require(key).map_err(|e| invalid(e.to_string()))?;
+            let v = a.to_f64().map_err(|e| invalid(format!("`{key}`: {e}")))?;
+            if v.len() != 1 {
+                return Err(invalid(format!(
+                    "`{key}` must be a scalar, has shape {:?}",
+                    a.shape
+                )));
+            }
+            Ok(v[0])
+        };
+        let is_left = scalar("is_left")?;
+        let side = match is_left {
+            x if x == 0.0 => Side::Right,
+            x if x == 1.0 => Side::Left,
+            x => return Err(invalid(format!("`is_left` must be 0 or 1, got {x}"))),
+        };
+        let betas = npz
+            .require("hand_betas")
+            .map_err(|e| invalid(e.to_string()))?;
+        let points = |key: &str| -> Result<Option<Vec<Vec<DVec3>>>> {
+            let Some(a) = npz.get(key) else {
+                return Ok(None);
+            };
+            let v = a.to_f64().map_err(|e| invalid(format!("`{key}`: {e}")))?;
+            match a.shape.as_slice() {
+                [t, n, 3] => Ok(Some(
+                    (0..*t)
+                        .map(|f| {
+                            (0..*n)
+                                .map(|i| {
+                                    DVec3::from_slice(&v[(f * n + i) * 3..(f * n + i) * 3 + 3])
+                                })
+                                .collect()
+                        })
+                        .collect(),
+                )),
+                s => Err(invalid(format!(
+                    "`{key}` has shape {s:?}, expected (T, N, 3)"
+                ))),
+            }
+        };
+        let seq = Sequence {
+            hand_global_orient: vec3s("hand_global_orient")?,
+            hand_pose: rows("hand_pose", None)?,
+            hand_transl: vec3s("hand_transl")?,
+            hand_betas: betas
+                .to_f64()
+                .map_err(|e| invalid(format!("`hand_betas`: {e}")))?,
+            side,
+            obj_global_orient: vec3s("obj_global_orient")?,
+            obj_transl: vec3s("obj_transl")?,
+            fps: scalar("fps")?,
+            hand_verts: points("hand_verts")?,
+            hand_joints: points("hand_joints")?,
+            contact: npz.get("contact").cloned(),
+        };
+        seq.validate(None).map_err(|e| invalid(e.to_string()))?;
+        Ok(seq)
+    }
+
+    /// The sequence as an archive.
+    pub fn to_npz(&self) -> Result<Npz> {
+        let t = self.len();
+        let fmt = |e: toch_formats::FormatError| FieldError::Mismatch(e.to_string());
+        let flat3 = |v: &[DVec3]| v.iter().flat_map(|x| x.to_array()).collect::<Vec<f64>>();
+        let mut z = Npz::new();
+        z.insert(
+            "hand_global_orient",
+            Array::from_f64(&[t, 3], &flat3(&self.hand_global_orient)).map_err(fmt)?,
+        );
+        let w = self.hand_pose.first().map_or(0, Vec::len);
+        let pose: Vec<f64> = self.hand_pose.iter().flatten().copied().collect();
+        z.insert("hand_pose", Array::from_f64(&[t, w], &pose).map_err(fmt)?);
+        z.insert(
+            "hand_transl",
+            Array::from_f64(&[t, 3], &flat3(&self.hand_transl)).map_err(fmt)?,
+        );
+        z.insert(
+            "hand_betas",
+            Array::from_f64(&[self.hand_betas.len()], &self.hand_betas).map_err(fmt)?,
+        );
+        z.insert(
+            "is_left",
+            Array::from_u8(&[], &[(self.side == Side::Left) as u8]).map_err(fmt)?,
+        );
+        z.insert(
+            "obj_global_orient",
+            Array::from_f64(&[t, 3], &flat3(&self.obj_global_orient)).map_err(fmt)?,
+        );
+        z.insert(
+            "obj_transl",
+            Array::from_f64(&[t, 3], &flat3(&self.obj_transl)).map_err(fmt)?,
+        );
+        z.insert("fps", Array::from_f64(&[], &[self.fps]).map_err(fmt)?);
+        for (key, pts) in [
+            ("hand_verts", &self.hand_verts),
+            ("hand_joints", &self.hand_joints),
+        ] {
+            if let Some(p) = pts {
+                let n = p.first().map_or(0, Vec::len);
+                let flat: Vec<f32> = p
+                    .iter()
+                    .flatten()
+                    .flat_map(|x| x.as_vec3().to_array())
+                    .collect();
+                z.insert(key, Array::from_f32(&[t, n, 3], &flat).map_err(fmt)?);
+            }
+        }
+        if let Some(c) = &self.contact {
+            z.insert("contact", c.clone());
+        }
+        Ok(z)
+    }
+
+    /// Writes the sequence atomically.
+    pub fn write(&self, path: impl AsRef<Path>) -> Result<()> {
+        let path = path.as_ref();
+        self.to_npz()?.write(path).map_err(|e| FieldError::Format {
+            path: path.display().to_string(),
+            source: e,
+        })
+    }
+}
