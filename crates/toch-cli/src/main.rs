@@ -3,6 +3,7 @@
 //! Subcommands are thin: they parse arguments, call the library crates, and print or
 //! write files. All logic lives in the crates below.
 
+mod field;
 mod inspect;
 mod mano;
 
@@ -22,6 +23,8 @@ struct Cli {
 enum Command {
     /// Report a mesh's topology and measures (after cleaning, unless --raw).
     Inspect(inspect::Args),
+    /// Compute the TOCH fields of a hand-object sequence.
+    Field(field::Args),
     /// Evaluate a hand model (MANO or the built-in hand) on parameters from an .npz.
     Mano(mano::Args),
 }
@@ -31,6 +34,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Inspect(args) => inspect::run(&args),
         Command::Mano(args) => mano::run(&args),
+        Command::Field(args) => field::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -219,10 +219,12 @@ impl Sequence {
             Ok(v[0])
         };
         let is_left = scalar("is_left")?;
-        let side = match is_left {
-            x if x == 0.0 => Side::Right,
-            x if x == 1.0 => Side::Left,
-            x => return Err(invalid(format!("`is_left` must be 0 or 1, got {x}"))),
+        let side = if is_left == 0.0 {
+            Side::Right
+        } else if is_left == 1.0 {
+            Side::Left
+        } else {
+            return Err(invalid(format!("`is_left` must be 0 or 1, got {is_left}")));
         };
         let betas = npz
             .require("hand_betas")

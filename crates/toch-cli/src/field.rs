@@ -1,0 +1,55 @@
+//! `toch-cli field`: TOCH fields of a sequence.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use toch_field::{FieldComputer, FieldConfig, ObjectPoints, Sequence};
+use toch_geom::{clean, read_mesh};
+use toch_mano::{HandModel, LoadOptions};
+
+/// Arguments of `field`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Object mesh (.ply, .stl, .obj), in the object's own frame; it is cleaned first.
+    #[arg(long)]
+    pub object: PathBuf,
+    /// Sequence file (docs/FORMATS.md).
+    #[arg(long)]
+    pub seq: PathBuf,
+    /// Output field file (.npz).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Number of object surface points.
+    #[arg(long, default_value_t = 2000)]
+    pub points: usize,
+    /// Seed for sampling the object points.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Correspondences farther than this are dropped (metres).
+    #[arg(long, default_value_t = 0.1)]
+    pub cutoff: f32,
+    /// Hand model: `builtin` or a MANO .pkl/.npz (mirrored if it is for the other side).
+    #[arg(long, default_value = "builtin")]
+    pub hand_model: String,
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    let seq = Sequence::read(&args.seq)?;
+    let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
+    let raw = read_mesh(&args.object)?;
+    let (object, _) = clean(&raw)
+        .with_context(|| format!("{}: no face survives cleaning", args.object.display()))?;
+    let points = ObjectPoints::sample(&object, args.points, args.seed)
+        .with_context(|| format!("{}: cannot sample object points", args.object.display()))?;
+    let config = FieldConfig {
+        cutoff_m: args.cutoff,
+        ..FieldConfig::default()
+    };
+    let fc = FieldComputer::new(&object, &points, &model, config)?;
+    let hands = seq
+        .hand_vertices_object_frame(&model)
+        .with_context(|| format!("{}", args.seq.display()))?;
+    let field = fc.compute(&hands)?;
+    field.write(&args.out)?;
+    Ok(())
+}

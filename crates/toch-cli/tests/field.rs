@@ -1,0 +1,114 @@
+//! `toch-cli field` end to end on a fixture object and a sequence built in the test.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use glam::DVec3;
+use toch_field::{Sequence, TochField};
+use toch_mano::Side;
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn toch(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_toch-cli"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn sequence(t: usize, side: Side) -> Sequence {
+    Sequence {
+        hand_global_orient: vec![DVec3::new(0.0, 0.0, 0.3); t],
+        hand_pose: vec![vec![0.0; 45]; t],
+        hand_transl: (0..t)
+            .map(|k| DVec3::new(0.0, -0.05 + 0.001 * k as f64, 0.0))
+            .collect(),
+        hand_betas: vec![0.0; 10],
+        side,
+        obj_global_orient: vec![DVec3::new(0.1, 0.0, 0.0); t],
+        obj_transl: vec![DVec3::new(0.0, 0.0, 0.0); t],
+        fps: 30.0,
+        hand_verts: None,
+        hand_joints: None,
+        contact: None,
+    }
+}
+
+#[test]
+fn field_of_a_sequence_and_bad_inputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq_path = dir.path().join("s.npz");
+    sequence(5, Side::Right).write(&seq_path).unwrap();
+    let out = dir.path().join("f.npz");
+    let apple = root().join("fixtures/objects/013_apple.ply");
+    let run = |seq: &Path, out: &Path| {
+        toch(&[
+            "field",
+            "--object",
+            apple.to_str().unwrap(),
+            "--seq",
+            seq.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--points",
+            "500",
+        ])
+    };
+    let o = run(&seq_path, &out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let f = TochField::read(&out).unwrap();
+    assert_eq!((f.num_frames(), f.num_points()), (5, 500));
+    assert!(f.model.contains("builtin"));
+
+    // A left-hand sequence runs through the mirrored frame.
+    let left = dir.path().join("left.npz");
+    sequence(3, Side::Left).write(&left).unwrap();
+    let o = run(&left, &dir.path().join("fl.npz"));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(TochField::read(dir.path().join("fl.npz")).unwrap().mirrored);
+
+    // Bad sequences: wrong pose width, NaN, mismatched lengths, truncated file.
+    let mut bad_pose = sequence(2, Side::Right);
+    bad_pose.hand_pose = vec![vec![0.0; 12]; 2];
+    let mut nan = sequence(2, Side::Right);
+    nan.hand_transl[1].x = f64::NAN;
+    let short = sequence(3, Side::Right);
+    let truncated = dir.path().join("cut.npz");
+    let bytes = std::fs::read(&seq_path).unwrap();
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    let cases = [
+        ("pose", Some(bad_pose)),
+        ("NaN", Some(nan)),
+        ("frames", Some(short)),
+        ("cut", None),
+    ];
+    for (needle, s) in cases {
+        let p = if let Some(s) = s {
+            let p = dir.path().join(format!("bad_{needle}.npz"));
+            // Written without validation, so that the CLI sees the broken file.
+            let mut z = s.to_npz().unwrap();
+            if needle == "frames" {
+                z.insert(
+                    "obj_transl",
+                    toch_formats::Array::from_f64(&[2, 3], &[0.0; 6]).unwrap(),
+                );
+            }
+            z.write(&p).unwrap();
+            p
+        } else {
+            truncated.clone()
+        };
+        let never = dir.path().join("never.npz");
+        let o = run(&p, &never);
+        assert!(!o.status.success(), "{needle}");
+        let err = String::from_utf8(o.stderr).unwrap();
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        assert!(
+            err.contains(p.file_name().unwrap().to_str().unwrap()),
+            "{needle}: {err}"
+        );
+        assert!(!never.exists());
+    }
+}

@@ -1,0 +1,86 @@
+//! The sequence file: round trip, validation, posing in the object frame.
+
+use glam::DVec3;
+use toch_field::Sequence;
+use toch_formats::Array;
+use toch_mano::{HandModel, Side};
+
+fn seq(t: usize) -> Sequence {
+    Sequence {
+        hand_global_orient: (0..t)
+            .map(|k| DVec3::new(0.1 * k as f64, 0.0, 0.0))
+            .collect(),
+        hand_pose: vec![vec![0.05; 45]; t],
+        hand_transl: vec![DVec3::new(0.0, 0.1, 0.0); t],
+        hand_betas: vec![0.5; 10],
+        side: Side::Right,
+        obj_global_orient: vec![DVec3::new(0.0, 0.0, 1.0); t],
+        obj_transl: vec![DVec3::new(1.0, 2.0, 3.0); t],
+        fps: 30.0,
+        hand_verts: None,
+        hand_joints: None,
+        contact: None,
+    }
+}
+
+#[test]
+fn round_trip_and_object_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("s.npz");
+    let s = seq(4);
+    s.write(&p).unwrap();
+    assert_eq!(Sequence::read(&p).unwrap(), s);
+    let m = HandModel::builtin(Side::Right).unwrap();
+    let world = s.hand_vertices_world(&m).unwrap();
+    let local = s.hand_vertices_object_frame(&m).unwrap();
+    for f in 0..4 {
+        let r = s.object_rotation(f);
+        for (w, l) in world[f].iter().zip(&local[f]) {
+            assert!((r * *l + s.obj_transl[f] - *w).length() < 1e-12);
+        }
+    }
+    assert!(
+        s.hand_vertices_world(&HandModel::builtin(Side::Left).unwrap())
+            .is_err(),
+        "side mismatch"
+    );
+}
+
+#[test]
+fn invalid_files_are_errors() {
+    let good = seq(3).to_npz().unwrap();
+    let cases: Vec<(&str, &str, Array)> = vec![
+        ("is_left", "0 or 1", Array::from_f64(&[], &[2.0]).unwrap()),
+        ("fps", "fps", Array::from_f64(&[], &[0.0]).unwrap()),
+        (
+            "hand_transl",
+            "frames",
+            Array::from_f64(&[2, 3], &[0.0; 6]).unwrap(),
+        ),
+        (
+            "obj_transl",
+            "NaN",
+            Array::from_f64(&[3, 3], &[0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).unwrap(),
+        ),
+        (
+            "hand_global_orient",
+            "expected (T, 3)",
+            Array::from_f64(&[3, 2], &[0.0; 6]).unwrap(),
+        ),
+    ];
+    for (key, needle, value) in cases {
+        let mut z = good.clone();
+        z.insert(key, value);
+        let e = Sequence::from_npz(&z, "bad.npz").unwrap_err().to_string();
+        assert!(e.contains("bad.npz") && e.contains(needle), "{key}: {e}");
+    }
+    let mut z = good.clone();
+    let _ = z.insert("hand_pose", Array::from_f64(&[3, 12], &[0.0; 36]).unwrap());
+    let s = Sequence::from_npz(&z, "p.npz").unwrap();
+    let e = s
+        .validate(Some(&HandModel::builtin(Side::Right).unwrap()))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("hand_pose"), "{e}");
+    assert!(Sequence::read("/nonexistent/s.npz").is_err());
+}
