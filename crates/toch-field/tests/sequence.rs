@@ -75,7 +75,7 @@ fn invalid_files_are_errors() {
         assert!(e.contains("bad.npz") && e.contains(needle), "{key}: {e}");
     }
     let mut z = good.clone();
-    let _ = z.insert("hand_pose", Array::from_f64(&[3, 12], &[0.0; 36]).unwrap());
+    z.insert("hand_pose", Array::from_f64(&[3, 12], &[0.0; 36]).unwrap());
     let s = Sequence::from_npz(&z, "p.npz").unwrap();
     let e = s
         .validate(Some(&HandModel::builtin(Side::Right).unwrap()))
