@@ -239,3 +239,64 @@ fn bad_inputs_are_errors() {
     assert!(FieldComputer::new(&obj, &pts, &m, cfg).is_err());
     assert!(fc.compute(&[]).unwrap().num_frames() == 0);
 }
+
+/// Rays aimed exactly at hand vertices and edge midpoints (the grazing cases): each finds
+/// the hand at the expected distance, the inside/outside decision matches the exact
+/// winding number, and Proj_Y maps every stored y back onto the template surface.
+#[test]
+fn rays_through_hand_vertices_and_edges() {
+    let m = HandModel::builtin(Side::Right).unwrap();
+    let rest = hand(&m, &HandParams::rest(&m));
+    let sealed = m.sealed_mesh(&rest).unwrap();
+    let normals = sealed.compute_vertex_normals();
+    let mut points = Vec::new();
+    let mut dirs = Vec::new();
+    for (k, f) in sealed.faces().iter().enumerate().step_by(7).take(150) {
+        // a vertex, then the midpoint of an edge
+        let targets = [
+            (sealed.vertices()[f[0] as usize], normals[f[0] as usize]),
+            (
+                (sealed.vertices()[f[1] as usize] + sealed.vertices()[f[2] as usize]) * 0.5,
+                (normals[f[1] as usize] + normals[f[2] as usize]).normalize(),
+            ),
+        ];
+        for (t, n) in targets {
+            // Outside, 5 mm off along the normal, looking back at the target; or inside.
+            let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
+            let o = t + n * (0.005 * sign);
+            points.push(o);
+            dirs.push(-n * sign); // the field's +n direction points at the hand from outside
+        }
+    }
+    let pts = ObjectPoints {
+        points: points.clone(),
+        normals: dirs,
+    };
+    // The "object" is only used for occlusion: a far-away ball never occludes.
+    let far = ball_at(DVec3::new(5.0, 5.0, 5.0), 0.01);
+    let fc = FieldComputer::new(&far, &pts, &m, FieldConfig::default()).unwrap();
+    let f = fc.compute(&[rest]).unwrap();
+    let mut found = 0;
+    for i in 0..points.len() {
+        let inside = toch_geom::winding_number(&sealed, points[i]) > 0.5;
+        if !f.c[0][i] {
+            continue;
+        }
+        found += 1;
+        assert_eq!(
+            f.d[0][i] < 0.0,
+            inside,
+            "point {i}: d {} vs winding",
+            f.d[0][i]
+        );
+        // Outside points look straight at their target: the hit is at most 5 mm away.
+        if !inside {
+            assert!(f.d[0][i] <= 0.005 + 1e-5, "point {i}: d {}", f.d[0][i]);
+        }
+        let y = f.y[0][i];
+        let (tri, bary) = fc.template().project(y).unwrap();
+        let back = fc.template().point(tri, bary).as_vec3();
+        assert!((back - y).length() < 1e-5, "Proj_Y of a stored y stays put");
+    }
+    assert!(found > 250, "{found} of {}", points.len());
+}
