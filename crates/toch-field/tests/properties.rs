@@ -277,8 +277,8 @@ fn rays_through_hand_vertices_and_edges() {
     let fc = FieldComputer::new(&far, &pts, &m, FieldConfig::default()).unwrap();
     let f = fc.compute(&[rest]).unwrap();
     let mut found = 0;
-    for i in 0..points.len() {
-        let inside = toch_geom::winding_number(&sealed, points[i]) > 0.5;
+    for (i, p) in points.iter().enumerate() {
+        let inside = toch_geom::winding_number(&sealed, *p) > 0.5;
         if !f.c[0][i] {
             continue;
         }
