@@ -1,0 +1,349 @@
+//! Fitting a hand motion to TOCH fields: staged L-BFGS over a whole window.
+
+use glam::{DMat3, DVec3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use toch_field::{CanonicalTemplate, Sequence, TochField};
+use toch_mano::mirror::mirror_params;
+use toch_mano::rotation::rodrigues;
+use toch_mano::{Articulation, HandModel, HandParams, PoseMean, Side};
+
+use crate::error::{FitError, Result};
+use crate::objective::{Correspondence, FitWeights, Objective, PoseParam};
+use crate::solve::{Solver, StageReport, minimise};
+
+/// Where the fit starts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Init {
+    /// From the input (noisy) hand: a refiner should use what the tracker gave it.
+    Input,
+    /// The official code's start: every parameter drawn from N(0, 1) (translation in
+    /// metres), seeded.
+    Random {
+        /// Seed.
+        seed: u64,
+    },
+}
+
+/// Settings of a fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitConfig {
+    /// Term weights.
+    pub weights: FitWeights,
+    /// Pose parametrisation.
+    pub pose: PoseParam,
+    /// Stage 1: global orientation and translation only.
+    pub stage1: Solver,
+    /// Stage 2: everything.
+    pub stage2: Solver,
+    /// Starting point.
+    pub init: Init,
+}
+
+impl Default for FitConfig {
+    fn default() -> Self {
+        FitConfig {
+            weights: FitWeights::default(),
+            pose: PoseParam::AxisAngle,
+            stage1: Solver::Lbfgs {
+                max_iters: 30,
+                memory: 10,
+            },
+            stage2: Solver::Lbfgs {
+                max_iters: 200,
+                memory: 10,
+            },
+            init: Init::Input,
+        }
+    }
+}
+
+impl FitConfig {
+    /// The official schedule: Adam, 100 + 2,000 iterations at lr 0.1 (halved after 1,000).
+    pub fn official_adam() -> FitConfig {
+        FitConfig {
+            stage1: Solver::Adam {
+                iters: 100,
+                lr: 0.1,
+                step: usize::MAX,
+            },
+            stage2: Solver::Adam {
+                iters: 2000,
+                lr: 0.1,
+                step: 1000,
+            },
+            ..FitConfig::default()
+        }
+    }
+}
+
+/// What a fit did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitReport {
+    /// Stage 1 (orientation and translation).
+    pub stage1: StageReport,
+    /// Stage 2 (all parameters).
+    pub stage2: StageReport,
+    /// Root-mean-square correspondence error at the end, metres (0 without correspondences).
+    pub corr_rmse_m: f64,
+    /// Number of correspondences used over all frames.
+    pub correspondences: usize,
+}
+
+/// The fitting targets of a field: per frame, Proj_Y of every stored `y` (computed once)
+/// and its target `o + d·n`.
+pub fn correspondences(
+    field: &TochField,
+    template: &CanonicalTemplate,
+) -> Vec<Vec<Correspondence>> {
+    (0..field.num_frames())
+        .map(|t| {
+            field
+                .targets(t)
+                .into_iter()
+                .enumerate()
+                .filter_map(|(i, target)| {
+                    let target = target?;
+                    let (triangle, barycentric) = template.project(field.y[t][i])?;
+                    Some(Correspondence {
+                        triangle,
+                        barycentric,
+                        target,
+                    })
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// Fits one window in the field's frame. `model` must be the right-side model the field
+/// was computed for (its sealed faces are `template.faces`); `init` gives one frame's
+/// parameters each (axis-angle, flat mean) and `betas` the shared shape.
+pub fn fit_window(
+    model: &HandModel,
+    template: &CanonicalTemplate,
+    corrs: &[Vec<Correspondence>],
+    init: &[HandParams],
+    config: &FitConfig,
+) -> Result<(Vec<HandParams>, FitReport)> {
+    if init.len() != corrs.len() {
+        return Err(FitError::Mismatch(format!(
+            "{} initial frames for {} field frames",
+            init.len(),
+            corrs.len()
+        )));
+    }
+    let objective = Objective {
+        model,
+        faces: &template.faces,
+        correspondences: corrs,
+        weights: config.weights,
+        pose: config.pose,
+    };
+    let (s, fl, np) = (
+        model.num_betas(),
+        objective.frame_len(),
+        objective.pose_len(),
+    );
+    if let PoseParam::Pca(k) = config.pose
+        && (k == 0 || k > model.num_pca_components())
+    {
+        return Err(FitError::Mismatch(format!(
+            "{k} PCA components requested, the model has {}",
+            model.num_pca_components()
+        )));
+    }
+    let mut x = vec![0.0; objective.len()];
+    match config.init {
+        Init::Input => {
+            if let Some(p0) = init.first() {
+                for (b, v) in x[..s].iter_mut().zip(&p0.betas) {
+                    *b = *v;
+                }
+            }
+            for (t, p) in init.iter().enumerate() {
+                let o = s + t * fl;
+                x[o..o + 3].copy_from_slice(&p.global_orient.to_array());
+                x[o + 3..o + 6].copy_from_slice(&p.transl.to_array());
+                let aa = model.articulated_pose(&HandParams {
+                    mean: PoseMean::Flat,
+                    ..p.clone()
+                })?;
+                let pose = match config.pose {
+                    PoseParam::AxisAngle => aa,
+                    PoseParam::Pca(k) => pca_project(model, &aa, k),
+                };
+                x[o + 6..o + fl].copy_from_slice(&pose);
+            }
+        }
+        Init::Random { seed } => {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            for v in x.iter_mut() {
+                *v = StandardNormal.sample(&mut rng);
+            }
+        }
+    }
+    let n_corr = corrs.iter().map(Vec::len).sum();
+    // Stage 1: orientation and translation of every frame.
+    let rigid: Vec<usize> = (0..corrs.len())
+        .flat_map(|t| (s + t * fl..s + t * fl + 6).collect::<Vec<_>>())
+        .collect();
+    let stage1 = minimise(&objective, &mut x, rigid, config.stage1);
+    let all: Vec<usize> = (0..x.len()).collect();
+    let stage2 = minimise(&objective, &mut x, all, config.stage2);
+    let e = objective.evaluate(&x);
+    let out: Vec<HandParams> = (0..corrs.len())
+        .map(|t| {
+            let p = objective.params(&x, t);
+            match &p.articulation {
+                Articulation::Pca(_) => HandParams {
+                    articulation: Articulation::AxisAngle(
+                        model.articulated_pose(&p).expect("sizes checked"),
+                    ),
+                    ..p
+                },
+                Articulation::AxisAngle(_) => p,
+            }
+        })
+        .collect();
+    let _ = np;
+    Ok((
+        out,
+        FitReport {
+            stage1,
+            stage2,
+            corr_rmse_m: e.corr_mse.sqrt(),
+            correspondences: n_corr,
+        },
+    ))
+}
+
+/// Projects an axis-angle articulation onto the first k PCA components (least squares for
+/// orthonormal components, which MANO's are).
+fn pca_project(model: &HandModel, aa: &[f64], k: usize) -> Vec<f64> {
+    let n = model.articulated_len();
+    let c = &model.parts().pca_components;
+    (0..k)
+        .map(|r| {
+            c[r * n..(r + 1) * n]
+                .iter()
+                .zip(aa)
+                .map(|(a, b)| a * b)
+                .sum()
+        })
+        .collect()
+}
+
+/// The rest position of joint 0 for shape `betas` (the point the root rotates about).
+fn root_joint(model: &HandModel, betas: &[f64]) -> Result<DVec3> {
+    let mut p = HandParams::rest(model);
+    p.betas = betas.to_vec();
+    Ok(model.forward(&p)?.joints[0])
+}
+
+/// World-frame parameters → the same hand in a frame where world = R·v + t.
+fn to_frame(p: &HandParams, r: DMat3, t: DVec3, j0: DVec3) -> HandParams {
+    let rh = rodrigues(p.global_orient);
+    let rt = r.transpose();
+    HandParams {
+        global_orient: rotation_vector(rt * rh),
+        transl: rt * (j0 + p.transl - t) - j0,
+        ..p.clone()
+    }
+}
+
+/// The inverse of [`to_frame`].
+fn from_frame(p: &HandParams, r: DMat3, t: DVec3, j0: DVec3) -> HandParams {
+    let rl = rodrigues(p.global_orient);
+    HandParams {
+        global_orient: rotation_vector(r * rl),
+        transl: r * (p.transl + j0) + t - j0,
+        ..p.clone()
+    }
+}
+
+/// The axis-angle vector of a rotation matrix (robust near 0 and π).
+pub fn rotation_vector(r: DMat3) -> DVec3 {
+    let q = glam::DQuat::from_mat3(&r).normalize();
+    let q = if q.w < 0.0 { -q } else { q };
+    let v = DVec3::new(q.x, q.y, q.z);
+    let s = v.length();
+    if s < 1e-12 {
+        return v * 2.0;
+    }
+    v * (2.0 * s.atan2(q.w) / s)
+}
+
+/// Fits `model` to `field` for the whole sequence `init` (world parameters, any side),
+/// returning the fitted sequence (with `hand_verts` and `hand_joints`) and the report.
+///
+/// Left hands are fitted in the field's mirrored frame with the mirrored model, then
+/// mirrored back, so results are in the user's frame and model.
+pub fn fit_sequence(
+    model: &HandModel,
+    field: &TochField,
+    init: &Sequence,
+    config: &FitConfig,
+) -> Result<(Sequence, FitReport)> {
+    init.validate(Some(model))?;
+    if init.len() != field.num_frames() {
+        return Err(FitError::Mismatch(format!(
+            "the sequence has {} frames, the field {}",
+            init.len(),
+            field.num_frames()
+        )));
+    }
+    let left = init.side == Side::Left;
+    if left != field.mirrored || model.side() != init.side {
+        return Err(FitError::Mismatch(
+            "the field, the sequence and the hand model disagree on the side".into(),
+        ));
+    }
+    let fit_model = if left {
+        model.mirrored()
+    } else {
+        model.clone()
+    };
+    let template = CanonicalTemplate::new(model)?;
+    let corrs = correspondences(field, &template);
+    let m = DMat3::from_diagonal(DVec3::new(-1.0, 1.0, 1.0));
+    let frame_pose = |f: usize| {
+        let (r, t) = (init.object_rotation(f), init.obj_transl[f]);
+        if left { (m * r * m, m * t) } else { (r, t) }
+    };
+    let j0_init = root_joint(&fit_model, &init.hand_betas)?;
+    let start: Vec<HandParams> = (0..init.len())
+        .map(|f| {
+            let p = init.hand_params(f);
+            let q = if left { mirror_params(&p) } else { p };
+            let (r, t) = frame_pose(f);
+            to_frame(&q, r, t, j0_init)
+        })
+        .collect();
+    let (fitted, report) = fit_window(&fit_model, &template, &corrs, &start, config)?;
+    let betas = fitted.first().map(|p| p.betas.clone()).unwrap_or_default();
+    let j0 = root_joint(&fit_model, &betas)?;
+    let world: Vec<HandParams> = fitted
+        .iter()
+        .enumerate()
+        .map(|(f, p)| {
+            let (r, t) = frame_pose(f);
+            let q = from_frame(p, r, t, j0);
+            if left { mirror_params(&q) } else { q }
+        })
+        .collect();
+    let outs = model.forward_batch(&world)?;
+    let mut seq = init.clone();
+    seq.hand_betas = betas;
+    for (f, p) in world.iter().enumerate() {
+        seq.hand_global_orient[f] = p.global_orient;
+        seq.hand_transl[f] = p.transl;
+        if let Articulation::AxisAngle(a) = &p.articulation {
+            seq.hand_pose[f] = a.clone();
+        }
+    }
+    seq.hand_verts = Some(outs.iter().map(|o| o.vertices.clone()).collect());
+    seq.hand_joints = Some(outs.iter().map(|o| model.joints_with_tips(o)).collect());
+    Ok((seq, report))
+}

@@ -1,0 +1,301 @@
+//! The fitting objective over a window of frames, with its exact gradient.
+
+use glam::{DVec3, Vec3};
+use rayon::prelude::*;
+use toch_mano::{Articulation, HandModel, HandParams, PoseMean};
+
+/// Term weights. The defaults are the official code's (`reconstruct_grab_seq.py`), applied
+/// to the same **mean**-normalised terms, so they mean the same thing:
+/// `E = corr·mean‖h−t‖² + pose_velocity·mean(θ_{t+1}−θ_t)² + joint_accel·mean‖J̈‖² +
+/// shape·mean(β²) + pose·mean(θ²)`, each mean over its own elements (correspondences × xyz,
+/// (T−1) × pose parameters, (T−2) × joints, S, T × pose parameters).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitWeights {
+    /// Correspondence term (official 20).
+    pub corr: f64,
+    /// Pose velocity (official 0.05).
+    pub pose_velocity: f64,
+    /// Joint acceleration (official 1.0).
+    pub joint_accel: f64,
+    /// Shape prior (official 0.001).
+    pub shape: f64,
+    /// Pose prior (official 0.0001).
+    pub pose: f64,
+}
+
+impl Default for FitWeights {
+    fn default() -> Self {
+        FitWeights {
+            corr: 20.0,
+            pose_velocity: 0.05,
+            joint_accel: 1.0,
+            shape: 0.001,
+            pose: 1e-4,
+        }
+    }
+}
+
+/// One correspondence: a point fixed on the (sealed) template surface and its target.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Correspondence {
+    /// Triangle of the sealed template.
+    pub triangle: u32,
+    /// Barycentric coordinates on it.
+    pub barycentric: [f32; 3],
+    /// Where the point should be (object frame, metres).
+    pub target: Vec3,
+}
+
+/// Preconditioning scale of translations (metres per unit of the solver's variable).
+pub(crate) const TRANSL_SCALE: f64 = 0.1;
+
+/// How the articulated pose is parametrised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PoseParam {
+    /// 3(J − 1) axis-angle values per frame.
+    AxisAngle,
+    /// The first k pose-PCA coefficients (no mean), as the official code (k = 24).
+    Pca(usize),
+}
+
+/// The objective for T frames sharing one shape. Parameter layout:
+/// `[β (S) | frame 0: orient (3), transl (3), pose (P) | frame 1: … ]`.
+pub struct Objective<'a> {
+    pub(crate) model: &'a HandModel,
+    pub(crate) faces: &'a [[u32; 3]],
+    pub(crate) correspondences: &'a [Vec<Correspondence>],
+    pub(crate) weights: FitWeights,
+    pub(crate) pose: PoseParam,
+}
+
+/// Cost and gradient at a point.
+#[derive(Debug, Clone)]
+pub struct Evaluation {
+    /// Objective value.
+    pub cost: f64,
+    /// Its gradient.
+    pub gradient: Vec<f64>,
+    /// Mean squared correspondence error (m²), for reporting.
+    pub corr_mse: f64,
+}
+
+impl<'a> Objective<'a> {
+    /// The objective of `correspondences` (one list per frame) for `model`, whose sealed
+    /// faces are `faces` (the canonical template's).
+    pub fn new(
+        model: &'a HandModel,
+        faces: &'a [[u32; 3]],
+        correspondences: &'a [Vec<Correspondence>],
+        weights: FitWeights,
+        pose: PoseParam,
+    ) -> Objective<'a> {
+        Objective {
+            model,
+            faces,
+            correspondences,
+            weights,
+            pose,
+        }
+    }
+
+    pub(crate) fn frames(&self) -> usize {
+        self.correspondences.len()
+    }
+
+    /// Pose parameters per frame.
+    pub(crate) fn pose_len(&self) -> usize {
+        match self.pose {
+            PoseParam::AxisAngle => self.model.articulated_len(),
+            PoseParam::Pca(k) => k,
+        }
+    }
+
+    /// Typical magnitude of parameter `i`, for preconditioning: translations move points
+    /// metre for metre, rotations by about a hand length (0.1 m) per radian.
+    pub(crate) fn param_scale(&self, i: usize) -> f64 {
+        let s = self.model.num_betas();
+        if i < s {
+            return 1.0;
+        }
+        match (i - s) % self.frame_len() {
+            3..=5 => TRANSL_SCALE,
+            _ => 1.0,
+        }
+    }
+
+    pub(crate) fn frame_len(&self) -> usize {
+        6 + self.pose_len()
+    }
+
+    /// Total number of parameters.
+    pub fn len(&self) -> usize {
+        self.model.num_betas() + self.frames() * self.frame_len()
+    }
+
+    /// True when there is nothing to fit.
+    pub fn is_empty(&self) -> bool {
+        self.frames() == 0
+    }
+
+    pub(crate) fn params(&self, x: &[f64], t: usize) -> HandParams {
+        let s = self.model.num_betas();
+        let o = s + t * self.frame_len();
+        let pose = x[o + 6..o + self.frame_len()].to_vec();
+        HandParams {
+            global_orient: DVec3::new(x[o], x[o + 1], x[o + 2]),
+            transl: DVec3::new(x[o + 3], x[o + 4], x[o + 5]),
+            articulation: match self.pose {
+                PoseParam::AxisAngle => Articulation::AxisAngle(pose),
+                PoseParam::Pca(_) => Articulation::Pca(pose),
+            },
+            mean: PoseMean::Flat,
+            betas: x[..s].to_vec(),
+        }
+    }
+
+    /// Cost and gradient, from one forward pass per frame (frames in parallel; the
+    /// reduction order is fixed, so the result does not depend on the thread count).
+    pub fn evaluate(&self, x: &[f64]) -> Evaluation {
+        let (nt, s, fl, np) = (
+            self.frames(),
+            self.model.num_betas(),
+            self.frame_len(),
+            self.pose_len(),
+        );
+        let nj = self.model.num_joints();
+        let nv = self.model.num_vertices();
+        let w = self.weights;
+        let n_corr: usize = self.correspondences.iter().map(Vec::len).sum();
+        let corr_scale = if n_corr > 0 {
+            w.corr / (3.0 * n_corr as f64)
+        } else {
+            0.0
+        };
+        let acc_scale = if nt >= 3 {
+            w.joint_accel / ((nt - 2) * nj) as f64
+        } else {
+            0.0
+        };
+        let ring = self.model.wrist_ring();
+        let states: Vec<toch_mano::LbsState> = (0..nt)
+            .into_par_iter()
+            .map(|t| {
+                self.model
+                    .forward_state(&self.params(x, t))
+                    .expect("parameters have the model's sizes")
+            })
+            .collect();
+        // Joint accelerations and their residuals per frame.
+        let mut joint_res: Vec<Vec<DVec3>> = vec![vec![DVec3::ZERO; nj]; nt];
+        let mut cost_acc = 0.0;
+        if nt >= 3 {
+            #[allow(clippy::needless_range_loop)] // three frames are read at once
+            for t in 1..nt - 1 {
+                for k in 0..nj {
+                    let a = states[t + 1].output.joints[k] - states[t].output.joints[k] * 2.0
+                        + states[t - 1].output.joints[k];
+                    cost_acc += a.length_squared();
+                    let g = a * (2.0 * acc_scale);
+                    joint_res[t + 1][k] += g;
+                    joint_res[t][k] -= g * 2.0;
+                    joint_res[t - 1][k] += g;
+                }
+            }
+        }
+        // Correspondences: residuals, scattered onto the vertices, then Jᵀr per frame.
+        let per_frame: Vec<(f64, toch_mano::ParamGradient)> = (0..nt)
+            .into_par_iter()
+            .map(|t| {
+                let verts = &states[t].output.vertices;
+                let seal_point = ring
+                    .map(|r| r.iter().map(|k| verts[*k as usize]).sum::<DVec3>() / r.len() as f64);
+                let vertex = |k: u32| {
+                    if (k as usize) < nv {
+                        verts[k as usize]
+                    } else {
+                        seal_point.unwrap_or(DVec3::ZERO)
+                    }
+                };
+                let mut vres = vec![DVec3::ZERO; nv];
+                let mut sq = 0.0;
+                for c in &self.correspondences[t] {
+                    let f = self.faces[c.triangle as usize];
+                    let h: DVec3 = (0..3).map(|k| vertex(f[k]) * c.barycentric[k] as f64).sum();
+                    let r = h - c.target.as_dvec3();
+                    sq += r.length_squared();
+                    let g = r * (2.0 * corr_scale);
+                    for k in 0..3 {
+                        let b = c.barycentric[k] as f64;
+                        if (f[k] as usize) < nv {
+                            vres[f[k] as usize] += g * b;
+                        } else if let Some(r) = ring {
+                            for v in r {
+                                vres[*v as usize] += g * (b / r.len() as f64);
+                            }
+                        }
+                    }
+                }
+                (sq, states[t].jtr(self.model, &vres, Some(&joint_res[t])))
+            })
+            .collect();
+        let mut grad = vec![0.0; self.len()];
+        let mut cost_corr_sq = 0.0;
+        for (t, (sq, g)) in per_frame.iter().enumerate() {
+            cost_corr_sq += sq;
+            let o = s + t * fl;
+            grad[o..o + 3].copy_from_slice(&g.global_orient.to_array());
+            grad[o + 3..o + 6].copy_from_slice(&g.transl.to_array());
+            grad[o + 6..o + fl].copy_from_slice(&g.pose);
+            for (gb, b) in grad[..s].iter_mut().zip(&g.betas) {
+                *gb += b;
+            }
+        }
+        // Priors and pose velocity, directly on the parameters.
+        let mut cost_shape = 0.0;
+        if s > 0 {
+            for b in 0..s {
+                cost_shape += x[b] * x[b];
+                grad[b] += 2.0 * w.shape / s as f64 * x[b];
+            }
+        }
+        let (mut cost_pose, mut cost_vel) = (0.0, 0.0);
+        let pose_scale = w.pose / (nt * np).max(1) as f64;
+        let vel_scale = if nt >= 2 {
+            w.pose_velocity / ((nt - 1) * np).max(1) as f64
+        } else {
+            0.0
+        };
+        for t in 0..nt {
+            let o = s + t * fl + 6;
+            for p in 0..np {
+                let v = x[o + p];
+                cost_pose += v * v;
+                grad[o + p] += 2.0 * pose_scale * v;
+                if t + 1 < nt {
+                    let dv = x[o + fl + p] - v;
+                    cost_vel += dv * dv;
+                    grad[o + fl + p] += 2.0 * vel_scale * dv;
+                    grad[o + p] -= 2.0 * vel_scale * dv;
+                }
+            }
+        }
+        let cost = corr_scale * cost_corr_sq
+            + acc_scale * cost_acc
+            + if s > 0 {
+                w.shape / s as f64 * cost_shape
+            } else {
+                0.0
+            }
+            + pose_scale * cost_pose
+            + vel_scale * cost_vel;
+        Evaluation {
+            cost,
+            gradient: grad,
+            corr_mse: if n_corr > 0 {
+                cost_corr_sq / n_corr as f64
+            } else {
+                0.0
+            },
+        }
+    }
+}

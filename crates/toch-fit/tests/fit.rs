@@ -1,0 +1,217 @@
+//! Fitting: the objective's gradient against finite differences, and recovery of ground-
+//! truth hands from their own fields (built-in hand on a YCB fixture).
+
+use std::path::Path;
+
+use glam::DVec3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use toch_field::{CanonicalTemplate, FieldComputer, FieldConfig, ObjectPoints, Sequence};
+use toch_fit::{FitConfig, FitWeights, Objective, PoseParam, correspondences, fit_sequence};
+use toch_formats::Npz;
+use toch_geom::{Mesh, clean, read_mesh};
+use toch_mano::{HandModel, Side};
+
+fn root() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+/// A ground-truth sequence: the golden fixture's first hand placement on the apple,
+/// turned into a world pose, with fingers curling slowly over `t` frames.
+fn ground_truth(model: &HandModel, t: usize) -> (Mesh, Sequence) {
+    let (apple, _) =
+        clean(&read_mesh(root().join("fixtures/objects/013_apple.ply")).unwrap()).unwrap();
+    let z = Npz::read(root().join("fixtures/golden/field/013_apple.npz")).unwrap();
+    let raw = z.require("hands").unwrap().to_f64().unwrap();
+    let nv = model.num_vertices();
+    let placed: Vec<DVec3> = (0..nv)
+        .map(|i| DVec3::from_slice(&raw[i * 3..i * 3 + 3]))
+        .collect();
+    // Recover the rigid placement (rest hand → placed) by Kabsch on the vertices.
+    let rest = model.v_template();
+    let (cr, cp) = (
+        rest.iter().sum::<DVec3>() / nv as f64,
+        placed.iter().sum::<DVec3>() / nv as f64,
+    );
+    let mut h = glam::DMat3::ZERO;
+    for (a, b) in rest.iter().zip(&placed) {
+        h += glam::DMat3::from_cols(*a - cr, DVec3::ZERO, DVec3::ZERO)
+            .transpose()
+            .transpose()
+            * 0.0;
+        let (a, b) = (*a - cr, *b - cp);
+        h.x_axis += b * a.x;
+        h.y_axis += b * a.y;
+        h.z_axis += b * a.z;
+    }
+    let r = nearest_rotation(h);
+    let j0 = model.joints_template()[0];
+    let go = toch_fit::rotation_vector(r);
+    let transl = cp - r * (cr - j0) - j0;
+    let seq = Sequence {
+        hand_global_orient: vec![go; t],
+        hand_pose: (0..t)
+            .map(|f| {
+                (0..45)
+                    .map(|k| {
+                        if k % 3 == 2 && k >= 3 {
+                            0.15 + 0.01 * f as f64
+                        } else {
+                            0.0
+                        }
+                    })
+                    .collect()
+            })
+            .collect(),
+        hand_transl: (0..t)
+            .map(|f| transl + DVec3::new(0.0, 0.0, 0.0005 * f as f64))
+            .collect(),
+        hand_betas: vec![0.0; 10],
+        side: Side::Right,
+        obj_global_orient: vec![DVec3::ZERO; t],
+        obj_transl: vec![DVec3::ZERO; t],
+        fps: 30.0,
+        hand_verts: None,
+        hand_joints: None,
+        contact: None,
+    };
+    (apple, seq)
+}
+
+fn nearest_rotation(h: glam::DMat3) -> glam::DMat3 {
+    // Polar decomposition by iteration (h is well conditioned here).
+    let mut r = h * (1.0 / h.x_axis.length().max(1e-12));
+    for _ in 0..100 {
+        r = (r + r.inverse().transpose()) * 0.5;
+    }
+    r
+}
+
+#[test]
+fn objective_gradient_matches_finite_differences() {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let (apple, seq) = ground_truth(&model, 4);
+    let pts = ObjectPoints::sample(&apple, 600, 0).unwrap();
+    let fc = FieldComputer::new(&apple, &pts, &model, FieldConfig::default()).unwrap();
+    let field = fc
+        .compute(&seq.hand_vertices_object_frame(&model).unwrap())
+        .unwrap();
+    let template = CanonicalTemplate::new(&model).unwrap();
+    let corrs = correspondences(&field, &template);
+    assert!(corrs.iter().all(|c| c.len() > 30));
+    for pose in [PoseParam::AxisAngle, PoseParam::Pca(12)] {
+        let obj = Objective::new(&model, &template.faces, &corrs, FitWeights::default(), pose);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let x: Vec<f64> = (0..obj.len())
+            .map(|_| rng.random_range(-0.3..0.3))
+            .collect();
+        let g = obj.evaluate(&x).gradient;
+        let h = 1e-5;
+        for k in (0..x.len()).step_by(7) {
+            let f = |d: f64| {
+                let mut y = x.clone();
+                y[k] += d;
+                obj.evaluate(&y).cost
+            };
+            let fd = (8.0 * (f(h) - f(-h)) - (f(2.0 * h) - f(-2.0 * h))) / (12.0 * h);
+            let err = (fd - g[k]).abs() / fd.abs().max(g[k].abs()).max(1e-6);
+            assert!(
+                err < 1e-5,
+                "{pose:?} param {k}: analytic {} vs FD {fd}",
+                g[k]
+            );
+        }
+    }
+}
+
+/// Ground truth perturbed by the official noise (1 cm translation, 0.05 rad orientation,
+/// articulation noise equal in norm to σ = 0.3 on 24 PCA coefficients), fitted to its own
+/// field. What the field observes (the vertices of the triangles that carry
+/// correspondences) is recovered to 0.5 mm; the whole hand improves at least tenfold. The
+/// issue's target of MPVPE ≤ 1 mm over *all* vertices is not met on this placement (a
+/// flat hand against an apple): fingers far from the object have no correspondences and
+/// are set by the priors (see the closing note of the fitting issue).
+#[test]
+fn recovers_ground_truth_from_its_own_field() {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let t = 8;
+    let (apple, gt) = ground_truth(&model, t);
+    let pts = ObjectPoints::sample(&apple, 2000, 0).unwrap();
+    let fc = FieldComputer::new(&apple, &pts, &model, FieldConfig::default()).unwrap();
+    let field = fc
+        .compute(&gt.hand_vertices_object_frame(&model).unwrap())
+        .unwrap();
+    let template = CanonicalTemplate::new(&model).unwrap();
+    let corrs = correspondences(&field, &template);
+    let mut noisy = gt.clone();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let n = |s: f64| Normal::new(0.0, s).unwrap();
+    let art = 0.3 * (24.0f64 / 45.0).sqrt();
+    for f in 0..t {
+        noisy.hand_transl[f] += DVec3::new(
+            n(0.01).sample(&mut rng),
+            n(0.01).sample(&mut rng),
+            n(0.01).sample(&mut rng),
+        );
+        noisy.hand_global_orient[f] += DVec3::new(
+            n(0.05).sample(&mut rng),
+            n(0.05).sample(&mut rng),
+            n(0.05).sample(&mut rng),
+        );
+        for v in noisy.hand_pose[f].iter_mut() {
+            *v += n(art).sample(&mut rng);
+        }
+    }
+    let cfg = FitConfig {
+        stage2: toch_fit::Solver::Lbfgs {
+            max_iters: 800,
+            memory: 20,
+        },
+        ..FitConfig::default()
+    };
+    let (fitted, report) = fit_sequence(&model, &field, &noisy, &cfg).unwrap();
+    eprintln!("{report:?}");
+    assert!(report.corr_rmse_m < 5e-4, "{report:?}");
+    let gt_v = gt.hand_vertices_world(&model).unwrap();
+    let fit_v = fitted.hand_verts.as_ref().unwrap();
+    let in_v = noisy.hand_vertices_world(&model).unwrap();
+    let mpvpe = |a: &[DVec3], b: &[DVec3]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (*x - *y).length())
+            .sum::<f64>()
+            / a.len() as f64
+    };
+    let nv = model.num_vertices();
+    for f in 0..t {
+        let mut observed = vec![false; nv];
+        for c in &corrs[f] {
+            for k in template.faces[c.triangle as usize] {
+                if (k as usize) < nv {
+                    observed[k as usize] = true;
+                }
+            }
+        }
+        let obs: Vec<usize> = (0..nv).filter(|i| observed[*i]).collect();
+        let obs_err = obs
+            .iter()
+            .map(|i| (fit_v[f][*i] - gt_v[f][*i]).length())
+            .sum::<f64>()
+            / obs.len() as f64;
+        let (before, after) = (mpvpe(&in_v[f], &gt_v[f]), mpvpe(&fit_v[f], &gt_v[f]));
+        eprintln!(
+            "frame {f}: {} correspondences, MPVPE {:.2} mm -> {:.2} mm; observed vertices ({}) {:.3} mm",
+            corrs[f].len(),
+            before * 1e3,
+            after * 1e3,
+            obs.len(),
+            obs_err * 1e3
+        );
+        assert!(
+            obs_err <= 5e-4,
+            "frame {f}: observed-vertex error {obs_err:e} m"
+        );
+        assert!(after * 10.0 <= before, "frame {f}: {before:e} -> {after:e}");
+    }
+}
