@@ -1,65 +1,66 @@
-//! Fitting speed: `cargo bench -p toch-fit`. An 8-frame window of the built-in hand on
-//! 013_apple (2,000 object points, ~450 correspondences per frame), fitted from the
-//! ground truth perturbed by the official noise, L-BFGS (30 + 200 iterations) against the
-//! official Adam schedule (100 + 2,000 iterations) on the same analytic gradients.
+//! Fitting speed: `cargo bench -p toch-fit`. An 8-frame window: the built-in hand on
+//! 013_apple (2,000 object points, ~450 correspondences per frame), started from the
+//! ground truth perturbed by the official noise. L-BFGS (30 + 800 iterations, which
+//! converges here) against the official Adam schedule (100 + 2,000 iterations) on the
+//! same analytic gradients; the final correspondence RMSE and MPVPE of each are printed.
+
+mod common;
 
 use std::hint::black_box;
-use std::path::Path;
 
+use common::{ground_truth, perturbed};
 use criterion::{Criterion, criterion_group, criterion_main};
 use glam::DVec3;
-use toch_field::{CanonicalTemplate, FieldComputer, FieldConfig, ObjectPoints};
-use toch_fit::{FitConfig, correspondences, fit_window};
-use toch_formats::Npz;
-use toch_geom::{clean, read_mesh};
-use toch_mano::{Articulation, HandModel, HandParams, PoseMean, Side};
+use toch_field::{FieldComputer, FieldConfig, ObjectPoints};
+use toch_fit::{FitConfig, Solver, fit_sequence};
+use toch_mano::{HandModel, Side};
 
 fn bench(c: &mut Criterion) {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let model = HandModel::builtin(Side::Right).unwrap();
-    let (apple, _) =
-        clean(&read_mesh(root.join("fixtures/objects/013_apple.ply")).unwrap()).unwrap();
-    // The golden fixture's first placement, as vertices; fit in the object frame.
-    let z = Npz::read(root.join("fixtures/golden/field/013_apple.npz")).unwrap();
-    let raw = z.require("hands").unwrap().to_f64().unwrap();
-    let nv = model.num_vertices();
-    let placed: Vec<DVec3> = (0..nv)
-        .map(|i| DVec3::from_slice(&raw[i * 3..i * 3 + 3]))
-        .collect();
-    let hands = vec![placed; 8];
+    let (apple, gt) = ground_truth(&model, 8);
     let pts = ObjectPoints::sample(&apple, 2000, 0).unwrap();
     let field = FieldComputer::new(&apple, &pts, &model, FieldConfig::default())
         .unwrap()
-        .compute(&hands)
+        .compute(&gt.hand_vertices_object_frame(&model).unwrap())
         .unwrap();
-    let template = CanonicalTemplate::new(&model).unwrap();
-    let corrs = correspondences(&field, &template);
-    // Start: the rest hand translated to the placement's centroid (a rough tracker guess).
-    let centroid = hands[0].iter().sum::<DVec3>() / nv as f64;
-    let rest_c = model.v_template().iter().sum::<DVec3>() / nv as f64;
-    let init: Vec<HandParams> = (0..8)
-        .map(|_| HandParams {
-            global_orient: DVec3::ZERO,
-            articulation: Articulation::AxisAngle(vec![0.0; 45]),
-            mean: PoseMean::Flat,
-            betas: vec![0.0; 10],
-            transl: centroid - rest_c,
-        })
-        .collect();
+    let noisy = perturbed(&gt, 7);
+    let gt_v = gt.hand_vertices_world(&model).unwrap();
+    let lbfgs = FitConfig {
+        stage2: Solver::Lbfgs {
+            max_iters: 800,
+            memory: 20,
+        },
+        ..FitConfig::default()
+    };
     let mut g = c.benchmark_group("fit_8frames_apple_builtin");
     g.sample_size(10);
     for (label, cfg) in [
-        ("lbfgs_30_200", FitConfig::default()),
+        ("lbfgs_30_800", lbfgs),
         ("official_adam_100_2000", FitConfig::official_adam()),
     ] {
         g.bench_function(label, |b| {
-            b.iter(|| black_box(fit_window(&model, &template, &corrs, &init, &cfg).unwrap()))
+            b.iter(|| black_box(fit_sequence(&model, &field, &noisy, &cfg).unwrap()))
         });
-        let (_, report) = fit_window(&model, &template, &corrs, &init, &cfg).unwrap();
+        let (fit, report) = fit_sequence(&model, &field, &noisy, &cfg).unwrap();
+        let v = fit.hand_verts.unwrap();
+        let mpvpe: f64 = v
+            .iter()
+            .zip(&gt_v)
+            .map(|(a, b)| {
+                a.iter()
+                    .zip(b)
+                    .map(|(x, y)| (*x - *y).length())
+                    .sum::<f64>()
+                    / a.len() as f64
+            })
+            .sum::<f64>()
+            / v.len() as f64;
         eprintln!(
-            "{label}: final correspondence RMSE {:.3} mm, {report:?}",
-            report.corr_rmse_m * 1e3
+            "{label}: correspondence RMSE {:.3} mm, MPVPE {:.2} mm, {report:?}",
+            report.corr_rmse_m * 1e3,
+            mpvpe * 1e3
         );
+        let _ = DVec3::ZERO;
     }
     g.finish();
 }

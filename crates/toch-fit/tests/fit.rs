@@ -1,92 +1,16 @@
 //! Fitting: the objective's gradient against finite differences, and recovery of ground-
 //! truth hands from their own fields (built-in hand on a YCB fixture).
 
-use std::path::Path;
+#[path = "../benches/common/mod.rs"]
+mod common;
 
+use common::{ground_truth, perturbed};
 use glam::DVec3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal};
-use toch_field::{CanonicalTemplate, FieldComputer, FieldConfig, ObjectPoints, Sequence};
+use toch_field::{CanonicalTemplate, FieldComputer, FieldConfig, ObjectPoints};
 use toch_fit::{FitConfig, FitWeights, Objective, PoseParam, correspondences, fit_sequence};
-use toch_formats::Npz;
-use toch_geom::{Mesh, clean, read_mesh};
 use toch_mano::{HandModel, Side};
-
-fn root() -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-/// A ground-truth sequence: the golden fixture's first hand placement on the apple,
-/// turned into a world pose, with fingers curling slowly over `t` frames.
-fn ground_truth(model: &HandModel, t: usize) -> (Mesh, Sequence) {
-    let (apple, _) =
-        clean(&read_mesh(root().join("fixtures/objects/013_apple.ply")).unwrap()).unwrap();
-    let z = Npz::read(root().join("fixtures/golden/field/013_apple.npz")).unwrap();
-    let raw = z.require("hands").unwrap().to_f64().unwrap();
-    let nv = model.num_vertices();
-    let placed: Vec<DVec3> = (0..nv)
-        .map(|i| DVec3::from_slice(&raw[i * 3..i * 3 + 3]))
-        .collect();
-    // Recover the rigid placement (rest hand → placed) by Kabsch on the vertices.
-    let rest = model.v_template();
-    let (cr, cp) = (
-        rest.iter().sum::<DVec3>() / nv as f64,
-        placed.iter().sum::<DVec3>() / nv as f64,
-    );
-    let mut h = glam::DMat3::ZERO;
-    for (a, b) in rest.iter().zip(&placed) {
-        h += glam::DMat3::from_cols(*a - cr, DVec3::ZERO, DVec3::ZERO)
-            .transpose()
-            .transpose()
-            * 0.0;
-        let (a, b) = (*a - cr, *b - cp);
-        h.x_axis += b * a.x;
-        h.y_axis += b * a.y;
-        h.z_axis += b * a.z;
-    }
-    let r = nearest_rotation(h);
-    let j0 = model.joints_template()[0];
-    let go = toch_fit::rotation_vector(r);
-    let transl = cp - r * (cr - j0) - j0;
-    let seq = Sequence {
-        hand_global_orient: vec![go; t],
-        hand_pose: (0..t)
-            .map(|f| {
-                (0..45)
-                    .map(|k| {
-                        if k % 3 == 2 && k >= 3 {
-                            0.15 + 0.01 * f as f64
-                        } else {
-                            0.0
-                        }
-                    })
-                    .collect()
-            })
-            .collect(),
-        hand_transl: (0..t)
-            .map(|f| transl + DVec3::new(0.0, 0.0, 0.0005 * f as f64))
-            .collect(),
-        hand_betas: vec![0.0; 10],
-        side: Side::Right,
-        obj_global_orient: vec![DVec3::ZERO; t],
-        obj_transl: vec![DVec3::ZERO; t],
-        fps: 30.0,
-        hand_verts: None,
-        hand_joints: None,
-        contact: None,
-    };
-    (apple, seq)
-}
-
-fn nearest_rotation(h: glam::DMat3) -> glam::DMat3 {
-    // Polar decomposition by iteration (h is well conditioned here).
-    let mut r = h * (1.0 / h.x_axis.length().max(1e-12));
-    for _ in 0..100 {
-        r = (r + r.inverse().transpose()) * 0.5;
-    }
-    r
-}
 
 #[test]
 fn objective_gradient_matches_finite_differences() {
@@ -144,25 +68,7 @@ fn recovers_ground_truth_from_its_own_field() {
         .unwrap();
     let template = CanonicalTemplate::new(&model).unwrap();
     let corrs = correspondences(&field, &template);
-    let mut noisy = gt.clone();
-    let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let n = |s: f64| Normal::new(0.0, s).unwrap();
-    let art = 0.3 * (24.0f64 / 45.0).sqrt();
-    for f in 0..t {
-        noisy.hand_transl[f] += DVec3::new(
-            n(0.01).sample(&mut rng),
-            n(0.01).sample(&mut rng),
-            n(0.01).sample(&mut rng),
-        );
-        noisy.hand_global_orient[f] += DVec3::new(
-            n(0.05).sample(&mut rng),
-            n(0.05).sample(&mut rng),
-            n(0.05).sample(&mut rng),
-        );
-        for v in noisy.hand_pose[f].iter_mut() {
-            *v += n(art).sample(&mut rng);
-        }
-    }
+    let noisy = perturbed(&gt, 7);
     let cfg = FitConfig {
         stage2: toch_fit::Solver::Lbfgs {
             max_iters: 800,
