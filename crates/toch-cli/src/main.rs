@@ -4,6 +4,7 @@
 //! write files. All logic lives in the crates below.
 
 mod field;
+mod fit;
 mod inspect;
 mod mano;
 
@@ -25,6 +26,8 @@ enum Command {
     Inspect(inspect::Args),
     /// Compute the TOCH fields of a hand-object sequence.
     Field(field::Args),
+    /// Reconstruct a hand motion from a TOCH field (L-BFGS over analytic Jacobians).
+    Fit(fit::Args),
     /// Evaluate a hand model (MANO or the built-in hand) on parameters from an .npz.
     Mano(mano::Args),
 }
@@ -35,6 +38,7 @@ fn main() -> ExitCode {
         Command::Inspect(args) => inspect::run(&args),
         Command::Mano(args) => mano::run(&args),
         Command::Field(args) => field::run(&args),
+        Command::Fit(args) => fit::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

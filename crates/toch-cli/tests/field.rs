@@ -112,3 +112,55 @@ fn field_of_a_sequence_and_bad_inputs() {
         assert!(!never.exists());
     }
 }
+
+#[test]
+fn field_then_fit_recovers_the_sequence() {
+    let dir = tempfile::tempdir().unwrap();
+    let gt = sequence(4, Side::Right);
+    let seq_path = dir.path().join("gt.npz");
+    gt.write(&seq_path).unwrap();
+    let field = dir.path().join("f.npz");
+    let apple = root().join("fixtures/objects/013_apple.ply");
+    let o = toch(&[
+        "field",
+        "--object",
+        apple.to_str().unwrap(),
+        "--seq",
+        seq_path.to_str().unwrap(),
+        "--out",
+        field.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Start from a shifted hand.
+    let mut start = gt.clone();
+    for t in &mut start.hand_transl {
+        t.x += 0.01;
+    }
+    let init = dir.path().join("init.npz");
+    start.write(&init).unwrap();
+    let out = dir.path().join("r.npz");
+    let o = toch(&[
+        "fit",
+        "--object",
+        apple.to_str().unwrap(),
+        "--field",
+        field.to_str().unwrap(),
+        "--init",
+        init.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = Sequence::read(&out).unwrap();
+    let v = r.hand_verts.as_ref().unwrap();
+    assert_eq!(v.len(), 4);
+    let m = toch_mano::HandModel::builtin(Side::Right).unwrap();
+    let gt_v = gt.hand_vertices_world(&m).unwrap();
+    let err = v[0]
+        .iter()
+        .zip(&gt_v[0])
+        .map(|(a, b)| (*a - *b).length())
+        .sum::<f64>()
+        / v[0].len() as f64;
+    assert!(err < 2e-3, "MPVPE {err}");
+}

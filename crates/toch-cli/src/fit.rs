@@ -1,0 +1,93 @@
+//! `toch-cli fit`: reconstruct a hand motion from a TOCH field.
+
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+use toch_field::{Sequence, TochField};
+use toch_fit::{FitConfig, Init, Solver, fit_sequence};
+use toch_mano::{HandModel, LoadOptions, Side};
+
+/// Arguments of `fit`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Object mesh the field was computed on (checked to exist; the field carries its points).
+    #[arg(long)]
+    pub object: PathBuf,
+    /// The field (.npz from `toch-cli field`, or denoised).
+    #[arg(long)]
+    pub field: PathBuf,
+    /// Output sequence (.npz) with `hand_verts` and `hand_joints` in world coordinates.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Initial sequence (object poses, side, fps, and the hand to start from). Without it,
+    /// the object is at the origin and the fit starts from the official random init.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Hand model: `builtin` or a MANO .pkl/.npz.
+    #[arg(long, default_value = "builtin")]
+    pub hand_model: String,
+    /// Iteration caps of the two stages (orientation + translation, then everything).
+    #[arg(long, num_args = 2, value_names = ["STAGE1", "STAGE2"], default_values_t = [30u64, 800])]
+    pub stages: Vec<u64>,
+    /// Seed of the random start (without --init).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    if !args.object.exists() {
+        bail!("{}: no such object mesh", args.object.display());
+    }
+    let field = TochField::read(&args.field)?;
+    let side = if field.mirrored {
+        Side::Left
+    } else {
+        Side::Right
+    };
+    let model = HandModel::from_spec(&args.hand_model, Some(side), LoadOptions::default())?;
+    let (init, start) = match &args.init {
+        Some(p) => (Sequence::read(p)?, Init::Input),
+        None => {
+            let t = field.num_frames();
+            let z = glam::DVec3::ZERO;
+            let seq = Sequence {
+                hand_global_orient: vec![z; t],
+                hand_pose: vec![vec![0.0; model.articulated_len()]; t],
+                hand_transl: vec![z; t],
+                hand_betas: vec![0.0; model.num_betas()],
+                side,
+                obj_global_orient: vec![z; t],
+                obj_transl: vec![z; t],
+                fps: 30.0,
+                hand_verts: None,
+                hand_joints: None,
+                contact: None,
+            };
+            (seq, Init::Random { seed: args.seed })
+        }
+    };
+    let config = FitConfig {
+        stage1: Solver::Lbfgs {
+            max_iters: args.stages[0],
+            memory: 10,
+        },
+        stage2: Solver::Lbfgs {
+            max_iters: args.stages[1],
+            memory: 20,
+        },
+        init: start,
+        ..FitConfig::default()
+    };
+    let (seq, report) = fit_sequence(&model, &field, &init, &config)?;
+    seq.write(&args.out)?;
+    eprintln!(
+        "fit: {} correspondences, RMSE {:.3} mm; stage 1 {} iterations ({}), stage 2 {} iterations ({})",
+        report.correspondences,
+        report.corr_rmse_m * 1e3,
+        report.stage1.iterations,
+        report.stage1.stopped,
+        report.stage2.iterations,
+        report.stage2.stopped
+    );
+    Ok(())
+}
