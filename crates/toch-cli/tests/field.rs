@@ -1,22 +1,14 @@
 //! `toch-cli field` end to end on a fixture object and a sequence built in the test.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+mod common;
+
+use common::{root, toch};
+
+use std::path::Path;
 
 use glam::DVec3;
 use toch_field::{Sequence, TochField};
 use toch_mano::Side;
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn toch(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_toch-cli"))
-        .args(args)
-        .output()
-        .unwrap()
-}
 
 fn sequence(t: usize, side: Side) -> Sequence {
     Sequence {

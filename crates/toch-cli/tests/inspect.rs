@@ -1,20 +1,8 @@
 //! `toch-cli inspect` end to end, through the real binary.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+mod common;
 
-fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../fixtures/objects")
-        .join(name)
-}
-
-fn toch(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_toch-cli"))
-        .args(args)
-        .output()
-        .expect("the binary runs")
-}
+use common::{fixture, toch};
 
 #[test]
 fn json_report_after_cleaning() {

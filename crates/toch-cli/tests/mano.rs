@@ -1,21 +1,11 @@
 //! `toch-cli mano` end to end: against smplx's outputs on the golden MANO-layout model,
 //! on the built-in hand, and on bad input.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+mod common;
+
+use common::{root, toch};
 
 use toch_formats::{Array, Npz};
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn toch(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_toch-cli"))
-        .args(args)
-        .output()
-        .unwrap()
-}
 
 #[test]
 fn matches_smplx_on_the_golden_model() {

@@ -32,3 +32,21 @@ pub enum FieldError {
 
 /// Shorthand for results of this crate.
 pub type Result<T, E = FieldError> = std::result::Result<T, E>;
+
+/// Reads an `.npz`, naming the file in errors. Returns the archive and the name.
+pub(crate) fn read_npz(path: &std::path::Path) -> Result<(toch_formats::Npz, String)> {
+    let name = path.display().to_string();
+    let z = toch_formats::Npz::read(path).map_err(|e| FieldError::Format {
+        path: name.clone(),
+        source: e,
+    })?;
+    Ok((z, name))
+}
+
+/// Writes an `.npz` atomically, naming the file in errors.
+pub(crate) fn write_npz(z: &toch_formats::Npz, path: &std::path::Path) -> Result<()> {
+    z.write(path).map_err(|e| FieldError::Format {
+        path: path.display().to_string(),
+        source: e,
+    })
+}

@@ -9,7 +9,7 @@ use toch_geom::{Mesh, RayMesh, sample_surface, winding_number};
 use toch_mano::{HandModel, Side};
 
 use crate::canonical::{CanonicalSpace, CanonicalTemplate};
-use crate::error::{FieldError, Result};
+use crate::error::{FieldError, Result, read_npz, write_npz};
 
 /// Parameters of the field computation.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -173,21 +173,12 @@ impl TochField {
 
     /// Writes the field atomically.
     pub fn write(&self, path: impl AsRef<Path>) -> Result<()> {
-        let path = path.as_ref();
-        self.to_npz()?.write(path).map_err(|e| FieldError::Format {
-            path: path.display().to_string(),
-            source: e,
-        })
+        write_npz(&self.to_npz()?, path.as_ref())
     }
 
     /// Reads a field file.
     pub fn read(path: impl AsRef<Path>) -> Result<TochField> {
-        let path = path.as_ref();
-        let name = path.display().to_string();
-        let z = Npz::read(path).map_err(|e| FieldError::Format {
-            path: name.clone(),
-            source: e,
-        })?;
+        let (z, name) = read_npz(path.as_ref())?;
         let invalid = |m: String| FieldError::Invalid {
             path: name.clone(),
             message: m,

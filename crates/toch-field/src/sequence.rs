@@ -9,7 +9,7 @@ use toch_formats::{Array, Npz};
 use toch_mano::rotation::rodrigues;
 use toch_mano::{Articulation, HandModel, HandParams, PoseMean, Side};
 
-use crate::error::{FieldError, Result};
+use crate::error::{FieldError, Result, read_npz, write_npz};
 
 /// A hand-object interaction sequence.
 #[derive(Debug, Clone, PartialEq)]
@@ -169,12 +169,7 @@ impl Sequence {
 
     /// Reads a sequence file.
     pub fn read(path: impl AsRef<Path>) -> Result<Sequence> {
-        let path = path.as_ref();
-        let name = path.display().to_string();
-        let npz = Npz::read(path).map_err(|e| FieldError::Format {
-            path: name.clone(),
-            source: e,
-        })?;
+        let (npz, name) = read_npz(path.as_ref())?;
         Self::from_npz(&npz, &name)
     }
 
@@ -326,10 +321,6 @@ impl Sequence {
 
     /// Writes the sequence atomically.
     pub fn write(&self, path: impl AsRef<Path>) -> Result<()> {
-        let path = path.as_ref();
-        self.to_npz()?.write(path).map_err(|e| FieldError::Format {
-            path: path.display().to_string(),
-            source: e,
-        })
+        write_npz(&self.to_npz()?, path.as_ref())
     }
 }
