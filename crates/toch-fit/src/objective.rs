@@ -46,9 +46,6 @@ pub struct Correspondence {
     pub target: Vec3,
 }
 
-/// Preconditioning scale of translations (metres per unit of the solver's variable).
-pub(crate) const TRANSL_SCALE: f64 = 0.1;
-
 /// How the articulated pose is parametrised.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PoseParam {
@@ -110,17 +107,107 @@ impl<'a> Objective<'a> {
         }
     }
 
-    /// Typical magnitude of parameter `i`, for preconditioning: translations move points
-    /// metre for metre, rotations by about a hand length (0.1 m) per radian.
-    pub(crate) fn param_scale(&self, i: usize) -> f64 {
-        let s = self.model.num_betas();
-        if i < s {
-            return 1.0;
+    /// The Gauss-Newton diagonal of the Hessian at `x` (data terms through the closed-form
+    /// vertex Jacobians, priors exactly), for Jacobi preconditioning.
+    pub(crate) fn hessian_diagonal(&self, x: &[f64]) -> Vec<f64> {
+        let (nt, s, fl, np) = (
+            self.frames(),
+            self.model.num_betas(),
+            self.frame_len(),
+            self.pose_len(),
+        );
+        let nv = self.model.num_vertices();
+        let w = self.weights;
+        let n_corr: usize = self.correspondences.iter().map(Vec::len).sum();
+        let corr_scale = if n_corr > 0 {
+            w.corr / (3.0 * n_corr as f64)
+        } else {
+            0.0
+        };
+        let ring = self.model.wrist_ring();
+        let per_frame: Vec<Vec<f64>> = (0..nt)
+            .into_par_iter()
+            .map(|t| {
+                let mut d = vec![0.0; s + fl];
+                let state = self
+                    .model
+                    .forward_state(&self.params(x, t))
+                    .expect("sizes checked");
+                let mut cache: std::collections::HashMap<u32, toch_mano::PointJacobian> =
+                    std::collections::HashMap::new();
+                for c in &self.correspondences[t] {
+                    let f = self.faces[c.triangle as usize];
+                    // Columns of ∂h/∂x for this point: Σ_k b_k ∂v_k/∂x.
+                    let mut cols = vec![DVec3::ZERO; 3 + np + s];
+                    let mut add = |v: u32,
+                                   b: f64,
+                                   cache: &mut std::collections::HashMap<
+                        u32,
+                        toch_mano::PointJacobian,
+                    >| {
+                        let j = cache
+                            .entry(v)
+                            .or_insert_with(|| state.vertex_jacobian(self.model, v as usize));
+                        for (col, g) in cols.iter_mut().zip(&j.global_orient) {
+                            *col += *g * b;
+                        }
+                        for (k, col) in j.pose.iter().enumerate() {
+                            cols[3 + k] += *col * b;
+                        }
+                        for (k, col) in j.betas.iter().enumerate() {
+                            cols[3 + np + k] += *col * b;
+                        }
+                    };
+                    for (&v, &b) in f.iter().zip(&c.barycentric) {
+                        let b = b as f64;
+                        if (v as usize) < nv {
+                            add(v, b, &mut cache);
+                        } else if let Some(r) = ring {
+                            for v in r {
+                                add(*v, b / r.len() as f64, &mut cache);
+                            }
+                        }
+                    }
+                    let g = 2.0 * corr_scale;
+                    for a in 0..3 {
+                        d[s + a] += g * cols[a].length_squared();
+                        d[s + 3 + a] += g; // ∂h/∂transl is the identity
+                    }
+                    for k in 0..np {
+                        d[s + 6 + k] += g * cols[3 + k].length_squared();
+                    }
+                    for k in 0..s {
+                        d[k] += g * cols[3 + np + k].length_squared();
+                    }
+                }
+                d
+            })
+            .collect();
+        let mut diag = vec![0.0; self.len()];
+        for (t, d) in per_frame.iter().enumerate() {
+            for k in 0..s {
+                diag[k] += d[k];
+            }
+            let o = s + t * fl;
+            for k in 0..fl {
+                diag[o + k] += d[s + k];
+            }
         }
-        match (i - s) % self.frame_len() {
-            3..=5 => TRANSL_SCALE,
-            _ => 1.0,
+        let pose_scale = w.pose / (nt * np).max(1) as f64;
+        let vel_scale = if nt >= 2 {
+            w.pose_velocity / ((nt - 1) * np).max(1) as f64
+        } else {
+            0.0
+        };
+        for t in 0..nt {
+            for p in 0..np {
+                diag[s + t * fl + 6 + p] += 2.0 * pose_scale + 4.0 * vel_scale;
+            }
         }
+        for d in diag[..s].iter_mut() {
+            *d += 2.0 * w.shape / s.max(1) as f64;
+        }
+        diag
     }
 
     pub(crate) fn frame_len(&self) -> usize {

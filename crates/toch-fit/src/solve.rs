@@ -52,7 +52,7 @@ struct Masked<'a, 'b> {
     objective: &'a Objective<'b>,
     base: Vec<f64>,
     free: Vec<usize>,
-    /// x_i = scale_i · z_i: a diagonal preconditioner (translations in decimetres).
+    /// x_i = scale_i · z_i: a diagonal (Jacobi) preconditioner.
     scale: Vec<f64>,
     cache: Mutex<Option<CachedEval>>,
     evaluations: Mutex<u64>,
@@ -124,7 +124,13 @@ pub(crate) fn minimise(
     free: Vec<usize>,
     solver: Solver,
 ) -> StageReport {
-    let scale: Vec<f64> = free.iter().map(|&i| objective.param_scale(i)).collect();
+    // Jacobi preconditioning: each variable scaled by 1/√(Gauss-Newton diagonal).
+    let diag = objective.hessian_diagonal(x);
+    let floor = diag.iter().copied().fold(0.0, f64::max) * 1e-12 + f64::MIN_POSITIVE;
+    let scale: Vec<f64> = free
+        .iter()
+        .map(|&i| 1.0 / diag[i].max(floor).sqrt())
+        .collect();
     let problem = Masked {
         objective,
         base: x.clone(),
