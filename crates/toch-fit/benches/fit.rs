@@ -10,9 +10,8 @@ use std::hint::black_box;
 
 use common::{ground_truth, perturbed};
 use criterion::{Criterion, criterion_group, criterion_main};
-use glam::DVec3;
 use toch_field::{FieldComputer, FieldConfig, ObjectPoints};
-use toch_fit::{FitConfig, Solver, fit_sequence};
+use toch_fit::{FitConfig, fit_sequence};
 use toch_mano::{HandModel, Side};
 
 fn bench(c: &mut Criterion) {
@@ -60,7 +59,6 @@ fn bench(c: &mut Criterion) {
             report.corr_rmse_m * 1e3,
             mpvpe * 1e3
         );
-        let _ = DVec3::ZERO;
     }
     g.finish();
 }

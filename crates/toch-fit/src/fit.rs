@@ -141,11 +141,7 @@ pub fn fit_window(
         weights: config.weights,
         pose: config.pose,
     };
-    let (s, fl, np) = (
-        model.num_betas(),
-        objective.frame_len(),
-        objective.pose_len(),
-    );
+    let (s, fl) = (model.num_betas(), objective.frame_len());
     if let PoseParam::Pca(k) = config.pose
         && (k == 0 || k > model.num_pca_components())
     {
@@ -207,7 +203,6 @@ pub fn fit_window(
             }
         })
         .collect();
-    let _ = np;
     Ok((
         out,
         FitReport {
