@@ -24,13 +24,7 @@ fn bench(c: &mut Criterion) {
         .unwrap();
     let noisy = perturbed(&gt, 7);
     let gt_v = gt.hand_vertices_world(&model).unwrap();
-    let lbfgs = FitConfig {
-        stage2: Solver::Lbfgs {
-            max_iters: 800,
-            memory: 20,
-        },
-        ..FitConfig::default()
-    };
+    let lbfgs = FitConfig::default(); // L-BFGS, 30 + 800 iterations
     let mut g = c.benchmark_group("fit_8frames_apple_builtin");
     g.sample_size(10);
     for (label, cfg) in [
