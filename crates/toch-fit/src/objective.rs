@@ -65,6 +65,15 @@ pub struct Objective<'a> {
     pub(crate) pose: PoseParam,
 }
 
+/// Per-element factors of the mean-normalised terms.
+struct TermScales {
+    corr: f64,
+    accel: f64,
+    shape: f64,
+    pose: f64,
+    velocity: f64,
+}
+
 /// Cost and gradient at a point.
 #[derive(Debug, Clone)]
 pub struct Evaluation {
@@ -107,6 +116,42 @@ impl<'a> Objective<'a> {
         }
     }
 
+    /// The mean-normalisation factor of each term (weight / number of elements).
+    fn scales(&self) -> TermScales {
+        let (nt, s, np) = (self.frames(), self.model.num_betas(), self.pose_len());
+        let w = self.weights;
+        let n_corr: usize = self.correspondences.iter().map(Vec::len).sum();
+        let per = |weight: f64, n: usize| if n > 0 { weight / n as f64 } else { 0.0 };
+        TermScales {
+            corr: per(w.corr, 3 * n_corr),
+            accel: per(
+                w.joint_accel,
+                nt.saturating_sub(2) * self.model.num_joints(),
+            ),
+            shape: per(w.shape, s),
+            pose: per(w.pose, nt * np),
+            velocity: per(w.pose_velocity, nt.saturating_sub(1) * np),
+        }
+    }
+
+    /// The posed vertices a correspondence point is made of, with their weights: its
+    /// triangle's corners by barycentrics, the seal's centre spread over the wrist ring
+    /// (the posed centre is the ring's mean).
+    fn vertex_weights(&self, c: &Correspondence, mut f: impl FnMut(usize, f64)) {
+        let nv = self.model.num_vertices();
+        let ring = self.model.wrist_ring();
+        for (&v, &b) in self.faces[c.triangle as usize].iter().zip(&c.barycentric) {
+            let b = b as f64;
+            if (v as usize) < nv {
+                f(v as usize, b);
+            } else if let Some(r) = ring {
+                for k in r {
+                    f(*k as usize, b / r.len() as f64);
+                }
+            }
+        }
+    }
+
     /// The Gauss-Newton diagonal of the Hessian at `x` (data terms through the closed-form
     /// vertex Jacobians, priors exactly), for Jacobi preconditioning.
     pub(crate) fn hessian_diagonal(&self, x: &[f64]) -> Vec<f64> {
@@ -116,15 +161,7 @@ impl<'a> Objective<'a> {
             self.frame_len(),
             self.pose_len(),
         );
-        let nv = self.model.num_vertices();
-        let w = self.weights;
-        let n_corr: usize = self.correspondences.iter().map(Vec::len).sum();
-        let corr_scale = if n_corr > 0 {
-            w.corr / (3.0 * n_corr as f64)
-        } else {
-            0.0
-        };
-        let ring = self.model.wrist_ring();
+        let sc = self.scales();
         let per_frame: Vec<Vec<f64>> = (0..nt)
             .into_par_iter()
             .map(|t| {
@@ -133,21 +170,15 @@ impl<'a> Objective<'a> {
                     .model
                     .forward_state(&self.params(x, t))
                     .expect("sizes checked");
-                let mut cache: std::collections::HashMap<u32, toch_mano::PointJacobian> =
+                let mut cache: std::collections::HashMap<usize, toch_mano::PointJacobian> =
                     std::collections::HashMap::new();
                 for c in &self.correspondences[t] {
-                    let f = self.faces[c.triangle as usize];
                     // Columns of ∂h/∂x for this point: Σ_k b_k ∂v_k/∂x.
                     let mut cols = vec![DVec3::ZERO; 3 + np + s];
-                    let mut add = |v: u32,
-                                   b: f64,
-                                   cache: &mut std::collections::HashMap<
-                        u32,
-                        toch_mano::PointJacobian,
-                    >| {
+                    self.vertex_weights(c, |v, b| {
                         let j = cache
                             .entry(v)
-                            .or_insert_with(|| state.vertex_jacobian(self.model, v as usize));
+                            .or_insert_with(|| state.vertex_jacobian(self.model, v));
                         for (col, g) in cols.iter_mut().zip(&j.global_orient) {
                             *col += *g * b;
                         }
@@ -157,18 +188,8 @@ impl<'a> Objective<'a> {
                         for (k, col) in j.betas.iter().enumerate() {
                             cols[3 + np + k] += *col * b;
                         }
-                    };
-                    for (&v, &b) in f.iter().zip(&c.barycentric) {
-                        let b = b as f64;
-                        if (v as usize) < nv {
-                            add(v, b, &mut cache);
-                        } else if let Some(r) = ring {
-                            for v in r {
-                                add(*v, b / r.len() as f64, &mut cache);
-                            }
-                        }
-                    }
-                    let g = 2.0 * corr_scale;
+                    });
+                    let g = 2.0 * sc.corr;
                     for a in 0..3 {
                         d[s + a] += g * cols[a].length_squared();
                         d[s + 3 + a] += g; // ∂h/∂transl is the identity
@@ -193,19 +214,13 @@ impl<'a> Objective<'a> {
                 diag[o + k] += d[s + k];
             }
         }
-        let pose_scale = w.pose / (nt * np).max(1) as f64;
-        let vel_scale = if nt >= 2 {
-            w.pose_velocity / ((nt - 1) * np).max(1) as f64
-        } else {
-            0.0
-        };
         for t in 0..nt {
             for p in 0..np {
-                diag[s + t * fl + 6 + p] += 2.0 * pose_scale + 4.0 * vel_scale;
+                diag[s + t * fl + 6 + p] += 2.0 * sc.pose + 4.0 * sc.velocity;
             }
         }
         for d in diag[..s].iter_mut() {
-            *d += 2.0 * w.shape / s.max(1) as f64;
+            *d += 2.0 * sc.shape;
         }
         diag
     }
@@ -251,19 +266,8 @@ impl<'a> Objective<'a> {
         );
         let nj = self.model.num_joints();
         let nv = self.model.num_vertices();
-        let w = self.weights;
         let n_corr: usize = self.correspondences.iter().map(Vec::len).sum();
-        let corr_scale = if n_corr > 0 {
-            w.corr / (3.0 * n_corr as f64)
-        } else {
-            0.0
-        };
-        let acc_scale = if nt >= 3 {
-            w.joint_accel / ((nt - 2) * nj) as f64
-        } else {
-            0.0
-        };
-        let ring = self.model.wrist_ring();
+        let sc = self.scales();
         let states: Vec<toch_mano::LbsState> = (0..nt)
             .into_par_iter()
             .map(|t| {
@@ -282,7 +286,7 @@ impl<'a> Objective<'a> {
                     let a = states[t + 1].output.joints[k] - states[t].output.joints[k] * 2.0
                         + states[t - 1].output.joints[k];
                     cost_acc += a.length_squared();
-                    let g = a * (2.0 * acc_scale);
+                    let g = a * (2.0 * sc.accel);
                     joint_res[t + 1][k] += g;
                     joint_res[t][k] -= g * 2.0;
                     joint_res[t - 1][k] += g;
@@ -294,33 +298,15 @@ impl<'a> Objective<'a> {
             .into_par_iter()
             .map(|t| {
                 let verts = &states[t].output.vertices;
-                let seal_point = ring
-                    .map(|r| r.iter().map(|k| verts[*k as usize]).sum::<DVec3>() / r.len() as f64);
-                let vertex = |k: u32| {
-                    if (k as usize) < nv {
-                        verts[k as usize]
-                    } else {
-                        seal_point.unwrap_or(DVec3::ZERO)
-                    }
-                };
                 let mut vres = vec![DVec3::ZERO; nv];
                 let mut sq = 0.0;
                 for c in &self.correspondences[t] {
-                    let f = self.faces[c.triangle as usize];
-                    let h: DVec3 = (0..3).map(|k| vertex(f[k]) * c.barycentric[k] as f64).sum();
+                    let mut h = DVec3::ZERO;
+                    self.vertex_weights(c, |v, b| h += verts[v] * b);
                     let r = h - c.target.as_dvec3();
                     sq += r.length_squared();
-                    let g = r * (2.0 * corr_scale);
-                    for k in 0..3 {
-                        let b = c.barycentric[k] as f64;
-                        if (f[k] as usize) < nv {
-                            vres[f[k] as usize] += g * b;
-                        } else if let Some(r) = ring {
-                            for v in r {
-                                vres[*v as usize] += g * (b / r.len() as f64);
-                            }
-                        }
-                    }
+                    let g = r * (2.0 * sc.corr);
+                    self.vertex_weights(c, |v, b| vres[v] += g * b);
                 }
                 (sq, states[t].jtr(self.model, &vres, Some(&joint_res[t])))
             })
@@ -339,42 +325,30 @@ impl<'a> Objective<'a> {
         }
         // Priors and pose velocity, directly on the parameters.
         let mut cost_shape = 0.0;
-        if s > 0 {
-            for b in 0..s {
-                cost_shape += x[b] * x[b];
-                grad[b] += 2.0 * w.shape / s as f64 * x[b];
-            }
+        for b in 0..s {
+            cost_shape += x[b] * x[b];
+            grad[b] += 2.0 * sc.shape * x[b];
         }
         let (mut cost_pose, mut cost_vel) = (0.0, 0.0);
-        let pose_scale = w.pose / (nt * np).max(1) as f64;
-        let vel_scale = if nt >= 2 {
-            w.pose_velocity / ((nt - 1) * np).max(1) as f64
-        } else {
-            0.0
-        };
         for t in 0..nt {
             let o = s + t * fl + 6;
             for p in 0..np {
                 let v = x[o + p];
                 cost_pose += v * v;
-                grad[o + p] += 2.0 * pose_scale * v;
+                grad[o + p] += 2.0 * sc.pose * v;
                 if t + 1 < nt {
                     let dv = x[o + fl + p] - v;
                     cost_vel += dv * dv;
-                    grad[o + fl + p] += 2.0 * vel_scale * dv;
-                    grad[o + p] -= 2.0 * vel_scale * dv;
+                    grad[o + fl + p] += 2.0 * sc.velocity * dv;
+                    grad[o + p] -= 2.0 * sc.velocity * dv;
                 }
             }
         }
-        let cost = corr_scale * cost_corr_sq
-            + acc_scale * cost_acc
-            + if s > 0 {
-                w.shape / s as f64 * cost_shape
-            } else {
-                0.0
-            }
-            + pose_scale * cost_pose
-            + vel_scale * cost_vel;
+        let cost = sc.corr * cost_corr_sq
+            + sc.accel * cost_acc
+            + sc.shape * cost_shape
+            + sc.pose * cost_pose
+            + sc.velocity * cost_vel;
         Evaluation {
             cost,
             gradient: grad,
