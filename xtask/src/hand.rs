@@ -217,17 +217,7 @@ fn convert(glb: &Path, side: &str) -> Result<(Npz, String)> {
         .collect::<Result<_>>()?;
 
     // 1. Merge by exact position; keep first-occurrence order.
-    let (first, unique) = toch_geom::weld_identical(&positions);
-    let mut new_index = vec![u32::MAX; positions.len()];
-    let mut src_of_new = Vec::with_capacity(unique);
-    for (i, f) in first.iter().enumerate() {
-        let f = *f as usize;
-        if new_index[f] == u32::MAX {
-            new_index[f] = src_of_new.len() as u32;
-            src_of_new.push(f);
-        }
-        new_index[i] = new_index[f];
-    }
+    let (new_index, src_of_new) = toch_geom::weld_compact(&positions);
     let mut faces: Vec<[u32; 3]> = indices
         .chunks_exact(3)
         .map(|t| {

@@ -24,6 +24,25 @@ pub fn weld_identical(positions: &[Vec3]) -> (Vec<u32>, usize) {
     (remap, first.len())
 }
 
+/// Welds bit-identical positions into compact vertices, in first-occurrence order.
+///
+/// Returns, for every input position, the index of its welded vertex, and for every
+/// welded vertex the first input position it came from (`positions[sources[k]]`).
+pub fn weld_compact(positions: &[Vec3]) -> (Vec<u32>, Vec<usize>) {
+    let (first, unique) = weld_identical(positions);
+    let mut index = vec![u32::MAX; positions.len()];
+    let mut sources = Vec::with_capacity(unique);
+    for (i, f) in first.iter().enumerate() {
+        let f = *f as usize;
+        if index[f] == u32::MAX {
+            index[f] = sources.len() as u32;
+            sources.push(f);
+        }
+        index[i] = index[f];
+    }
+    (index, sources)
+}
+
 /// What [`clean`] removed.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct CleanStats {

@@ -42,7 +42,7 @@ mod topology;
 mod voxel;
 mod winding;
 
-pub use clean::{CleanStats, clean, weld_identical};
+pub use clean::{CleanStats, clean, weld_compact, weld_identical};
 pub use error::{GeomError, Result};
 pub use glam;
 pub use io::{read_mesh, write_mesh};

@@ -6,7 +6,7 @@ use std::path::Path;
 use glam::Vec3;
 
 use super::{mesh_or_parse_error, read_file};
-use crate::clean::weld_identical;
+use crate::clean::weld_compact;
 use crate::error::{GeomError, Result};
 use crate::mesh::Mesh;
 
@@ -131,23 +131,9 @@ fn build(corners: Vec<Vec3>, path: &Path) -> Result<Mesh> {
     if corners.is_empty() {
         return Err(GeomError::parse(path, "the STL file has no triangles"));
     }
-    let (first, _) = weld_identical(&corners);
-    // Compact: first-occurrence order.
-    let mut index = vec![u32::MAX; corners.len()];
-    let mut vertices = Vec::new();
-    let mut faces = Vec::with_capacity(corners.len() / 3);
-    for tri in first.chunks_exact(3) {
-        let mut f = [0u32; 3];
-        for (k, &src) in tri.iter().enumerate() {
-            let src = src as usize;
-            if index[src] == u32::MAX {
-                index[src] = vertices.len() as u32;
-                vertices.push(corners[src]);
-            }
-            f[k] = index[src];
-        }
-        faces.push(f);
-    }
+    let (index, sources) = weld_compact(&corners);
+    let vertices = sources.iter().map(|&i| corners[i]).collect();
+    let faces = index.chunks_exact(3).map(|t| [t[0], t[1], t[2]]).collect();
     mesh_or_parse_error(path, Mesh::new(vertices, faces))
 }
 
