@@ -62,6 +62,7 @@ pub fn run(args: &Args) -> Result<()> {
                 hand_verts: None,
                 hand_joints: None,
                 contact: None,
+                object_name: None,
             };
             (seq, Init::Random { seed: args.seed })
         }

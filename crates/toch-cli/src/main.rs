@@ -3,10 +3,14 @@
 //! Subcommands are thin: they parse arguments, call the library crates, and print or
 //! write files. All logic lives in the crates below.
 
+mod common;
+mod dataset;
 mod field;
 mod fit;
 mod inspect;
 mod mano;
+mod perturb;
+mod synth;
 
 use std::process::ExitCode;
 
@@ -28,6 +32,12 @@ enum Command {
     Field(field::Args),
     /// Reconstruct a hand motion from a TOCH field (L-BFGS over analytic Jacobians).
     Fit(fit::Args),
+    /// Generate synthetic grasp sequences on object meshes (with a quality report).
+    Synth(synth::Args),
+    /// Add synthetic tracking noise to a sequence (protocols T, R, B).
+    Perturb(perturb::Args),
+    /// Build training datasets (shards of clean and noisy TOCH fields).
+    Dataset(dataset::Args),
     /// Evaluate a hand model (MANO or the built-in hand) on parameters from an .npz.
     Mano(mano::Args),
 }
@@ -39,6 +49,9 @@ fn main() -> ExitCode {
         Command::Mano(args) => mano::run(&args),
         Command::Field(args) => field::run(&args),
         Command::Fit(args) => fit::run(&args),
+        Command::Synth(args) => synth::run(&args),
+        Command::Perturb(args) => perturb::run(&args),
+        Command::Dataset(args) => dataset::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

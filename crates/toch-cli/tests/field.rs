@@ -25,6 +25,7 @@ fn sequence(t: usize, side: Side) -> Sequence {
         hand_verts: None,
         hand_joints: None,
         contact: None,
+        object_name: None,
     }
 }
 

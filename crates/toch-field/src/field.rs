@@ -77,7 +77,8 @@ impl ObjectPoints {
         Ok(())
     }
 
-    fn mirrored(&self) -> ObjectPoints {
+    /// The set mirrored in x (x → −x), the frame TOCH uses for left hands.
+    pub fn mirrored(&self) -> ObjectPoints {
         let m = |v: &Vec3| Vec3::new(-v.x, v.y, v.z);
         ObjectPoints {
             points: self.points.iter().map(m).collect(),

@@ -16,8 +16,13 @@ mod canonical;
 mod error;
 mod field;
 mod sequence;
+mod shard;
 
 pub use canonical::{CanonicalSpace, CanonicalTemplate, TOCH_MANO_CENTRE, TOCH_MANO_SCALE};
 pub use error::{FieldError, Result};
 pub use field::{FieldComputer, FieldConfig, ObjectPoints, TochField};
 pub use sequence::Sequence;
+pub use shard::{
+    DATASET_FORMAT, FieldShard, Manifest, ManifestObject, ManifestShard, SparseField, SplitCounts,
+    window_starts,
+};

@@ -36,6 +36,9 @@ pub struct Sequence {
     pub hand_joints: Option<Vec<Vec<DVec3>>>,
     /// Optional per-frame, per-hand-vertex contact flags from the generator.
     pub contact: Option<Array>,
+    /// Optional: the name of the object the hand interacts with (the mesh's file stem),
+    /// so dataset tools can find its mesh.
+    pub object_name: Option<String>,
 }
 
 impl Sequence {
@@ -260,6 +263,13 @@ impl Sequence {
             hand_verts: points("hand_verts")?,
             hand_joints: points("hand_joints")?,
             contact: npz.get("contact").cloned(),
+            object_name: match npz.get("object_name") {
+                None => None,
+                Some(a) => Some(
+                    a.to_text()
+                        .map_err(|e| invalid(format!("`object_name`: {e}")))?,
+                ),
+            },
         };
         seq.validate(None).map_err(|e| invalid(e.to_string()))?;
         Ok(seq)
@@ -315,6 +325,9 @@ impl Sequence {
         }
         if let Some(c) = &self.contact {
             z.insert("contact", c.clone());
+        }
+        if let Some(name) = &self.object_name {
+            z.insert("object_name", Array::from_text(name));
         }
         Ok(z)
     }

@@ -20,6 +20,7 @@ fn seq(t: usize) -> Sequence {
         hand_verts: None,
         hand_joints: None,
         contact: None,
+        object_name: None,
     }
 }
 

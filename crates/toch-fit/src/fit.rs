@@ -6,7 +6,6 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use toch_field::{CanonicalTemplate, Sequence, TochField};
 use toch_mano::mirror::mirror_params;
-use toch_mano::rotation::rodrigues;
 use toch_mano::{Articulation, HandModel, HandParams, PoseMean, Side};
 
 use crate::error::{FitError, Result};
@@ -231,45 +230,6 @@ fn pca_project(model: &HandModel, aa: &[f64], k: usize) -> Vec<f64> {
 }
 
 /// The rest position of joint 0 for shape `betas` (the point the root rotates about).
-fn root_joint(model: &HandModel, betas: &[f64]) -> Result<DVec3> {
-    let mut p = HandParams::rest(model);
-    p.betas = betas.to_vec();
-    Ok(model.forward(&p)?.joints[0])
-}
-
-/// World-frame parameters → the same hand in a frame where world = R·v + t.
-fn to_frame(p: &HandParams, r: DMat3, t: DVec3, j0: DVec3) -> HandParams {
-    let rh = rodrigues(p.global_orient);
-    let rt = r.transpose();
-    HandParams {
-        global_orient: rotation_vector(rt * rh),
-        transl: rt * (j0 + p.transl - t) - j0,
-        ..p.clone()
-    }
-}
-
-/// The inverse of [`to_frame`].
-fn from_frame(p: &HandParams, r: DMat3, t: DVec3, j0: DVec3) -> HandParams {
-    let rl = rodrigues(p.global_orient);
-    HandParams {
-        global_orient: rotation_vector(r * rl),
-        transl: r * (p.transl + j0) + t - j0,
-        ..p.clone()
-    }
-}
-
-/// The axis-angle vector of a rotation matrix (robust near 0 and π).
-pub fn rotation_vector(r: DMat3) -> DVec3 {
-    let q = glam::DQuat::from_mat3(&r).normalize();
-    let q = if q.w < 0.0 { -q } else { q };
-    let v = DVec3::new(q.x, q.y, q.z);
-    let s = v.length();
-    if s < 1e-12 {
-        return v * 2.0;
-    }
-    v * (2.0 * s.atan2(q.w) / s)
-}
-
 /// Fits `model` to `field` for the whole sequence `init` (world parameters, any side),
 /// returning the fitted sequence (with `hand_verts` and `hand_joints`) and the report.
 ///
@@ -307,24 +267,24 @@ pub fn fit_sequence(
         let (r, t) = (init.object_rotation(f), init.obj_transl[f]);
         if left { (m * r * m, m * t) } else { (r, t) }
     };
-    let j0_init = root_joint(&fit_model, &init.hand_betas)?;
+    let j0_init = fit_model.root_joint(&init.hand_betas)?;
     let start: Vec<HandParams> = (0..init.len())
         .map(|f| {
             let p = init.hand_params(f);
             let q = if left { mirror_params(&p) } else { p };
             let (r, t) = frame_pose(f);
-            to_frame(&q, r, t, j0_init)
+            q.to_frame(r, t, j0_init)
         })
         .collect();
     let (fitted, report) = fit_window(&fit_model, &template, &corrs, &start, config)?;
     let betas = fitted.first().map(|p| p.betas.clone()).unwrap_or_default();
-    let j0 = root_joint(&fit_model, &betas)?;
+    let j0 = fit_model.root_joint(&betas)?;
     let world: Vec<HandParams> = fitted
         .iter()
         .enumerate()
         .map(|(f, p)| {
             let (r, t) = frame_pose(f);
-            let q = from_frame(p, r, t, j0);
+            let q = p.from_frame(r, t, j0);
             if left { mirror_params(&q) } else { q }
         })
         .collect();

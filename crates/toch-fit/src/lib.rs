@@ -19,8 +19,6 @@ mod objective;
 mod solve;
 
 pub use error::{FitError, Result};
-pub use fit::{
-    FitConfig, FitReport, Init, correspondences, fit_sequence, fit_window, rotation_vector,
-};
+pub use fit::{FitConfig, FitReport, Init, correspondences, fit_sequence, fit_window};
 pub use objective::{Correspondence, Evaluation, FitWeights, Objective, PoseParam};
 pub use solve::{Solver, StageReport};

@@ -8,7 +8,7 @@ use glam::{DMat3, DVec3};
 
 use crate::error::{ManoError, Result};
 use crate::model::HandModel;
-use crate::rotation::rodrigues;
+use crate::rotation::{rodrigues, rotation_vector};
 
 /// Whether the model's mean articulated pose is added to the given pose.
 ///
@@ -56,6 +56,29 @@ impl HandParams {
             mean: PoseMean::Flat,
             betas: vec![0.0; model.num_betas()],
             transl: DVec3::ZERO,
+        }
+    }
+
+    /// The same hand expressed in a frame `F` where `world = R·x + t`: the posed vertices
+    /// satisfy `v_F = Rᵀ (v_world − t)`. Only the root rotation and translation change;
+    /// `root` is joint 0 of the model for these betas (see [`HandModel::root_joint`]),
+    /// because the root rotation acts about it.
+    pub fn to_frame(&self, r: DMat3, t: DVec3, root: DVec3) -> HandParams {
+        let rt = r.transpose();
+        HandParams {
+            global_orient: rotation_vector(rt * rodrigues(self.global_orient)),
+            transl: rt * (root + self.transl - t) - root,
+            ..self.clone()
+        }
+    }
+
+    /// The inverse of [`HandParams::to_frame`]: parameters given in frame `F` back in the
+    /// world, where `world = R·x_F + t`.
+    pub fn from_frame(&self, r: DMat3, t: DVec3, root: DVec3) -> HandParams {
+        HandParams {
+            global_orient: rotation_vector(r * rodrigues(self.global_orient)),
+            transl: r * (self.transl + root) + t - root,
+            ..self.clone()
         }
     }
 }
@@ -174,6 +197,14 @@ impl HandModel {
             return Err(ManoError::InvalidParams("NaN or infinite parameter".into()));
         }
         Ok(())
+    }
+
+    /// Joint 0 (the root, about which the global rotation acts) of the rest-pose hand
+    /// with shape `betas`, metres.
+    pub fn root_joint(&self, betas: &[f64]) -> Result<DVec3> {
+        let mut p = HandParams::rest(self);
+        p.betas = betas.to_vec();
+        Ok(self.forward(&p)?.joints[0])
     }
 
     /// Posed vertices and joints of one frame.

@@ -43,9 +43,35 @@ pub fn left_jacobian(theta: DVec3) -> DMat3 {
     DMat3::IDENTITY + k * b + (k * k) * c
 }
 
+/// The axis-angle vector of a rotation matrix (the inverse of [`rodrigues`]), robust near
+/// 0 and π (through the unit quaternion, with the angle kept in [0, π]).
+pub fn rotation_vector(r: DMat3) -> DVec3 {
+    let q = glam::DQuat::from_mat3(&r).normalize();
+    let q = if q.w < 0.0 { -q } else { q };
+    let v = DVec3::new(q.x, q.y, q.z);
+    let s = v.length();
+    if s < 1e-12 {
+        return v * 2.0;
+    }
+    v * (2.0 * s.atan2(q.w) / s)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rotation_vector_inverts_rodrigues_near_zero_and_pi() {
+        for theta in [
+            DVec3::ZERO,
+            DVec3::new(1e-9, 0.0, -1e-9),
+            DVec3::new(0.3, -0.2, 0.9),
+            DVec3::new(0.0, std::f64::consts::PI - 1e-6, 0.0),
+        ] {
+            let back = rotation_vector(rodrigues(theta));
+            assert!((back - theta).length() < 1e-8, "{theta:?} -> {back:?}");
+        }
+    }
 
     #[test]
     fn rotations_are_orthonormal_and_exact_at_zero() {

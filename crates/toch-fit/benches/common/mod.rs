@@ -46,7 +46,7 @@ pub fn ground_truth(model: &HandModel, t: usize) -> (Mesh, Sequence) {
         r = (r + r.inverse().transpose()) * 0.5;
     }
     let j0 = model.joints_template()[0];
-    let go = toch_fit::rotation_vector(r);
+    let go = toch_mano::rotation::rotation_vector(r);
     let transl = cp - r * (cr - j0) - j0;
     let seq = Sequence {
         hand_global_orient: vec![go; t],
@@ -74,6 +74,7 @@ pub fn ground_truth(model: &HandModel, t: usize) -> (Mesh, Sequence) {
         hand_verts: None,
         hand_joints: None,
         contact: None,
+        object_name: None,
     };
     (apple, seq)
 }

@@ -1,0 +1,147 @@
+//! `toch-cli dataset build`: training shards from sequence files.
+
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+use toch_data::dataset::{BuildConfig, DatasetObject, SplitSpec, build_dataset};
+use toch_data::perturb::{PerturbConfig, Protocol};
+use toch_mano::{HandModel, LoadOptions, Side};
+
+use crate::common::{load_object, mesh_files, npz_files, progress};
+
+/// Arguments of `toch-cli dataset`.
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Dataset subcommands.
+#[derive(clap::Subcommand)]
+pub enum Command {
+    /// Build (or resume building) shards of clean and noisy TOCH fields.
+    Build(BuildArgs),
+}
+
+/// Arguments of `toch-cli dataset build`.
+#[derive(clap::Args)]
+pub struct BuildArgs {
+    /// Folder of sequence files (each names its object in `object_name`).
+    #[arg(long)]
+    pub sequences: PathBuf,
+    /// Object meshes, or folders of them.
+    #[arg(long, num_args = 1.., required = true)]
+    pub objects: Vec<PathBuf>,
+    /// Output dataset folder (manifest.json, objects/, shards/).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Points sampled per object.
+    #[arg(long, default_value_t = 8000)]
+    pub points: usize,
+    /// Window length, frames.
+    #[arg(long, default_value_t = 30)]
+    pub window: usize,
+    /// Window stride, frames.
+    #[arg(long, default_value_t = 15)]
+    pub stride: usize,
+    /// Noisy variants per clip (independent noise draws).
+    #[arg(long, default_value_t = 4)]
+    pub variants: usize,
+    /// Noise protocol of the variants: T, R or B.
+    #[arg(long, default_value = "B")]
+    pub protocol: String,
+    /// Seed of point sampling and noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Object split preset: `fixtures` (the 13 YCB fixtures) or `grab` (GRAB's and TOCH's).
+    #[arg(long, default_value = "fixtures", value_parser = ["fixtures", "grab"])]
+    pub split: String,
+    /// Test objects (comma-separated names; overrides the preset's).
+    #[arg(long, value_delimiter = ',')]
+    pub test: Option<Vec<String>>,
+    /// Validation objects (comma-separated names).
+    #[arg(long, value_delimiter = ',')]
+    pub val: Option<Vec<String>>,
+    /// Hand model: `builtin` or a MANO file (the other side is loaded alongside).
+    #[arg(long, default_value = "builtin")]
+    pub hand_model: String,
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    match &args.command {
+        Command::Build(b) => build(b),
+    }
+}
+
+fn build(args: &BuildArgs) -> Result<()> {
+    let Some(protocol) = Protocol::parse(&args.protocol) else {
+        bail!("--protocol must be T, R or B, not `{}`", args.protocol);
+    };
+    let objects = mesh_files(&args.objects)?
+        .iter()
+        .map(|f| {
+            let (name, mesh) = load_object(f)?;
+            Ok(DatasetObject {
+                name,
+                mesh,
+                mesh_path: f.display().to_string(),
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let sequences = npz_files(&args.sequences)?;
+    if sequences.is_empty() {
+        bail!("{}: no sequence files (.npz)", args.sequences.display());
+    }
+    let right = HandModel::from_spec(&args.hand_model, Some(Side::Right), LoadOptions::default())?;
+    let left = HandModel::from_spec(&args.hand_model, Some(Side::Left), LoadOptions::default())?;
+    let mut split = if args.split == "grab" {
+        SplitSpec {
+            test: toch_data::grab::GRAB_TEST_OBJECTS
+                .map(String::from)
+                .to_vec(),
+            val: toch_data::grab::GRAB_VAL_OBJECTS.map(String::from).to_vec(),
+        }
+    } else {
+        SplitSpec::default()
+    };
+    if let Some(t) = &args.test {
+        split.test = t.clone();
+    }
+    if let Some(v) = &args.val {
+        split.val = v.clone();
+    }
+    let config = BuildConfig {
+        num_points: args.points,
+        window: args.window,
+        stride: args.stride,
+        noise: PerturbConfig::protocol(protocol, None),
+        noisy_variants: args.variants,
+        seed: args.seed,
+        split,
+        source: format!(
+            "{} (sequences from {})",
+            toch_data::motion::GENERATOR_VERSION,
+            args.sequences.display()
+        ),
+        ..BuildConfig::default()
+    };
+    let bar = progress(sequences.len(), "shards");
+    let manifest = build_dataset(
+        &sequences,
+        &objects,
+        &right,
+        &left,
+        &args.out,
+        &config,
+        &|| bar.inc(1),
+    )?;
+    bar.finish_and_clear();
+    for (split, c) in &manifest.counts {
+        println!(
+            "{split:>5}: {} clips, {} frames, {} windows",
+            c.clips, c.frames, c.windows
+        );
+    }
+    println!("wrote {}", args.out.join("manifest.json").display());
+    Ok(())
+}
