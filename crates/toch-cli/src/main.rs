@@ -11,6 +11,7 @@ mod inspect;
 mod mano;
 mod perturb;
 mod synth;
+mod train;
 
 use std::process::ExitCode;
 
@@ -38,6 +39,8 @@ enum Command {
     Perturb(perturb::Args),
     /// Build training datasets (shards of clean and noisy TOCH fields).
     Dataset(dataset::Args),
+    /// Train the denoising auto-encoder on dataset shards.
+    Train(train::Args),
     /// Evaluate a hand model (MANO or the built-in hand) on parameters from an .npz.
     Mano(mano::Args),
 }
@@ -52,6 +55,7 @@ fn main() -> ExitCode {
         Command::Synth(args) => synth::run(&args),
         Command::Perturb(args) => perturb::run(&args),
         Command::Dataset(args) => dataset::run(&args),
+        Command::Train(args) => train::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

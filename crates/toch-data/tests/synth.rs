@@ -75,7 +75,11 @@ fn grasps_touch_with_the_thumb_hold_the_object_and_move_smoothly() {
                     .zip(&verts[f - 1])
                     .map(|(a, b)| (*a - *b).length())
                     .fold(0.0, f64::max);
-                assert!(step < 0.04, "frame {f} of {:?}: {step} m", (st.approach_frames, st.hold_frames, st.release_frames));
+                assert!(
+                    step < 0.04,
+                    "frame {f} of {:?}: {step} m",
+                    (st.approach_frames, st.hold_frames, st.release_frames)
+                );
             }
         }
     }

@@ -1,0 +1,154 @@
+//! `toch-cli train`: train the denoising auto-encoder on dataset shards.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use candle_core::Device;
+use toch_net::data::FieldDataset;
+use toch_net::train::{TrainConfig, train};
+use toch_net::{CHECKPOINT_FORMAT, Checkpoint, CheckpointMeta, NetConfig};
+
+/// Arguments of `toch-cli train`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Dataset folder (manifest.json, objects/, shards/), from `toch-cli dataset build`.
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Output folder: best.{safetensors,json}, last.*, log.json.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Model configuration: paper, small or tiny.
+    #[arg(long, default_value = "small")]
+    pub config: String,
+    /// Epochs.
+    #[arg(long, default_value_t = 20)]
+    pub epochs: usize,
+    /// Windows per batch (official: 32).
+    #[arg(long, default_value_t = 8)]
+    pub batch_size: usize,
+    /// Peak learning rate (official: 8e-4).
+    #[arg(long, default_value_t = 8e-4)]
+    pub lr: f64,
+    /// Cosine cycle length, epochs (official: 50).
+    #[arg(long, default_value_t = 50.0)]
+    pub restart_epochs: f64,
+    /// Cap on training windows per epoch (0: all).
+    #[arg(long, default_value_t = 0)]
+    pub max_windows_per_epoch: usize,
+    /// Seed of initialisation, sampling and augmentation.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Continue from OUT/last.* (same configuration).
+    #[arg(long)]
+    pub resume: bool,
+    /// Run on the first CUDA device (needs a build with `--features cuda`).
+    #[arg(long)]
+    pub cuda: bool,
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    let Some(config) = NetConfig::by_name(&args.config) else {
+        bail!(
+            "--config must be paper, small or tiny, not `{}`",
+            args.config
+        );
+    };
+    let device = if args.cuda {
+        Device::new_cuda(0).context("no CUDA device (build with --features cuda)")?
+    } else {
+        Device::Cpu
+    };
+    let loading = std::time::Instant::now();
+    let train_set = FieldDataset::open(&args.data, "train")?;
+    let val_set = FieldDataset::open(&args.data, "val").ok();
+    eprintln!("loaded the dataset in {:.1} s", loading.elapsed().as_secs_f64());
+    let m = &train_set.manifest;
+    let run = TrainConfig {
+        epochs: args.epochs,
+        batch_size: args.batch_size,
+        lr: args.lr,
+        restart_epochs: args.restart_epochs,
+        max_windows_per_epoch: args.max_windows_per_epoch,
+        seed: args.seed,
+        ..TrainConfig::default()
+    };
+    let meta = CheckpointMeta {
+        format: CHECKPOINT_FORMAT.into(),
+        config: config.clone(),
+        hand_models: m.hand_models.clone(),
+        canonical_scale: m.canonical_scale,
+        canonical_centre: m.canonical_centre,
+        training: serde_json::json!({
+            "data": args.data.display().to_string(),
+            "source": m.source,
+            "objects": m.objects.iter().map(|o| (o.name.clone(), o.split.clone())).collect::<Vec<_>>(),
+            "counts": m.counts,
+            "num_points": m.num_points,
+            "noise": m.noise,
+            "noisy_variants": m.noisy_variants,
+            "dataset_seed": m.seed,
+            "run": run,
+            "command": std::env::args().collect::<Vec<_>>().join(" "),
+        }),
+        metrics: serde_json::Value::Null,
+    };
+    let mut ck = Checkpoint::init(&config, meta, args.seed, &device)?;
+    eprintln!(
+        "training `{}` ({} parameters) on {} windows ({} frames){}",
+        config.name,
+        ck.num_parameters(),
+        train_set.num_windows(),
+        train_set.num_frames(),
+        val_set.as_ref().map_or(String::new(), |v| format!(
+            ", validating on {} windows",
+            v.num_windows()
+        ))
+    );
+    let bar = crate::common::progress(0, "epoch");
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    let log = train(
+        &mut ck,
+        &train_set,
+        val_set.as_ref(),
+        &args.out,
+        &run,
+        args.resume,
+        &device,
+        &mut |p| {
+            bar.set_length(p.batches as u64);
+            bar.set_position(p.batch as u64);
+            bar.set_message(format!(
+                "epoch {}/{} loss {:.4} {:.1} windows/s",
+                p.epoch, args.epochs, p.loss, p.windows_per_s
+            ));
+        },
+    )?;
+    bar.finish_and_clear();
+    for e in &log.epochs {
+        println!(
+            "epoch {:>3}: train {:.4} (c {:.4} y {:.4} d {:.4}) val {} lr {:.2e} {:.1} windows/s, input {:.0}%",
+            e.epoch,
+            e.train.total,
+            e.train.c,
+            e.train.y,
+            e.train.d,
+            e.val.map_or("-".into(), |v| format!("{:.4}", v.total)),
+            e.lr,
+            e.windows_per_s,
+            100.0 * e.input_fraction
+        );
+    }
+    if let Some((epoch, loss)) = log.best {
+        println!(
+            "best: epoch {epoch}, loss {loss:.4} -> {}",
+            args.out.join("best.json").display()
+        );
+    }
+    Ok(())
+}

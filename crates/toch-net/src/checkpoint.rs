@@ -1,0 +1,196 @@
+//! Checkpoints: safetensors weights plus a JSON description (model configuration, the
+//! canonical space and hand model the fields were computed with, the training data, and
+//! metrics). Both files are written atomically (temporary file + rename).
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+
+use crate::config::NetConfig;
+use crate::error::{NetError, Result};
+use crate::model::TemporalPointAE;
+
+/// Version of the checkpoint layout.
+pub const CHECKPOINT_FORMAT: &str = "toch-net-checkpoint-1";
+
+/// The JSON half of a checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    /// [`CHECKPOINT_FORMAT`].
+    pub format: String,
+    /// The model.
+    pub config: NetConfig,
+    /// Hand model names the training fields came from (right, left).
+    pub hand_models: Vec<String>,
+    /// Canonical space scale (1/m) of `y`.
+    pub canonical_scale: f64,
+    /// Canonical space centre (m).
+    pub canonical_centre: [f64; 3],
+    /// Training data and run description (free-form, from the trainer).
+    pub training: serde_json::Value,
+    /// Metrics (validation losses, …).
+    pub metrics: serde_json::Value,
+}
+
+/// A model with its variables and description.
+pub struct Checkpoint {
+    /// The model.
+    pub model: TemporalPointAE,
+    /// Its variables (for training and saving).
+    pub vars: VarMap,
+    /// The description.
+    pub meta: CheckpointMeta,
+}
+
+impl std::fmt::Debug for Checkpoint {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Checkpoint")
+            .field("meta", &self.meta)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The two files of a checkpoint named by either of them or by their common stem.
+pub fn checkpoint_paths(path: &Path) -> (PathBuf, PathBuf) {
+    let stem = match path.extension().and_then(|e| e.to_str()) {
+        Some("json") | Some("safetensors") => path.with_extension(""),
+        _ => path.to_path_buf(),
+    };
+    let s = stem.display().to_string();
+    (
+        PathBuf::from(format!("{s}.safetensors")),
+        PathBuf::from(format!("{s}.json")),
+    )
+}
+
+fn io(path: &Path) -> impl Fn(std::io::Error) -> NetError + '_ {
+    move |e| NetError::Io {
+        path: path.display().to_string(),
+        source: e,
+    }
+}
+
+impl Checkpoint {
+    /// A freshly initialised model, deterministic in `seed` (PyTorch's default init:
+    /// U(±1/√fan_in) for linear layers, U(±1/√H) for GRUs, from one ChaCha8 stream over
+    /// the variables in name order).
+    pub fn init(
+        config: &NetConfig,
+        meta: CheckpointMeta,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Checkpoint> {
+        use rand::{Rng, SeedableRng};
+        let vars = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vars, DType::F32, device);
+        let model = TemporalPointAE::new(config, vb)?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let data = vars
+            .data()
+            .lock()
+            .map_err(|_| NetError::Invalid("variable map poisoned".into()))?;
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        let fan_in = |name: &str| -> usize {
+            let w = name
+                .rsplit_once('.')
+                .map_or(name.to_string(), |(p, _)| format!("{p}.weight"));
+            data.get(&w)
+                .map_or(1, |v| v.dims().get(1).copied().unwrap_or(1))
+        };
+        for name in names {
+            let var = &data[name];
+            let dims = var.dims().to_vec();
+            let bound = if name.contains("weight_ih")
+                || name.contains("weight_hh")
+                || name.contains("bias_ih")
+                || name.contains("bias_hh")
+            {
+                1.0 / ((dims[0] / 3).max(1) as f32).sqrt()
+            } else {
+                1.0 / (fan_in(name).max(1) as f32).sqrt()
+            };
+            let n: usize = dims.iter().product();
+            let values: Vec<f32> = (0..n).map(|_| rng.random_range(-bound..=bound)).collect();
+            var.set(&candle_core::Tensor::from_vec(values, dims, device)?)?;
+        }
+        drop(data);
+        Ok(Checkpoint { model, vars, meta })
+    }
+
+    /// Number of trainable parameters.
+    pub fn num_parameters(&self) -> usize {
+        self.vars.all_vars().iter().map(|v| v.elem_count()).sum()
+    }
+
+    /// Writes `<stem>.safetensors` and `<stem>.json` atomically.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let (weights, json) = checkpoint_paths(path);
+        if let Some(dir) = weights.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(io(dir))?;
+        }
+        let tmp = weights.with_extension("safetensors.tmp");
+        self.vars.save(&tmp)?;
+        std::fs::rename(&tmp, &weights).map_err(io(&weights))?;
+        let text = serde_json::to_string_pretty(&self.meta)
+            .map_err(|e| NetError::Invalid(e.to_string()))?;
+        toch_formats::write_atomic(&json, text.as_bytes()).map_err(|e| NetError::Checkpoint {
+            path: json.display().to_string(),
+            message: e.to_string(),
+        })
+    }
+
+    /// Loads a checkpoint (either file or the stem) onto `device`. Fails with the file
+    /// named when it is missing, of another format, or its weights do not fit its
+    /// configuration.
+    pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
+        let (weights, json) = checkpoint_paths(path);
+        let bad = |p: &Path, m: String| NetError::Checkpoint {
+            path: p.display().to_string(),
+            message: m,
+        };
+        let text = std::fs::read_to_string(&json).map_err(|e| bad(&json, e.to_string()))?;
+        let meta: CheckpointMeta = serde_json::from_str(&text)
+            .map_err(|e| bad(&json, format!("not a checkpoint description: {e}")))?;
+        if meta.format != CHECKPOINT_FORMAT {
+            return Err(bad(
+                &json,
+                format!(
+                    "format `{}`, this build reads `{CHECKPOINT_FORMAT}`",
+                    meta.format
+                ),
+            ));
+        }
+        let mut ck = Checkpoint::init(&meta.config.clone(), meta, 0, device)?;
+        if !weights.is_file() {
+            return Err(bad(&weights, "missing".into()));
+        }
+        ck.vars.load(&weights).map_err(|e| {
+            bad(
+                &weights,
+                format!(
+                    "weights do not fit the `{}` configuration: {e}",
+                    ck.meta.config.name
+                ),
+            )
+        })?;
+        // VarMap::load ignores extra tensors; a file with more tensors is another model.
+        let stored = candle_core::safetensors::load(&weights, &Device::Cpu)
+            .map_err(|e| bad(&weights, e.to_string()))?;
+        if stored.len() != ck.vars.all_vars().len() {
+            return Err(bad(
+                &weights,
+                format!(
+                    "{} tensors, the `{}` configuration has {}",
+                    stored.len(),
+                    ck.meta.config.name,
+                    ck.vars.all_vars().len()
+                ),
+            ));
+        }
+        let _ = &mut ck;
+        Ok(ck)
+    }
+}

@@ -1,0 +1,172 @@
+//! Building blocks: shared per-point linear layers, the parameter-free channel LayerNorm,
+//! the per-frame PointNet block, and a (bidirectional) GRU.
+//!
+//! Layout: point features are 3-D tensors `(F, N, C)`, F = batch × frames, N points per
+//! frame, C channels; per-point layers are matmuls over the flattened `(F·N, C)` rows,
+//! which is what a 1×1 `Conv1d` over T·N points computes.
+
+use candle_core::{D, Module, Result, Tensor};
+use candle_nn::{Linear, VarBuilder, linear};
+
+/// A shared per-point affine map (a 1×1 convolution).
+#[derive(Debug, Clone)]
+pub struct PointLinear {
+    inner: Linear,
+}
+
+impl PointLinear {
+    /// `in_dim → out_dim`, parameters `weight` (out, in) and `bias` under `vb`.
+    pub fn new(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<PointLinear> {
+        Ok(PointLinear {
+            inner: linear(in_dim, out_dim, vb)?,
+        })
+    }
+
+    /// Applies the map to the last dimension of any tensor.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let c = dims[dims.len() - 1];
+        let rows = x.elem_count() / c.max(1);
+        let y = self.inner.forward(&x.reshape((rows, c))?)?;
+        let mut out = dims;
+        let last = out.len() - 1;
+        out[last] = y.dim(1)?;
+        y.reshape(out)
+    }
+}
+
+/// TOCH's LayerNorm: per element, across channels (the last dimension),
+/// `(x − mean) / sqrt(var + 1e−5)` with the *unbiased* variance and no affine parameters.
+pub fn channel_layer_norm(x: &Tensor) -> Result<Tensor> {
+    let c = x.dim(D::Minus1)?;
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let centred = x.broadcast_sub(&mean)?;
+    let var = (centred.sqr()?.sum_keepdim(D::Minus1)? / (c.max(2) - 1) as f64)?;
+    centred.broadcast_div(&(var + 1e-5)?.sqrt()?)
+}
+
+/// `STPointNetBlock(in, [a, a, a], global)`: a per-frame PointNet.
+///
+/// `l = ReLU(W0 x)`, `m = ReLU(W1 l)`, `g = max_N(W2 m)`. Global blocks return `LN(g)`
+/// (one vector per frame); the others return `LN(h + W3 h)` with `h = [g broadcast, l]`.
+#[derive(Debug, Clone)]
+pub struct PointNetBlock {
+    w0: PointLinear,
+    w1: PointLinear,
+    w2: PointLinear,
+    w3: Option<PointLinear>,
+}
+
+impl PointNetBlock {
+    /// A block of width `a`; `global` blocks have no residual layer.
+    pub fn new(in_dim: usize, a: usize, global: bool, vb: VarBuilder) -> Result<PointNetBlock> {
+        Ok(PointNetBlock {
+            w0: PointLinear::new(in_dim, a, vb.pp("w0"))?,
+            w1: PointLinear::new(a, a, vb.pp("w1"))?,
+            w2: PointLinear::new(a, a, vb.pp("w2"))?,
+            w3: if global {
+                None
+            } else {
+                Some(PointLinear::new(2 * a, 2 * a, vb.pp("w3"))?)
+            },
+        })
+    }
+
+    /// `(F, N, in)` → `(F, N, 2a)`, or `(F, a)` for a global block.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let l = self.w0.forward(x)?.relu()?;
+        let m = self.w1.forward(&l)?.relu()?;
+        let g = self.w2.forward(&m)?.max(1)?;
+        match &self.w3 {
+            None => channel_layer_norm(&g),
+            Some(w3) => {
+                let (f, n, a) = l.dims3()?;
+                let h = Tensor::cat(&[&g.unsqueeze(1)?.broadcast_as((f, n, a))?, &l], 2)?;
+                channel_layer_norm(&(&h + w3.forward(&h)?)?)
+            }
+        }
+    }
+}
+
+/// One direction of a GRU with PyTorch's equations and gate order (r, z, n):
+/// `r = σ(W_ir x + b_ir + W_hr h + b_hr)`, `z = σ(W_iz x + b_iz + W_hz h + b_hz)`,
+/// `n = tanh(W_in x + b_in + r ⊙ (W_hn h + b_hn))`, `h' = (1 − z) ⊙ n + z ⊙ h`, h₀ = 0.
+/// The input projection is computed for all steps in one matmul.
+#[derive(Debug, Clone)]
+pub struct Gru {
+    w_ih: Tensor,
+    w_hh: Tensor,
+    b_ih: Tensor,
+    b_hh: Tensor,
+    hidden: usize,
+}
+
+impl Gru {
+    /// `in_dim → hidden`, parameters `weight_ih`, `weight_hh`, `bias_ih`, `bias_hh`.
+    pub fn new(in_dim: usize, hidden: usize, vb: VarBuilder) -> Result<Gru> {
+        let bound = 1.0 / (hidden as f64).sqrt();
+        let init = candle_nn::Init::Uniform {
+            lo: -bound,
+            up: bound,
+        };
+        Ok(Gru {
+            w_ih: vb.get_with_hints((3 * hidden, in_dim), "weight_ih", init)?,
+            w_hh: vb.get_with_hints((3 * hidden, hidden), "weight_hh", init)?,
+            b_ih: vb.get_with_hints(3 * hidden, "bias_ih", init)?,
+            b_hh: vb.get_with_hints(3 * hidden, "bias_hh", init)?,
+            hidden,
+        })
+    }
+
+    /// `(B, T, in)` → `(B, T, hidden)`; `reverse` runs from the last step to the first
+    /// (outputs stay aligned with their input steps).
+    pub fn forward(&self, x: &Tensor, reverse: bool) -> Result<Tensor> {
+        let (b, t, c) = x.dims3()?;
+        let h3 = 3 * self.hidden;
+        let xi = x
+            .reshape((b * t, c))?
+            .matmul(&self.w_ih.t()?)?
+            .broadcast_add(&self.b_ih)?
+            .reshape((b, t, h3))?;
+        let mut h = Tensor::zeros((b, self.hidden), x.dtype(), x.device())?;
+        let mut out = vec![None; t];
+        let hsz = self.hidden;
+        for step in 0..t {
+            let s = if reverse { t - 1 - step } else { step };
+            let xs = xi.narrow(1, s, 1)?.squeeze(1)?;
+            let hh = h.matmul(&self.w_hh.t()?)?.broadcast_add(&self.b_hh)?;
+            let r = candle_nn::ops::sigmoid(&(xs.narrow(1, 0, hsz)? + hh.narrow(1, 0, hsz)?)?)?;
+            let z = candle_nn::ops::sigmoid(&(xs.narrow(1, hsz, hsz)? + hh.narrow(1, hsz, hsz)?)?)?;
+            let n = (xs.narrow(1, 2 * hsz, hsz)? + (r * hh.narrow(1, 2 * hsz, hsz)?)?)?.tanh()?;
+            h = ((z.affine(-1.0, 1.0)? * n)? + (z * &h)?)?;
+            out[s] = Some(h.clone());
+        }
+        let outs: Vec<Tensor> = out.into_iter().flatten().collect();
+        Tensor::stack(&outs, 1)
+    }
+}
+
+/// A bidirectional GRU: forward and backward directions concatenated, `(B, T, 2H)`.
+#[derive(Debug, Clone)]
+pub struct BiGru {
+    fwd: Gru,
+    bwd: Gru,
+}
+
+impl BiGru {
+    /// Parameters under `vb.pp("fwd")` and `vb.pp("bwd")`.
+    pub fn new(in_dim: usize, hidden: usize, vb: VarBuilder) -> Result<BiGru> {
+        Ok(BiGru {
+            fwd: Gru::new(in_dim, hidden, vb.pp("fwd"))?,
+            bwd: Gru::new(in_dim, hidden, vb.pp("bwd"))?,
+        })
+    }
+
+    /// `(B, T, in)` → `(B, T, 2H)`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Tensor::cat(
+            &[self.fwd.forward(x, false)?, self.bwd.forward(x, true)?],
+            2,
+        )
+    }
+}

@@ -1,0 +1,115 @@
+//! `TemporalPointAE`: TOCH's temporal denoising auto-encoder (paper §3.2, official
+//! `model.py`).
+
+use candle_core::{Result, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::config::NetConfig;
+use crate::layers::{BiGru, PointLinear, PointNetBlock};
+
+/// What the decoder predicts for each query point of each frame.
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    /// Correspondence logits, `(B, T, N)`.
+    pub c_logit: Tensor,
+    /// Canonical hand points, `(B, T, N, 3)`.
+    pub y: Tensor,
+    /// Signed distances in decimetres (the official head's unit), `(B, T, N)`.
+    pub d_dm: Tensor,
+}
+
+/// The auto-encoder. Encoder: four per-frame PointNet blocks (the last global), a
+/// bidirectional GRU over time, a linear map to one latent per frame. Decoder: a
+/// bidirectional GRU over the latents, broadcast to every query point with its position
+/// and normal, three PointNet blocks, the contact head, a fourth block conditioned on the
+/// contact probability, and the y and d heads.
+#[derive(Debug, Clone)]
+pub struct TemporalPointAE {
+    config: NetConfig,
+    enc: [PointNetBlock; 4],
+    enc_rnn: BiGru,
+    fc_latent: PointLinear,
+    dec_rnn: BiGru,
+    dec: [PointNetBlock; 3],
+    dec_mask: PointLinear,
+    dec_block3: PointNetBlock,
+    dec_corr: PointLinear,
+    dec_dist: PointLinear,
+}
+
+impl TemporalPointAE {
+    /// Builds the layers under `vb`.
+    pub fn new(config: &NetConfig, vb: VarBuilder) -> Result<TemporalPointAE> {
+        let [a0, a1, a2, a3] = config.encoder_widths;
+        let [b0, b1, b2] = config.decoder_widths;
+        let cond = 2 * config.decoder_gru + 6;
+        Ok(TemporalPointAE {
+            config: config.clone(),
+            enc: [
+                PointNetBlock::new(config.input_dim, a0, false, vb.pp("enc0"))?,
+                PointNetBlock::new(2 * a0, a1, false, vb.pp("enc1"))?,
+                PointNetBlock::new(2 * a1, a2, false, vb.pp("enc2"))?,
+                PointNetBlock::new(2 * a2, a3, true, vb.pp("enc3"))?,
+            ],
+            enc_rnn: BiGru::new(a3, config.encoder_gru, vb.pp("enc_rnn"))?,
+            fc_latent: PointLinear::new(
+                2 * config.encoder_gru,
+                config.latent_dim,
+                vb.pp("fc_latent"),
+            )?,
+            dec_rnn: BiGru::new(config.latent_dim, config.decoder_gru, vb.pp("dec_rnn"))?,
+            dec: [
+                PointNetBlock::new(cond, b0, false, vb.pp("dec0"))?,
+                PointNetBlock::new(2 * b0, b1, false, vb.pp("dec1"))?,
+                PointNetBlock::new(2 * b1, b2, false, vb.pp("dec2"))?,
+            ],
+            dec_mask: PointLinear::new(2 * b2, 1, vb.pp("dec_mask"))?,
+            dec_block3: PointNetBlock::new(2 * b2 + 1, config.head_width, false, vb.pp("dec3"))?,
+            dec_corr: PointLinear::new(2 * config.head_width, 3, vb.pp("dec_corr"))?,
+            dec_dist: PointLinear::new(2 * config.head_width, 1, vb.pp("dec_dist"))?,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &NetConfig {
+        &self.config
+    }
+
+    /// Per-frame latents `z = W · BiGRU(PointNet(x))`: `(B, T, N, 11)` → `(B, T, latent)`.
+    pub fn encode(&self, input: &Tensor) -> Result<Tensor> {
+        let (b, t, n, c) = input.dims4()?;
+        let mut h = input.reshape((b * t, n, c))?;
+        for block in &self.enc[..3] {
+            h = block.forward(&h)?.relu()?;
+        }
+        let g = self.enc[3].forward(&h)?.relu()?; // (B·T, a3)
+        let g = g.reshape((b, t, ()))?;
+        self.fc_latent.forward(&self.enc_rnn.forward(&g)?)
+    }
+
+    /// Decodes latents `(B, T, latent)` on query points `(B, T, N, 6)` (position,
+    /// normal).
+    pub fn decode(&self, z: &Tensor, query: &Tensor) -> Result<Prediction> {
+        let (b, t, n, _) = query.dims4()?;
+        let r = self.dec_rnn.forward(z)?; // (B, T, 2Hd)
+        let hd = r.dim(2)?;
+        let r = r.unsqueeze(2)?.broadcast_as((b, t, n, hd))?;
+        let mut h = Tensor::cat(&[&r, query], 3)?.reshape((b * t, n, hd + 6))?;
+        for block in &self.dec {
+            h = block.forward(&h)?.relu()?;
+        }
+        let c_logit = self.dec_mask.forward(&h)?; // (B·T, N, 1)
+        let h = Tensor::cat(&[&h, &candle_nn::ops::sigmoid(&c_logit)?], 2)?;
+        let h = self.dec_block3.forward(&h)?.relu()?;
+        Ok(Prediction {
+            c_logit: c_logit.reshape((b, t, n))?,
+            y: self.dec_corr.forward(&h)?.reshape((b, t, n, 3))?,
+            d_dm: self.dec_dist.forward(&h)?.reshape((b, t, n))?,
+        })
+    }
+
+    /// Encode the noisy fields, decode on the query points.
+    pub fn forward(&self, input: &Tensor, query: &Tensor) -> Result<Prediction> {
+        self.decode(&self.encode(input)?, query)
+    }
+}

@@ -1,0 +1,498 @@
+//! Training: the official loss, Adam with L2 weight decay, cosine annealing with warm
+//! restarts, per-epoch validation, best and last checkpoints, and resumption.
+
+use std::path::Path;
+use std::time::Instant;
+
+use candle_core::{D, Device, Tensor, Var};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::Checkpoint;
+use crate::data::{Batch, FieldDataset, Sampling};
+use crate::error::{NetError, Result};
+use crate::model::Prediction;
+
+/// Settings of a run (official defaults where they exist).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Epochs (official: 400 on GRAB).
+    pub epochs: usize,
+    /// Windows per batch (official: 32).
+    pub batch_size: usize,
+    /// Peak learning rate (official: 8e-4).
+    pub lr: f64,
+    /// Floor of the cosine schedule (official: 1e-4).
+    pub lr_min: f64,
+    /// Length of each cosine cycle, epochs (official: 50).
+    pub restart_epochs: f64,
+    /// L2 weight decay inside Adam (official: 1e-6; not AdamW's decoupled decay).
+    pub weight_decay: f64,
+    /// BCE positive weight on c (official: 6).
+    pub pos_weight: f64,
+    /// Weight of the y loss (official: 20).
+    pub y_weight: f64,
+    /// Weight of the d loss (official: 5).
+    pub d_weight: f64,
+    /// Seed of sampling and augmentation.
+    pub seed: u64,
+    /// Cap on training windows per epoch (0: all).
+    pub max_windows_per_epoch: usize,
+    /// Random rotation and time reversal (on in the official training).
+    pub augment: bool,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            epochs: 400,
+            batch_size: 32,
+            lr: 8e-4,
+            lr_min: 1e-4,
+            restart_epochs: 50.0,
+            weight_decay: 1e-6,
+            pos_weight: 6.0,
+            y_weight: 20.0,
+            d_weight: 5.0,
+            seed: 0,
+            max_windows_per_epoch: 0,
+            augment: true,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The learning rate at fractional epoch `e` (PyTorch's CosineAnnealingWarmRestarts
+    /// stepped every iteration).
+    pub fn lr_at(&self, e: f64) -> f64 {
+        let t0 = self.restart_epochs.max(1e-9);
+        let phase = (e % t0) / t0;
+        self.lr_min + 0.5 * (self.lr - self.lr_min) * (1.0 + (std::f64::consts::PI * phase).cos())
+    }
+}
+
+/// The loss and its parts.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct LossParts {
+    /// Total `L_c + w_y L_y + w_d L_d`.
+    pub total: f64,
+    /// BCE on c over all query points.
+    pub c: f64,
+    /// MSE on y over ground-truth contact points.
+    pub y: f64,
+    /// Weighted MSE on d (decimetres) over ground-truth contact points.
+    pub d: f64,
+}
+
+/// Batch targets as tensors.
+#[derive(Debug, Clone)]
+pub struct BatchTensors {
+    /// `(B, T, Ne, 11)`.
+    pub input: Tensor,
+    /// `(B, T, Nq, 6)`.
+    pub query: Tensor,
+    /// `(B, T, Nq)`.
+    pub c: Tensor,
+    /// `(B, T, Nq, 3)`.
+    pub y: Tensor,
+    /// `(B, T, Nq)` metres.
+    pub d: Tensor,
+    /// `(B, T, Nq)`.
+    pub w: Tensor,
+}
+
+impl Batch {
+    /// Moves the batch onto `device`.
+    pub fn to_tensors(&self, device: &Device) -> Result<BatchTensors> {
+        let (b, t, ne, nq) = self.dims;
+        Ok(BatchTensors {
+            input: Tensor::from_slice(&self.input, (b, t, ne, 11), device)?,
+            query: Tensor::from_slice(&self.query, (b, t, nq, 6), device)?,
+            c: Tensor::from_slice(&self.c, (b, t, nq), device)?,
+            y: Tensor::from_slice(&self.y, (b, t, nq, 3), device)?,
+            d: Tensor::from_slice(&self.d, (b, t, nq), device)?,
+            w: Tensor::from_slice(&self.w, (b, t, nq), device)?,
+        })
+    }
+}
+
+/// `softplus(x) = max(x, 0) + log(1 + e^{−|x|})`, stable for large |x|.
+fn softplus(x: &Tensor) -> candle_core::Result<Tensor> {
+    x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
+}
+
+/// The official loss: BCE with logits (positive weight) on c over all query points, plus
+/// `w_y`·MSE on y and `w_d`·weighted MSE on d (decimetres) over ground-truth contacts.
+pub fn loss(
+    pred: &Prediction,
+    t: &BatchTensors,
+    config: &TrainConfig,
+) -> Result<(Tensor, LossParts)> {
+    let c = &t.c;
+    // −[pw·c·log σ(x) + (1 − c)·log(1 − σ(x))] = pw·c·softplus(−x) + (1 − c)·softplus(x)
+    let bce = ((c * config.pos_weight)? * softplus(&pred.c_logit.neg()?)?)?
+        .add(&(c.affine(-1.0, 1.0)? * softplus(&pred.c_logit)?)?)?
+        .mean_all()?;
+    let m = (c.sum_all()?.to_scalar::<f32>()? as f64).max(1.0);
+    let ly = (pred.y.broadcast_sub(&t.y)?.sqr()?.sum(D::Minus1)? * c)?
+        .sum_all()?
+        .affine(1.0 / (3.0 * m), 0.0)?;
+    let ld = ((pred.d_dm.broadcast_sub(&(&t.d * 10.0)?)?.sqr()? * &t.w)? * c)?
+        .sum_all()?
+        .affine(1.0 / m, 0.0)?;
+    let total = ((&bce + (&ly * config.y_weight)?)? + (&ld * config.d_weight)?)?;
+    let parts = LossParts {
+        total: total.to_scalar::<f32>()? as f64,
+        c: bce.to_scalar::<f32>()? as f64,
+        y: ly.to_scalar::<f32>()? as f64,
+        d: ld.to_scalar::<f32>()? as f64,
+    };
+    Ok((total, parts))
+}
+
+/// Adam with L2 weight decay added to the gradient (PyTorch `Adam(weight_decay=…)`).
+#[derive(Debug)]
+pub struct Adam {
+    vars: Vec<(String, Var)>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    step: usize,
+    weight_decay: f64,
+}
+
+impl Adam {
+    /// Over `vars` (sorted by name for a deterministic order).
+    pub fn new(mut vars: Vec<(String, Var)>, weight_decay: f64) -> Result<Adam> {
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let m = vars
+            .iter()
+            .map(|(_, v)| v.zeros_like())
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let v = m.clone();
+        Ok(Adam {
+            vars,
+            m,
+            v,
+            step: 0,
+            weight_decay,
+        })
+    }
+
+    /// One step at learning rate `lr` from the gradients of `loss`.
+    pub fn backward_step(&mut self, loss: &Tensor, lr: f64) -> Result<()> {
+        const B1: f64 = 0.9;
+        const B2: f64 = 0.999;
+        const EPS: f64 = 1e-8;
+        let grads = loss.backward()?;
+        self.step += 1;
+        let bc1 = 1.0 - B1.powi(self.step as i32);
+        let bc2 = 1.0 - B2.powi(self.step as i32);
+        for (k, (_, var)) in self.vars.iter().enumerate() {
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
+            let g = (g + (var.as_tensor() * self.weight_decay)?)?;
+            self.m[k] = ((&self.m[k] * B1)? + (&g * (1.0 - B1))?)?;
+            self.v[k] = ((&self.v[k] * B2)? + (g.sqr()? * (1.0 - B2))?)?;
+            let update = ((&self.m[k] / bc1)? / ((&self.v[k] / bc2)?.sqrt()? + EPS)?)?;
+            var.set(&(var.as_tensor() - (update * lr)?)?)?;
+        }
+        Ok(())
+    }
+
+    /// The moment estimates and step count, for resumable checkpoints.
+    pub fn state(&self) -> (usize, Vec<(String, Tensor, Tensor)>) {
+        (
+            self.step,
+            self.vars
+                .iter()
+                .zip(self.m.iter().zip(&self.v))
+                .map(|((n, _), (m, v))| (n.clone(), m.clone(), v.clone()))
+                .collect(),
+        )
+    }
+
+    /// Restores moments saved by [`Adam::state`].
+    pub fn restore(
+        &mut self,
+        step: usize,
+        moments: &std::collections::HashMap<String, Tensor>,
+    ) -> Result<()> {
+        for (k, (name, _)) in self.vars.iter().enumerate() {
+            let (m, v) = (
+                moments.get(&format!("m.{name}")),
+                moments.get(&format!("v.{name}")),
+            );
+            match (m, v) {
+                (Some(m), Some(v)) if m.dims() == self.m[k].dims() => {
+                    self.m[k] = m.clone();
+                    self.v[k] = v.clone();
+                }
+                _ => return Err(NetError::Invalid(format!("optimiser state lacks `{name}`"))),
+            }
+        }
+        self.step = step;
+        Ok(())
+    }
+}
+
+/// One epoch's record in the run log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpochLog {
+    /// Epoch (1-based).
+    pub epoch: usize,
+    /// Mean training loss.
+    pub train: LossParts,
+    /// Validation loss (no augmentation, fixed noise variant and points).
+    pub val: Option<LossParts>,
+    /// Learning rate at the end of the epoch.
+    pub lr: f64,
+    /// Training windows per second.
+    pub windows_per_s: f64,
+    /// Share of the epoch spent assembling batches (input pipeline).
+    pub input_fraction: f64,
+    /// Wall time of the epoch, seconds.
+    pub seconds: f64,
+}
+
+/// The run log (`log.json` beside the checkpoints).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunLog {
+    /// Settings.
+    pub config: TrainConfig,
+    /// Epochs so far.
+    pub epochs: Vec<EpochLog>,
+    /// Best validation loss and its epoch.
+    pub best: Option<(usize, f64)>,
+}
+
+/// Progress reports.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Progress {
+    /// Epoch (1-based).
+    pub epoch: usize,
+    /// Batch within the epoch.
+    pub batch: usize,
+    /// Batches per epoch.
+    pub batches: usize,
+    /// Running mean loss of the epoch.
+    pub loss: f64,
+    /// Windows per second so far this epoch.
+    pub windows_per_s: f64,
+}
+
+/// Mean loss of `data` without augmentation (fixed points and noise variant).
+pub fn evaluate(
+    ck: &Checkpoint,
+    data: &FieldDataset,
+    config: &TrainConfig,
+    device: &Device,
+) -> Result<LossParts> {
+    let ids: Vec<usize> = (0..data.num_windows()).collect();
+    let mut sum = LossParts::default();
+    let mut count = 0.0;
+    for chunk in ids.chunks(config.batch_size.max(1)) {
+        let batch = data.batch(
+            chunk,
+            &ck.meta.config,
+            Sampling {
+                augment: false,
+                epoch: 0,
+                seed: config.seed ^ 0xA5A5,
+            },
+        )?;
+        let t = batch.to_tensors(device)?;
+        let pred = ck.model.forward(&t.input, &t.query)?;
+        let (_, p) = loss(&pred, &t, config)?;
+        let w = chunk.len() as f64;
+        sum.total += p.total * w;
+        sum.c += p.c * w;
+        sum.y += p.y * w;
+        sum.d += p.d * w;
+        count += w;
+    }
+    let n = count.max(1.0);
+    Ok(LossParts {
+        total: sum.total / n,
+        c: sum.c / n,
+        y: sum.y / n,
+        d: sum.d / n,
+    })
+}
+
+fn save_optimiser(opt: &Adam, path: &Path) -> Result<()> {
+    let (step, state) = opt.state();
+    let mut map = std::collections::HashMap::new();
+    for (name, m, v) in state {
+        map.insert(format!("m.{name}"), m);
+        map.insert(format!("v.{name}"), v);
+    }
+    map.insert(
+        "step".to_string(),
+        Tensor::new(&[step as f32], &Device::Cpu)?,
+    );
+    let tmp = path.with_extension("tmp");
+    candle_core::safetensors::save(&map, &tmp)?;
+    std::fs::rename(&tmp, path).map_err(|e| NetError::Io {
+        path: path.display().to_string(),
+        source: e,
+    })
+}
+
+/// Trains `ck` on `train` (validating on `val`) writing into `out`: `last.*` after every
+/// epoch (weights, description, optimiser state) and `best.*` whenever the validation
+/// loss improves, plus `log.json`. With `resume`, continues from `out/last.*`.
+pub fn train(
+    ck: &mut Checkpoint,
+    train: &FieldDataset,
+    val: Option<&FieldDataset>,
+    out: &Path,
+    config: &TrainConfig,
+    resume: bool,
+    device: &Device,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<RunLog> {
+    std::fs::create_dir_all(out).map_err(|e| NetError::Io {
+        path: out.display().to_string(),
+        source: e,
+    })?;
+    let named: Vec<(String, Var)> = {
+        let data = ck
+            .vars
+            .data()
+            .lock()
+            .map_err(|_| NetError::Invalid("variable map poisoned".into()))?;
+        data.iter().map(|(k, v)| (k.clone(), v.clone())).collect()
+    };
+    let mut opt = Adam::new(named, config.weight_decay)?;
+    let mut log = RunLog {
+        config: config.clone(),
+        epochs: Vec::new(),
+        best: None,
+    };
+    let log_path = out.join("log.json");
+    if resume {
+        let last = Checkpoint::load(&out.join("last"), device)?;
+        if last.meta.config != ck.meta.config {
+            return Err(NetError::Invalid(
+                "the checkpoint to resume has another configuration".into(),
+            ));
+        }
+        ck.vars.load(out.join("last.safetensors"))?;
+        let moments = candle_core::safetensors::load(out.join("last.optim.safetensors"), device)?;
+        let step = moments
+            .get("step")
+            .map(|t| t.to_vec1::<f32>())
+            .transpose()?
+            .and_then(|v| v.first().copied())
+            .unwrap_or(0.0) as usize;
+        opt.restore(step, &moments)?;
+        let text = std::fs::read_to_string(&log_path).map_err(|e| NetError::Io {
+            path: log_path.display().to_string(),
+            source: e,
+        })?;
+        log = serde_json::from_str(&text)
+            .map_err(|e| NetError::Invalid(format!("{}: {e}", log_path.display())))?;
+        log.config = config.clone();
+    }
+    let first_epoch = log.epochs.len() + 1;
+    let mut ids: Vec<usize> = (0..train.num_windows()).collect();
+    let per_epoch = if config.max_windows_per_epoch > 0 {
+        config.max_windows_per_epoch.min(ids.len())
+    } else {
+        ids.len()
+    };
+    let batches = per_epoch.div_ceil(config.batch_size.max(1));
+    for epoch in first_epoch..=config.epochs {
+        let started = Instant::now();
+        let mut input_time = 0.0;
+        let mut rng = ChaCha8Rng::seed_from_u64(
+            config.seed ^ (epoch as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+        );
+        // The order depends on the epoch alone, so a resumed run sees the same batches.
+        ids.sort_unstable();
+        ids.shuffle(&mut rng);
+        let mut sum = LossParts::default();
+        let mut lr = config.lr;
+        for (bi, chunk) in ids[..per_epoch]
+            .chunks(config.batch_size.max(1))
+            .enumerate()
+        {
+            let t0 = Instant::now();
+            let batch = train.batch(
+                chunk,
+                &ck.meta.config,
+                Sampling {
+                    augment: config.augment,
+                    epoch,
+                    seed: config.seed,
+                },
+            )?;
+            let t = batch.to_tensors(device)?;
+            input_time += t0.elapsed().as_secs_f64();
+            let pred = ck.model.forward(&t.input, &t.query)?;
+            let (total, parts) = loss(&pred, &t, config)?;
+            if !parts.total.is_finite() {
+                return Err(NetError::Invalid(format!(
+                    "the loss became {} at epoch {epoch}, batch {bi}",
+                    parts.total
+                )));
+            }
+            lr = config.lr_at((epoch - 1) as f64 + bi as f64 / batches as f64);
+            opt.backward_step(&total, lr)?;
+            sum.total += parts.total;
+            sum.c += parts.c;
+            sum.y += parts.y;
+            sum.d += parts.d;
+            let k = (bi + 1) as f64;
+            progress(Progress {
+                epoch,
+                batch: bi + 1,
+                batches,
+                loss: sum.total / k,
+                windows_per_s: ((bi + 1) * config.batch_size) as f64
+                    / started.elapsed().as_secs_f64().max(1e-9),
+            });
+        }
+        let nb = batches.max(1) as f64;
+        let train_parts = LossParts {
+            total: sum.total / nb,
+            c: sum.c / nb,
+            y: sum.y / nb,
+            d: sum.d / nb,
+        };
+        let val_parts = match val {
+            Some(v) => Some(evaluate(ck, v, config, device)?),
+            None => None,
+        };
+        let seconds = started.elapsed().as_secs_f64();
+        log.epochs.push(EpochLog {
+            epoch,
+            train: train_parts,
+            val: val_parts,
+            lr,
+            windows_per_s: per_epoch as f64 / seconds.max(1e-9),
+            input_fraction: input_time / seconds.max(1e-9),
+            seconds,
+        });
+        let score = val_parts.map_or(train_parts.total, |v| v.total);
+        ck.meta.metrics = serde_json::json!({
+            "epoch": epoch,
+            "train_loss": train_parts,
+            "val_loss": val_parts,
+        });
+        if log.best.is_none_or(|(_, b)| score < b) {
+            log.best = Some((epoch, score));
+            ck.save(&out.join("best"))?;
+        }
+        ck.save(&out.join("last"))?;
+        save_optimiser(&opt, &out.join("last.optim.safetensors"))?;
+        let text =
+            serde_json::to_string_pretty(&log).map_err(|e| NetError::Invalid(e.to_string()))?;
+        toch_formats::write_atomic(&log_path, text.as_bytes())
+            .map_err(|e| NetError::Invalid(e.to_string()))?;
+    }
+    Ok(log)
+}

@@ -1,0 +1,259 @@
+//! The auto-encoder: sizes, learning, checkpoints, resumption and inference.
+
+mod common;
+
+use candle_core::{Device, Tensor};
+use toch_net::data::{FieldDataset, Sampling};
+use toch_net::train::{TrainConfig, evaluate, train};
+use toch_net::{Checkpoint, InferOptions, NetConfig, Stitch, denoise};
+
+fn cpu() -> Device {
+    Device::Cpu
+}
+
+#[test]
+fn parameter_counts_and_output_shapes() {
+    let paper = Checkpoint::init(
+        &NetConfig::paper(),
+        common::meta(&NetConfig::paper()),
+        0,
+        &cpu(),
+    )
+    .unwrap();
+    // The official model's count, computed by hand from model.py's layer shapes.
+    assert_eq!(paper.num_parameters(), 1_506_693);
+    let small = Checkpoint::init(
+        &NetConfig::small(),
+        common::meta(&NetConfig::small()),
+        0,
+        &cpu(),
+    )
+    .unwrap();
+    assert!(
+        small.num_parameters() < paper.num_parameters() / 3,
+        "{}",
+        small.num_parameters()
+    );
+    let tiny = Checkpoint::init(
+        &NetConfig::tiny(),
+        common::meta(&NetConfig::tiny()),
+        0,
+        &cpu(),
+    )
+    .unwrap();
+    let x = Tensor::zeros((2, 30, 50, 11), candle_core::DType::F32, &cpu()).unwrap();
+    let q = Tensor::zeros((2, 30, 40, 6), candle_core::DType::F32, &cpu()).unwrap();
+    let z = tiny.model.encode(&x).unwrap();
+    assert_eq!(z.dims(), &[2, 30, 16]);
+    let p = tiny.model.decode(&z, &q).unwrap();
+    assert_eq!(p.c_logit.dims(), &[2, 30, 40]);
+    assert_eq!(p.y.dims(), &[2, 30, 40, 3]);
+    assert_eq!(p.d_dm.dims(), &[2, 30, 40]);
+}
+
+#[test]
+fn initialisation_is_deterministic_in_the_seed() {
+    let c = NetConfig::tiny();
+    let a = Checkpoint::init(&c, common::meta(&c), 5, &cpu()).unwrap();
+    let b = Checkpoint::init(&c, common::meta(&c), 5, &cpu()).unwrap();
+    let d = Checkpoint::init(&c, common::meta(&c), 6, &cpu()).unwrap();
+    let x = Tensor::ones((1, 30, 20, 11), candle_core::DType::F32, &cpu()).unwrap();
+    let q = Tensor::ones((1, 30, 20, 6), candle_core::DType::F32, &cpu()).unwrap();
+    let out = |k: &Checkpoint| {
+        k.model
+            .forward(&x, &q)
+            .unwrap()
+            .y
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    assert!(out(&a) == out(&b), "same seed differs");
+    assert!(out(&a) != out(&d), "seed ignored");
+}
+
+fn tiny_run(epochs: usize) -> TrainConfig {
+    TrainConfig {
+        epochs,
+        batch_size: 2,
+        lr: 3e-3,
+        lr_min: 3e-3,
+        restart_epochs: 1e9,
+        seed: 1,
+        augment: false,
+        ..TrainConfig::default()
+    }
+}
+
+#[test]
+fn a_tiny_model_overfits_a_few_windows() {
+    let dir = tempfile::tempdir().unwrap();
+    common::dataset(dir.path(), 300, 1, 45);
+    let data = FieldDataset::open(dir.path(), "train").unwrap();
+    assert_eq!(data.num_windows(), 2);
+    let config = NetConfig::tiny();
+    let mut ck = Checkpoint::init(&config, common::meta(&config), 0, &cpu()).unwrap();
+    let epochs = 300;
+    let run = tiny_run(epochs);
+    let before = evaluate(&ck, &data, &run, &cpu()).unwrap();
+    let log = train(
+        &mut ck,
+        &data,
+        None,
+        &dir.path().join("run"),
+        &run,
+        false,
+        &cpu(),
+        &mut |_| {},
+    )
+    .unwrap();
+    let after = evaluate(&ck, &data, &run, &cpu()).unwrap();
+    assert!(after.total * 10.0 < before.total, "{before:?} -> {after:?}");
+    assert_eq!(log.epochs.len(), epochs);
+    for f in [
+        "best.safetensors",
+        "best.json",
+        "last.safetensors",
+        "last.json",
+        "last.optim.safetensors",
+        "log.json",
+    ] {
+        assert!(dir.path().join("run").join(f).is_file(), "{f}");
+    }
+}
+
+#[test]
+fn save_load_round_trip_and_resume_are_exact() {
+    let dir = tempfile::tempdir().unwrap();
+    common::dataset(dir.path(), 200, 2, 30);
+    let data = FieldDataset::open(dir.path(), "train").unwrap();
+    let config = NetConfig::tiny();
+    // Four epochs straight…
+    let mut a = Checkpoint::init(&config, common::meta(&config), 3, &cpu()).unwrap();
+    train(
+        &mut a,
+        &data,
+        None,
+        &dir.path().join("a"),
+        &tiny_run(4),
+        false,
+        &cpu(),
+        &mut |_| {},
+    )
+    .unwrap();
+    // …equal two epochs, then two more resumed from the saved state.
+    let mut b = Checkpoint::init(&config, common::meta(&config), 3, &cpu()).unwrap();
+    train(
+        &mut b,
+        &data,
+        None,
+        &dir.path().join("b"),
+        &tiny_run(2),
+        false,
+        &cpu(),
+        &mut |_| {},
+    )
+    .unwrap();
+    let mut b2 = Checkpoint::init(&config, common::meta(&config), 99, &cpu()).unwrap();
+    let log = train(
+        &mut b2,
+        &data,
+        None,
+        &dir.path().join("b"),
+        &tiny_run(4),
+        true,
+        &cpu(),
+        &mut |_| {},
+    )
+    .unwrap();
+    assert_eq!(log.epochs.len(), 4);
+    let batch = data
+        .batch(
+            &[0, 1],
+            &config,
+            Sampling {
+                augment: false,
+                epoch: 0,
+                seed: 0,
+            },
+        )
+        .unwrap();
+    let t = batch.to_tensors(&cpu()).unwrap();
+    let out = |k: &Checkpoint| {
+        k.model
+            .forward(&t.input, &t.query)
+            .unwrap()
+            .c_logit
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    assert!(out(&a) == out(&b2), "resumed run differs");
+    // Save → load gives identical outputs.
+    let loaded = Checkpoint::load(&dir.path().join("a/last.json"), &cpu()).unwrap();
+    assert!(out(&a) == out(&loaded), "loaded checkpoint differs");
+}
+
+#[test]
+fn checkpoints_for_another_model_or_hand_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = NetConfig::tiny();
+    let ck = Checkpoint::init(&config, common::meta(&config), 0, &cpu()).unwrap();
+    let path = dir.path().join("m");
+    ck.save(&path).unwrap();
+    // A description claiming other widths.
+    let json = dir.path().join("m.json");
+    let text = std::fs::read_to_string(&json)
+        .unwrap()
+        .replace("\"encoder_gru\": 32", "\"encoder_gru\": 64");
+    std::fs::write(&json, text).unwrap();
+    let e = Checkpoint::load(&path, &cpu()).unwrap_err().to_string();
+    assert!(e.contains("m.safetensors") && e.contains("tiny"), "{e}");
+    // Missing and corrupt files.
+    let e = Checkpoint::load(&dir.path().join("nothing"), &cpu())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("nothing.json"), "{e}");
+    std::fs::write(dir.path().join("bad.json"), "{").unwrap();
+    assert!(
+        Checkpoint::load(&dir.path().join("bad"), &cpu())
+            .unwrap_err()
+            .to_string()
+            .contains("bad.json")
+    );
+    // A field from another canonical space (another hand model).
+    let mut f = common::field(&common::points(50), 10, 0.0, 0.0);
+    f.space.scale = 3.0;
+    let e = denoise(&ck, &f, &InferOptions::default(), &cpu())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("canonical space"), "{e}");
+}
+
+#[test]
+fn inference_on_short_and_long_sequences() {
+    let config = NetConfig::tiny();
+    let ck = Checkpoint::init(&config, common::meta(&config), 0, &cpu()).unwrap();
+    let pts = common::points(120);
+    for frames in [7, 95] {
+        let f = common::field(&pts, frames, 0.3, 0.002);
+        for stitch in [Stitch::Blend, Stitch::Owner] {
+            let opts = InferOptions {
+                stitch,
+                threshold: 0.0,
+                ..InferOptions::default()
+            };
+            let out = denoise(&ck, &f, &opts, &cpu()).unwrap();
+            assert_eq!(out.num_frames(), frames);
+            assert_eq!(out.num_points(), 120);
+            assert!(out.d.iter().flatten().all(|d| d.is_finite() && *d <= 0.1));
+            assert!(out.y.iter().flatten().all(|y| y.is_finite()));
+            // Deterministic.
+            assert_eq!(out, denoise(&ck, &f, &opts, &cpu()).unwrap());
+        }
+    }
+    let empty = common::field(&pts, 0, 0.0, 0.0);
+    assert!(denoise(&ck, &empty, &InferOptions::default(), &cpu()).is_err());
+}
