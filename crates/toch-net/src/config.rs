@@ -48,7 +48,7 @@ impl NetConfig {
         }
     }
 
-    /// Half the widths, a quarter of the points: trainable on two CPU cores in about an
+    /// Half the widths, an eighth of the points: trainable on two CPU cores in about an
     /// hour.
     pub fn small() -> NetConfig {
         NetConfig {
@@ -59,8 +59,8 @@ impl NetConfig {
             decoder_gru: 64,
             decoder_widths: [64, 32, 16],
             head_width: 16,
-            input_points: 500,
-            query_points: 500,
+            input_points: 256,
+            query_points: 256,
             ..NetConfig::paper()
         }
     }

@@ -5,7 +5,7 @@
 //! frame, C channels; per-point layers are matmuls over the flattened `(F·N, C)` rows,
 //! which is what a 1×1 `Conv1d` over T·N points computes.
 
-use candle_core::{D, Module, Result, Tensor};
+use candle_core::{Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
 
 /// A shared per-point affine map (a 1×1 convolution).
@@ -27,7 +27,11 @@ impl PointLinear {
         let dims = x.dims().to_vec();
         let c = dims[dims.len() - 1];
         let rows = x.elem_count() / c.max(1);
-        let y = self.inner.forward(&x.reshape((rows, c))?)?;
+        let w = self.inner.weight();
+        let mut y = x.reshape((rows, c))?.matmul(&w.t()?)?;
+        if let Some(b) = self.inner.bias() {
+            y = crate::fused::add_bias(&y, b)?;
+        }
         let mut out = dims;
         let last = out.len() - 1;
         out[last] = y.dim(1)?;
@@ -38,23 +42,25 @@ impl PointLinear {
 /// TOCH's LayerNorm: per element, across channels (the last dimension),
 /// `(x − mean) / sqrt(var + 1e−5)` with the *unbiased* variance and no affine parameters.
 pub fn channel_layer_norm(x: &Tensor) -> Result<Tensor> {
-    let c = x.dim(D::Minus1)?;
-    let mean = x.mean_keepdim(D::Minus1)?;
-    let centred = x.broadcast_sub(&mean)?;
-    let var = (centred.sqr()?.sum_keepdim(D::Minus1)? / (c.max(2) - 1) as f64)?;
-    centred.broadcast_div(&(var + 1e-5)?.sqrt()?)
+    crate::fused::channel_norm(x)
 }
 
 /// `STPointNetBlock(in, [a, a, a], global)`: a per-frame PointNet.
 ///
 /// `l = ReLU(W0 x)`, `m = ReLU(W1 l)`, `g = max_N(W2 m)`. Global blocks return `LN(g)`
 /// (one vector per frame); the others return `LN(h + W3 h)` with `h = [g broadcast, l]`.
+///
+/// Concatenations along channels are never materialised (they dominate the time on a
+/// CPU): `W3 h + h = l (W3_l + E_l)ᵀ + broadcast(g (W3_g + E_g)ᵀ) + b3`, with `E` the
+/// identity embeddings of the two halves, and inputs given in parts (per-frame features
+/// broadcast over the points, per-point features) go through column blocks of `W0`.
 #[derive(Debug, Clone)]
 pub struct PointNetBlock {
     w0: PointLinear,
     w1: PointLinear,
     w2: PointLinear,
     w3: Option<PointLinear>,
+    width: usize,
 }
 
 impl PointNetBlock {
@@ -69,20 +75,76 @@ impl PointNetBlock {
             } else {
                 Some(PointLinear::new(2 * a, 2 * a, vb.pp("w3"))?)
             },
+            width: a,
         })
     }
 
     /// `(F, N, in)` → `(F, N, 2a)`, or `(F, a)` for a global block.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let l = self.w0.forward(x)?.relu()?;
+        self.forward_parts(None, &[x])
+    }
+
+    /// The block on the channel concatenation `[frame broadcast over N, points…]`:
+    /// `frame` is `(F, c_f)`, each of `points` `(F, N, c_i)`.
+    pub fn forward_parts(&self, frame: Option<&Tensor>, points: &[&Tensor]) -> Result<Tensor> {
+        let w = self.w0.inner.weight();
+        let mut col = 0;
+        let mut frame_term = None;
+        if let Some(fr) = frame {
+            let c = fr.dim(1)?;
+            frame_term = Some(fr.matmul(&w.narrow(1, col, c)?.t()?)?);
+            col += c;
+        }
+        let mut acc: Option<Tensor> = None;
+        for p in points {
+            let (f, n, c) = p.dims3()?;
+            let part = p
+                .reshape((f * n, c))?
+                .matmul(&w.narrow(1, col, c)?.t()?)?
+                .reshape((f, n, self.width))?;
+            col += c;
+            acc = Some(match acc {
+                None => part,
+                Some(a) => (a + part)?,
+            });
+        }
+        let mut y = acc.ok_or_else(|| candle_core::Error::Msg("no point features".into()))?;
+        let mut frame_bias = frame_term;
+        if let Some(b) = self.w0.inner.bias() {
+            frame_bias = Some(match frame_bias {
+                Some(ft) => ft.broadcast_add(b)?,
+                None => b.unsqueeze(0)?.broadcast_as((y.dim(0)?, self.width))?.contiguous()?,
+            });
+        }
+        if let Some(fb) = frame_bias {
+            y = crate::fused::add_over_points(&y, &fb)?;
+        }
+        let l = y.relu()?;
         let m = self.w1.forward(&l)?.relu()?;
-        let g = self.w2.forward(&m)?.max(1)?;
+        let g = crate::fused::max_over_points(&self.w2.forward(&m)?)?;
         match &self.w3 {
             None => channel_layer_norm(&g),
             Some(w3) => {
-                let (f, n, a) = l.dims3()?;
-                let h = Tensor::cat(&[&g.unsqueeze(1)?.broadcast_as((f, n, a))?, &l], 2)?;
-                channel_layer_norm(&(&h + w3.forward(&h)?)?)
+                let a = self.width;
+                let (f, n, _) = l.dims3()?;
+                let dev = l.device();
+                let eye = Tensor::eye(a, l.dtype(), dev)?;
+                let zero = Tensor::zeros((a, a), l.dtype(), dev)?;
+                let w3w = w3.inner.weight();
+                let e_g = Tensor::cat(&[&eye, &zero], 0)?;
+                let e_l = Tensor::cat(&[&zero, &eye], 0)?;
+                let wg = (w3w.narrow(1, 0, a)? + e_g)?;
+                let wl = (w3w.narrow(1, a, a)? + e_l)?;
+                let mut z = l
+                    .reshape((f * n, a))?
+                    .matmul(&wl.t()?)?
+                    .reshape((f, n, 2 * a))?;
+                let mut gt = g.matmul(&wg.t()?)?;
+                if let Some(b) = w3.inner.bias() {
+                    gt = gt.broadcast_add(b)?;
+                }
+                z = crate::fused::add_over_points(&z, &gt)?;
+                channel_layer_norm(&z)
             }
         }
     }

@@ -17,6 +17,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod data;
 mod error;
+mod fused;
 pub mod infer;
 pub mod layers;
 mod model;

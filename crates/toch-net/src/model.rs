@@ -93,14 +93,16 @@ impl TemporalPointAE {
         let (b, t, n, _) = query.dims4()?;
         let r = self.dec_rnn.forward(z)?; // (B, T, 2Hd)
         let hd = r.dim(2)?;
-        let r = r.unsqueeze(2)?.broadcast_as((b, t, n, hd))?;
-        let mut h = Tensor::cat(&[&r, query], 3)?.reshape((b * t, n, hd + 6))?;
-        for block in &self.dec {
+        // [GRU state broadcast to every point | query position and normal]
+        let q = query.reshape((b * t, n, 6))?;
+        let mut h = self.dec[0].forward_parts(Some(&r.reshape((b * t, hd))?), &[&q])?.relu()?;
+        for block in &self.dec[1..] {
             h = block.forward(&h)?.relu()?;
         }
         let c_logit = self.dec_mask.forward(&h)?; // (B·T, N, 1)
-        let h = Tensor::cat(&[&h, &candle_nn::ops::sigmoid(&c_logit)?], 2)?;
-        let h = self.dec_block3.forward(&h)?.relu()?;
+        // The y and d heads see the contact probability: [h | σ(c)].
+        let p = candle_nn::ops::sigmoid(&c_logit)?;
+        let h = self.dec_block3.forward_parts(None, &[&h, &p])?.relu()?;
         Ok(Prediction {
             c_logit: c_logit.reshape((b, t, n))?,
             y: self.dec_corr.forward(&h)?.reshape((b, t, n, 3))?,
