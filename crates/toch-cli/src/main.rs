@@ -5,11 +5,16 @@
 
 mod common;
 mod dataset;
+mod demo;
+mod eval;
+mod export;
 mod field;
 mod fit;
 mod inspect;
 mod mano;
 mod perturb;
+mod plot;
+mod refine;
 mod synth;
 mod train;
 
@@ -41,6 +46,16 @@ enum Command {
     Dataset(dataset::Args),
     /// Train the denoising auto-encoder on dataset shards.
     Train(train::Args),
+    /// Refine a noisy sequence: fields, auto-encoder, hand fitting.
+    Refine(refine::Args),
+    /// Grasp transfer: decode a sequence's fields on another object and fit the hand.
+    Transfer(refine::TransferArgs),
+    /// Metrics of a predicted sequence against the ground truth.
+    Eval(eval::Args),
+    /// Export a sequence as an animated glTF (.glb) or PLY meshes per frame.
+    Export(export::Args),
+    /// Synthesise, perturb, refine and evaluate a sequence: the whole job, no arguments.
+    Demo(demo::Args),
     /// Evaluate a hand model (MANO or the built-in hand) on parameters from an .npz.
     Mano(mano::Args),
 }
@@ -56,6 +71,11 @@ fn main() -> ExitCode {
         Command::Perturb(args) => perturb::run(&args),
         Command::Dataset(args) => dataset::run(&args),
         Command::Train(args) => train::run(&args),
+        Command::Refine(args) => refine::run(&args),
+        Command::Transfer(args) => refine::transfer(&args),
+        Command::Eval(args) => eval::run(&args),
+        Command::Export(args) => export::run(&args),
+        Command::Demo(args) => demo::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -61,7 +61,10 @@ pub fn run(args: &Args) -> Result<()> {
     let loading = std::time::Instant::now();
     let train_set = FieldDataset::open(&args.data, "train")?;
     let val_set = FieldDataset::open(&args.data, "val").ok();
-    eprintln!("loaded the dataset in {:.1} s", loading.elapsed().as_secs_f64());
+    eprintln!(
+        "loaded the dataset in {:.1} s",
+        loading.elapsed().as_secs_f64()
+    );
     let m = &train_set.manifest;
     let run = TrainConfig {
         epochs: args.epochs,

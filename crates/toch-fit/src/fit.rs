@@ -133,12 +133,13 @@ pub fn fit_window(
             corrs.len()
         )));
     }
-    let objective = Objective {
+    let mut objective = Objective {
         model,
         faces: &template.faces,
         correspondences: corrs,
         weights: config.weights,
         pose: config.pose,
+        anchor: None,
     };
     let (s, fl) = (model.num_betas(), objective.frame_len());
     if let PoseParam::Pca(k) = config.pose
@@ -151,33 +152,16 @@ pub fn fit_window(
     }
     let mut x = vec![0.0; objective.len()];
     match config.init {
-        Init::Input => {
-            if let Some(p0) = init.first() {
-                for (b, v) in x[..s].iter_mut().zip(&p0.betas) {
-                    *b = *v;
-                }
-            }
-            for (t, p) in init.iter().enumerate() {
-                let o = s + t * fl;
-                x[o..o + 3].copy_from_slice(&p.global_orient.to_array());
-                x[o + 3..o + 6].copy_from_slice(&p.transl.to_array());
-                let aa = model.articulated_pose(&HandParams {
-                    mean: PoseMean::Flat,
-                    ..p.clone()
-                })?;
-                let pose = match config.pose {
-                    PoseParam::AxisAngle => aa,
-                    PoseParam::Pca(k) => pca_project(model, &aa, k),
-                };
-                x[o + 6..o + fl].copy_from_slice(&pose);
-            }
-        }
+        Init::Input => x = input_vector(model, init, config.pose, s, fl)?,
         Init::Random { seed } => {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             for v in x.iter_mut() {
                 *v = StandardNormal.sample(&mut rng);
             }
         }
+    }
+    if config.weights.input_transl > 0.0 || config.weights.input_pose > 0.0 {
+        objective = objective.with_anchor(input_vector(model, init, config.pose, s, fl)?);
     }
     let n_corr = corrs.iter().map(Vec::len).sum();
     // Stage 1: orientation and translation of every frame.
@@ -230,6 +214,37 @@ fn pca_project(model: &HandModel, aa: &[f64], k: usize) -> Vec<f64> {
 }
 
 /// The rest position of joint 0 for shape `betas` (the point the root rotates about).
+/// The input parameters in the objective's layout.
+fn input_vector(
+    model: &HandModel,
+    init: &[HandParams],
+    pose: PoseParam,
+    s: usize,
+    fl: usize,
+) -> Result<Vec<f64>> {
+    let mut x = vec![0.0; s + init.len() * fl];
+    if let Some(p0) = init.first() {
+        for (b, v) in x[..s].iter_mut().zip(&p0.betas) {
+            *b = *v;
+        }
+    }
+    for (t, p) in init.iter().enumerate() {
+        let o = s + t * fl;
+        x[o..o + 3].copy_from_slice(&p.global_orient.to_array());
+        x[o + 3..o + 6].copy_from_slice(&p.transl.to_array());
+        let aa = model.articulated_pose(&HandParams {
+            mean: PoseMean::Flat,
+            ..p.clone()
+        })?;
+        let q = match pose {
+            PoseParam::AxisAngle => aa,
+            PoseParam::Pca(k) => pca_project(model, &aa, k),
+        };
+        x[o + 6..o + fl].copy_from_slice(&q);
+    }
+    Ok(x)
+}
+
 /// Fits `model` to `field` for the whole sequence `init` (world parameters, any side),
 /// returning the fitted sequence (with `hand_verts` and `hand_joints`) and the report.
 ///

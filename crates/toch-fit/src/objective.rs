@@ -21,6 +21,12 @@ pub struct FitWeights {
     pub shape: f64,
     /// Pose prior (official 0.0001).
     pub pose: f64,
+    /// Data term to the input translation (mean of squared metres; not in the official
+    /// code; 0 = off).
+    pub input_transl: f64,
+    /// Data term to the input root orientation and articulation (mean of squared radians;
+    /// not in the official code; 0 = off).
+    pub input_pose: f64,
 }
 
 impl Default for FitWeights {
@@ -31,6 +37,8 @@ impl Default for FitWeights {
             joint_accel: 1.0,
             shape: 0.001,
             pose: 1e-4,
+            input_transl: 0.0,
+            input_pose: 0.0,
         }
     }
 }
@@ -63,6 +71,8 @@ pub struct Objective<'a> {
     pub(crate) correspondences: &'a [Vec<Correspondence>],
     pub(crate) weights: FitWeights,
     pub(crate) pose: PoseParam,
+    /// The input parameters the data terms pull toward (same layout as `x`).
+    pub(crate) anchor: Option<Vec<f64>>,
 }
 
 /// Per-element factors of the mean-normalised terms.
@@ -72,6 +82,8 @@ struct TermScales {
     shape: f64,
     pose: f64,
     velocity: f64,
+    input_transl: f64,
+    input_pose: f64,
 }
 
 /// Cost and gradient at a point.
@@ -101,7 +113,14 @@ impl<'a> Objective<'a> {
             correspondences,
             weights,
             pose,
+            anchor: None,
         }
+    }
+
+    /// Pulls the parameters toward `x0` (the input) with the `input_*` weights.
+    pub fn with_anchor(mut self, x0: Vec<f64>) -> Self {
+        self.anchor = Some(x0);
+        self
     }
 
     pub(crate) fn frames(&self) -> usize {
@@ -131,6 +150,16 @@ impl<'a> Objective<'a> {
             shape: per(w.shape, s),
             pose: per(w.pose, nt * np),
             velocity: per(w.pose_velocity, nt.saturating_sub(1) * np),
+            input_transl: if self.anchor.is_some() {
+                per(w.input_transl, 3 * nt)
+            } else {
+                0.0
+            },
+            input_pose: if self.anchor.is_some() {
+                per(w.input_pose, nt * (3 + np))
+            } else {
+                0.0
+            },
         }
     }
 
@@ -221,6 +250,19 @@ impl<'a> Objective<'a> {
         }
         for d in diag[..s].iter_mut() {
             *d += 2.0 * sc.shape;
+        }
+        if self.anchor.is_some() {
+            for t in 0..nt {
+                let o = s + t * fl;
+                for k in 0..fl {
+                    diag[o + k] += 2.0
+                        * if (3..6).contains(&k) {
+                            sc.input_transl
+                        } else {
+                            sc.input_pose
+                        };
+                }
+            }
         }
         diag
     }
@@ -344,11 +386,28 @@ impl<'a> Objective<'a> {
                 }
             }
         }
+        let mut cost_input = 0.0;
+        if let Some(x0) = &self.anchor {
+            for t in 0..nt {
+                let o = s + t * fl;
+                for k in 0..fl {
+                    let w = if (3..6).contains(&k) {
+                        sc.input_transl
+                    } else {
+                        sc.input_pose
+                    };
+                    let r = x[o + k] - x0[o + k];
+                    cost_input += w * r * r;
+                    grad[o + k] += 2.0 * w * r;
+                }
+            }
+        }
         let cost = sc.corr * cost_corr_sq
             + sc.accel * cost_acc
             + sc.shape * cost_shape
             + sc.pose * cost_pose
-            + sc.velocity * cost_vel;
+            + sc.velocity * cost_vel
+            + cost_input;
         Evaluation {
             cost,
             gradient: grad,

@@ -24,12 +24,27 @@ fn objective_gradient_matches_finite_differences() {
     let template = CanonicalTemplate::new(&model).unwrap();
     let corrs = correspondences(&field, &template);
     assert!(corrs.iter().all(|c| c.len() > 30));
-    for pose in [PoseParam::AxisAngle, PoseParam::Pca(12)] {
-        let obj = Objective::new(&model, &template.faces, &corrs, FitWeights::default(), pose);
+    // Official terms, then with the optional data terms pulling toward an input.
+    let with_input = FitWeights {
+        input_transl: 3.0,
+        input_pose: 0.5,
+        ..FitWeights::default()
+    };
+    for (pose, weights) in [
+        (PoseParam::AxisAngle, FitWeights::default()),
+        (PoseParam::Pca(12), FitWeights::default()),
+        (PoseParam::AxisAngle, with_input),
+    ] {
+        let obj = Objective::new(&model, &template.faces, &corrs, weights, pose);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let x: Vec<f64> = (0..obj.len())
             .map(|_| rng.random_range(-0.3..0.3))
             .collect();
+        let obj = if weights.input_pose > 0.0 {
+            obj.with_anchor(x.iter().map(|v| v * 0.5 + 0.01).collect())
+        } else {
+            obj
+        };
         let g = obj.evaluate(&x).gradient;
         let h = 1e-5;
         for k in (0..x.len()).step_by(7) {

@@ -30,7 +30,9 @@ fn inference(c: &mut Criterion) {
         let ck = checkpoint(&config);
         let x = random(&[1, 30, 2000, 11]);
         let q = random(&[1, 30, 2000, 6]);
-        g.bench_function(&config.name, |b| b.iter(|| ck.model.forward(&x, &q).unwrap()));
+        g.bench_function(&config.name, |b| {
+            b.iter(|| ck.model.forward(&x, &q).unwrap())
+        });
     }
     g.finish();
 }
@@ -44,15 +46,29 @@ fn training(c: &mut Criterion) {
     let batch = BatchTensors {
         input: random(&[b, t, ne, 11]),
         query: random(&[b, t, nq, 6]),
-        c: Tensor::rand(0f32, 1f32, (b, t, nq), &Device::Cpu).unwrap().ge(0.8).unwrap().to_dtype(DType::F32).unwrap(),
+        c: Tensor::rand(0f32, 1f32, (b, t, nq), &Device::Cpu)
+            .unwrap()
+            .ge(0.8)
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap(),
         y: random(&[b, t, nq, 3]),
         d: random(&[b, t, nq]),
         w: Tensor::ones((b, t, nq), DType::F32, &Device::Cpu).unwrap(),
     };
-    let vars: Vec<_> = ck.vars.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    let vars: Vec<_> = ck
+        .vars
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
     let mut opt = Adam::new(vars, 1e-6).unwrap();
     let run = TrainConfig::default();
-    g.bench_function("small_forward", |bch| bch.iter(|| ck.model.forward(&batch.input, &batch.query).unwrap()));
+    g.bench_function("small_forward", |bch| {
+        bch.iter(|| ck.model.forward(&batch.input, &batch.query).unwrap())
+    });
     g.bench_function("small_step", |bch| {
         bch.iter(|| {
             let pred = ck.model.forward(&batch.input, &batch.query).unwrap();

@@ -142,6 +142,51 @@ impl Checkpoint {
         })
     }
 
+    /// A checkpoint from its two files' contents (`name` is used in errors).
+    pub fn from_bytes(
+        json: &str,
+        weights: &[u8],
+        name: &str,
+        device: &Device,
+    ) -> Result<Checkpoint> {
+        let bad = |m: String| NetError::Checkpoint {
+            path: name.to_string(),
+            message: m,
+        };
+        let meta: CheckpointMeta = serde_json::from_str(json)
+            .map_err(|e| bad(format!("not a checkpoint description: {e}")))?;
+        if meta.format != CHECKPOINT_FORMAT {
+            return Err(bad(format!(
+                "format `{}`, this build reads `{CHECKPOINT_FORMAT}`",
+                meta.format
+            )));
+        }
+        let ck = Checkpoint::init(&meta.config.clone(), meta, 0, device)?;
+        let stored = candle_core::safetensors::load_buffer(weights, device)
+            .map_err(|e| bad(e.to_string()))?;
+        let data = ck
+            .vars
+            .data()
+            .lock()
+            .map_err(|_| NetError::Invalid("variable map poisoned".into()))?;
+        if stored.len() != data.len() {
+            return Err(bad(format!(
+                "{} tensors, the `{}` configuration has {}",
+                stored.len(),
+                ck.meta.config.name,
+                data.len()
+            )));
+        }
+        for (k, v) in data.iter() {
+            let t = stored
+                .get(k)
+                .ok_or_else(|| bad(format!("no tensor `{k}`")))?;
+            v.set(t).map_err(|e| bad(format!("`{k}`: {e}")))?;
+        }
+        drop(data);
+        Ok(ck)
+    }
+
     /// Loads a checkpoint (either file or the stem) onto `device`. Fails with the file
     /// named when it is missing, of another format, or its weights do not fit its
     /// configuration.

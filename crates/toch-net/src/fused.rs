@@ -30,21 +30,26 @@ impl CustomOp1 for ChannelNorm {
         let x = f32_slice(s, l)?;
         let c = *l.dims().last().unwrap_or(&1);
         let mut out = vec![0f32; x.len()];
-        out.par_chunks_mut(c * 64).zip(x.par_chunks(c * 64)).for_each(|(o, xi)| {
-            for (orow, xrow) in o.chunks_mut(c).zip(xi.chunks(c)) {
-                let mean = xrow.iter().sum::<f32>() / c as f32;
-                let var = xrow.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / (c.max(2) - 1) as f32;
-                let inv = 1.0 / (var + EPS).sqrt();
-                for (ov, xv) in orow.iter_mut().zip(xrow) {
-                    *ov = (xv - mean) * inv;
+        out.par_chunks_mut(c * 64)
+            .zip(x.par_chunks(c * 64))
+            .for_each(|(o, xi)| {
+                for (orow, xrow) in o.chunks_mut(c).zip(xi.chunks(c)) {
+                    let mean = xrow.iter().sum::<f32>() / c as f32;
+                    let var = xrow.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>()
+                        / (c.max(2) - 1) as f32;
+                    let inv = 1.0 / (var + EPS).sqrt();
+                    for (ov, xv) in orow.iter_mut().zip(xrow) {
+                        *ov = (xv - mean) * inv;
+                    }
                 }
-            }
-        });
+            });
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(arg.apply_op2_no_bwd(&grad.contiguous()?, &ChannelNormGrad)?))
+        Ok(Some(
+            arg.apply_op2_no_bwd(&grad.contiguous()?, &ChannelNormGrad)?,
+        ))
     }
 }
 
@@ -56,7 +61,13 @@ impl CustomOp2 for ChannelNormGrad {
         "toch-channel-norm-grad"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(s1, l1)?;
         let g = f32_slice(s2, l2)?;
         let c = *l1.dims().last().unwrap_or(&1);
@@ -66,10 +77,15 @@ impl CustomOp2 for ChannelNormGrad {
             .for_each(|(o, (xi, gi))| {
                 for ((orow, xrow), grow) in o.chunks_mut(c).zip(xi.chunks(c)).zip(gi.chunks(c)) {
                     let mean = xrow.iter().sum::<f32>() / c as f32;
-                    let var = xrow.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / (c.max(2) - 1) as f32;
+                    let var = xrow.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>()
+                        / (c.max(2) - 1) as f32;
                     let inv = 1.0 / (var + EPS).sqrt();
                     let gmean = grow.iter().sum::<f32>() / c as f32;
-                    let gy = xrow.iter().zip(grow).map(|(xv, gv)| (xv - mean) * inv * gv).sum::<f32>();
+                    let gy = xrow
+                        .iter()
+                        .zip(grow)
+                        .map(|(xv, gv)| (xv - mean) * inv * gv)
+                        .sum::<f32>();
                     let k = gy / (c.max(2) - 1) as f32;
                     for ((ov, xv), gv) in orow.iter_mut().zip(xrow).zip(grow) {
                         *ov = inv * (gv - gmean - (xv - mean) * inv * k);
@@ -107,7 +123,10 @@ impl CustomOp1 for MaxOverPoints {
     }
 
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(arg.apply_op2_no_bwd(&grad.contiguous()?, &MaxOverPointsGrad)?))
+        Ok(Some(arg.apply_op2_no_bwd(
+            &grad.contiguous()?,
+            &MaxOverPointsGrad,
+        )?))
     }
 }
 
@@ -119,7 +138,13 @@ impl CustomOp2 for MaxOverPointsGrad {
         "toch-max-over-points-grad"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(s1, l1)?;
         let g = f32_slice(s2, l2)?;
         let &[_, n, c] = l1.dims() else {
@@ -150,7 +175,13 @@ impl CustomOp2 for AddOverPoints {
         "toch-add-over-points"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(s1, l1)?;
         let v = f32_slice(s2, l2)?;
         let &[_, n, c] = l1.dims() else {
@@ -173,7 +204,13 @@ impl CustomOp2 for AddOverPoints {
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
-    fn bwd(&self, _x: &Tensor, v: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        v: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let g = grad.contiguous()?;
         let gv = g.apply_op1_no_bwd(&SumOverPoints)?.reshape(v.shape())?;
         Ok((Some(g), Some(gv)))
@@ -276,15 +313,30 @@ mod tests {
             let mean = x.mean_keepdim(2).unwrap();
             let cen = x.broadcast_sub(&mean).unwrap();
             let var = (cen.sqr().unwrap().sum_keepdim(2).unwrap() / (c - 1.0)).unwrap();
-            cen.broadcast_div(&(var + 1e-5).unwrap().sqrt().unwrap()).unwrap()
+            cen.broadcast_div(&(var + 1e-5).unwrap().sqrt().unwrap())
+                .unwrap()
         };
         let a = channel_norm(x.as_tensor()).unwrap();
         let b = composed(x.as_tensor());
-        let diff = (a.clone() - b.clone()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let diff = (a.clone() - b.clone())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(diff < 1e-5, "{diff}");
         let ga = (a * &w).unwrap().sum_all().unwrap().backward().unwrap();
         let gb = (b * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        let d = (ga.get(x.as_tensor()).unwrap() - gb.get(x.as_tensor()).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let d = (ga.get(x.as_tensor()).unwrap() - gb.get(x.as_tensor()).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(d < 1e-4, "{d}");
         let m = max_over_points(x.as_tensor()).unwrap();
         let m2 = x.as_tensor().max(1).unwrap();
@@ -292,16 +344,33 @@ mod tests {
         let w2 = Tensor::randn(0f32, 1f32, (3, 5), &dev).unwrap();
         let ga = (m * &w2).unwrap().sum_all().unwrap().backward().unwrap();
         let gb = (m2 * &w2).unwrap().sum_all().unwrap().backward().unwrap();
-        let d = (ga.get(x.as_tensor()).unwrap() - gb.get(x.as_tensor()).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let d = (ga.get(x.as_tensor()).unwrap() - gb.get(x.as_tensor()).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(d < 1e-6, "{d}");
         let v = Var::from_tensor(&Tensor::randn(0f32, 1f32, (3, 5), &dev).unwrap()).unwrap();
         let a = add_over_points(x.as_tensor(), v.as_tensor()).unwrap();
-        let b = x.as_tensor().broadcast_add(&v.as_tensor().unsqueeze(1).unwrap()).unwrap();
+        let b = x
+            .as_tensor()
+            .broadcast_add(&v.as_tensor().unsqueeze(1).unwrap())
+            .unwrap();
         assert_eq!(a.to_vec3::<f32>().unwrap(), b.to_vec3::<f32>().unwrap());
         let ga = (a * &w).unwrap().sum_all().unwrap().backward().unwrap();
         let gb = (b * &w).unwrap().sum_all().unwrap().backward().unwrap();
         for t in [x.as_tensor(), v.as_tensor()] {
-            let d = (ga.get(t).unwrap() - gb.get(t).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let d = (ga.get(t).unwrap() - gb.get(t).unwrap())
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             assert!(d < 1e-5, "{d}");
         }
     }

@@ -113,7 +113,10 @@ impl PointNetBlock {
         if let Some(b) = self.w0.inner.bias() {
             frame_bias = Some(match frame_bias {
                 Some(ft) => ft.broadcast_add(b)?,
-                None => b.unsqueeze(0)?.broadcast_as((y.dim(0)?, self.width))?.contiguous()?,
+                None => b
+                    .unsqueeze(0)?
+                    .broadcast_as((y.dim(0)?, self.width))?
+                    .contiguous()?,
             });
         }
         if let Some(fb) = frame_bias {

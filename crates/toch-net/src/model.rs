@@ -95,7 +95,9 @@ impl TemporalPointAE {
         let hd = r.dim(2)?;
         // [GRU state broadcast to every point | query position and normal]
         let q = query.reshape((b * t, n, 6))?;
-        let mut h = self.dec[0].forward_parts(Some(&r.reshape((b * t, hd))?), &[&q])?.relu()?;
+        let mut h = self.dec[0]
+            .forward_parts(Some(&r.reshape((b * t, hd))?), &[&q])?
+            .relu()?;
         for block in &self.dec[1..] {
             h = block.forward(&h)?.relu()?;
         }

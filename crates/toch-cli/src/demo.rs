@@ -1,0 +1,163 @@
+//! `toch-cli demo`: the whole job on embedded defaults, no arguments, no network.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use candle_core::Device;
+use toch::RefineOptions;
+use toch_data::grasp::GraspObject;
+use toch_data::motion::{MotionConfig, synthesize_sequence};
+use toch_data::perturb::{PerturbConfig, Protocol, perturb};
+use toch_eval::{EvalConfig, EvalObject, evaluate};
+use toch_mano::{HandModel, Side};
+
+use crate::common::load_object;
+use crate::plot::{Panel, write_png};
+
+/// Arguments of `toch-cli demo`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Output folder.
+    #[arg(long, default_value = "toch-demo")]
+    pub out: PathBuf,
+    /// Object mesh (default: the mustard bottle fixture, a test-split object the shipped
+    /// model never saw).
+    #[arg(long)]
+    pub object: Option<PathBuf>,
+    /// Seed of the synthetic sequence and its noise.
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    let object_path = args.object.clone().unwrap_or_else(|| {
+        PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../fixtures/objects/006_mustard_bottle.ply"
+        ))
+    });
+    if !object_path.is_file() {
+        bail!("{}: not found (pass --object MESH)", object_path.display());
+    }
+    std::fs::create_dir_all(&args.out).with_context(|| format!("{}", args.out.display()))?;
+    let (name, mesh) = load_object(&object_path)?;
+    let model = HandModel::builtin(Side::Right)?;
+    eprintln!("1/4 synthesising a grasp sequence on {name} (built-in hand)…");
+    let grasp_object = GraspObject::new(&name, mesh.clone(), 0)?;
+    let config = MotionConfig {
+        frames: (90, 120),
+        ..MotionConfig::default()
+    };
+    let Some(synth) = synthesize_sequence(&grasp_object, &model, &config, args.seed)? else {
+        bail!("no grasp found on {name}; try another --seed");
+    };
+    let gt = synth.sequence;
+    eprintln!(
+        "2/4 perturbing it (protocol B: 1 cm translation, 0.3 PCA-σ articulation, 0.05 rad orientation)…"
+    );
+    let noisy = perturb(
+        &gt,
+        &model,
+        &PerturbConfig::protocol(Protocol::B, None),
+        args.seed,
+    )?;
+    eprintln!(
+        "3/4 refining ({} frames: fields, auto-encoder, fit)…",
+        gt.len()
+    );
+    let device = Device::Cpu;
+    let ck = toch::default_checkpoint(&device)?;
+    let refined = toch::refine(
+        &noisy,
+        &mesh,
+        &model,
+        &ck,
+        &RefineOptions::default(),
+        &device,
+    )?;
+    let smoothed = toch::smooth_parameters(&noisy, 2);
+    eprintln!("4/4 evaluating…");
+    let ecfg = EvalConfig::default();
+    let eobj = EvalObject::new(&mesh, &ecfg)?;
+    let r_gt = evaluate(&eobj, &gt, &gt, &model, &ecfg)?;
+    let r_in = evaluate(&eobj, &noisy, &gt, &model, &ecfg)?;
+    let r_sm = evaluate(&eobj, &smoothed, &gt, &model, &ecfg)?;
+    let r_out = evaluate(&eobj, &refined.sequence, &gt, &model, &ecfg)?;
+    println!();
+    print!(
+        "{}",
+        crate::eval::table(&[
+            ("ground truth", &r_gt),
+            ("input", &r_in),
+            ("smoothed", &r_sm),
+            ("refined", &r_out)
+        ])
+    );
+    let t = &refined.times;
+    println!(
+        "refine: fields {:.2} s, network {:.2} s, fit {:.2} s, total {:.2} s for {} frames",
+        t.field_s,
+        t.network_s,
+        t.fit_s,
+        t.total_s,
+        gt.len()
+    );
+    let with_verts = |s: &toch_field::Sequence| -> Result<toch_field::Sequence> {
+        let mut s = s.clone();
+        let params: Vec<_> = (0..s.len()).map(|f| s.hand_params(f)).collect();
+        let outs = model.forward_batch(&params)?;
+        s.hand_verts = Some(outs.iter().map(|o| o.vertices.clone()).collect());
+        s.hand_joints = Some(outs.iter().map(|o| model.joints_with_tips(o)).collect());
+        Ok(s)
+    };
+    with_verts(&gt)?.write(args.out.join("ground_truth.npz"))?;
+    with_verts(&noisy)?.write(args.out.join("input.npz"))?;
+    refined.sequence.write(args.out.join("refined.npz"))?;
+    for (file, seq) in [
+        ("ground_truth.glb", &gt),
+        ("input.glb", &noisy),
+        ("refined.glb", &refined.sequence),
+    ] {
+        crate::export::write_glb(&args.out.join(file), &mesh, seq, &model)?;
+    }
+    let report = serde_json::json!({
+        "object": name, "seed": args.seed, "frames": gt.len(),
+        "ground_truth": r_gt, "input": r_in, "smoothed": r_sm, "refined": r_out, "times_s": refined.times,
+    });
+    toch_formats::write_atomic(
+        &args.out.join("report.json"),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
+    let (red, blue, grey) = ([220, 40, 40], [30, 90, 220], [150, 150, 150]);
+    write_png(
+        &args.out.join("per_frame.png"),
+        &[
+            Panel {
+                series: vec![
+                    (red, r_in.per_frame_mpjpe_mm.clone()),
+                    (blue, r_out.per_frame_mpjpe_mm.clone()),
+                ],
+            },
+            Panel {
+                series: vec![
+                    (red, r_in.per_frame_contact_iou_pct.clone()),
+                    (blue, r_out.per_frame_contact_iou_pct.clone()),
+                ],
+            },
+            Panel {
+                series: vec![
+                    (grey, r_gt.per_frame_pd_max_mm.clone()),
+                    (red, r_in.per_frame_pd_max_mm.clone()),
+                    (blue, r_out.per_frame_pd_max_mm.clone()),
+                ],
+            },
+        ],
+        900,
+        220,
+    )?;
+    println!(
+        "wrote {}: ground_truth/input/refined .npz and .glb, report.json, per_frame.png (top: MPJPE mm, middle: contact IoU %, bottom: max penetration mm; red input, blue refined, grey ground truth)",
+        args.out.display()
+    );
+    Ok(())
+}

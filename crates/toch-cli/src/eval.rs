@@ -1,0 +1,153 @@
+//! `toch-cli eval`: metrics of a prediction against the ground truth.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use toch_eval::{EvalConfig, EvalObject, Report, evaluate};
+use toch_field::Sequence;
+use toch_mano::{HandModel, LoadOptions};
+
+use crate::common::load_object;
+
+/// Arguments of `toch-cli eval`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Object mesh.
+    #[arg(long)]
+    pub object: PathBuf,
+    /// Predicted sequence.
+    #[arg(long)]
+    pub pred: PathBuf,
+    /// Ground-truth sequence.
+    #[arg(long)]
+    pub gt: PathBuf,
+    /// Also write the full report (per-frame values included) as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Hand model: `builtin` or a MANO file.
+    #[arg(long, default_value = "builtin")]
+    pub hand_model: String,
+}
+
+/// The metric table: one row per metric variant with its parameters, one column per
+/// named report.
+pub fn table(columns: &[(&str, &Report)]) -> String {
+    let Some((_, first)) = columns.first() else {
+        return String::new();
+    };
+    let c = &first.config;
+    let p1 = c.iv_pitches_m.first().map_or(0.0, |p| p * 1000.0);
+    let p2 = c.iv_pitches_m.get(1).map_or(0.0, |p| p * 1000.0);
+    let rows: Vec<(String, Box<dyn Fn(&Report) -> f64>)> = vec![
+        (
+            "MPJPE unaligned, object frame, 21 joints [mm]".into(),
+            Box::new(|r: &Report| r.all.mpjpe_mm),
+        ),
+        (
+            "MPJPE root-aligned [mm]".into(),
+            Box::new(|r: &Report| r.all.mpjpe_root_mm),
+        ),
+        (
+            "MPJPE Procrustes (no scale) [mm]".into(),
+            Box::new(|r: &Report| r.all.mpjpe_pa_mm),
+        ),
+        (
+            "MPVPE unaligned [mm]".into(),
+            Box::new(|r: &Report| r.all.mpvpe_mm),
+        ),
+        (
+            "MPVPE Procrustes [mm]".into(),
+            Box::new(|r: &Report| r.all.mpvpe_pa_mm),
+        ),
+        (
+            format!("IV solid, pitch {p1:.0} mm [cm3]"),
+            Box::new(|r: &Report| r.all.iv_cm3),
+        ),
+        (
+            format!("IV solid, pitch {p2:.0} mm [cm3]"),
+            Box::new(|r: &Report| r.all.iv2_cm3),
+        ),
+        (
+            format!(
+                "contact IoU, +-{:.0} mm, {} object points [%]",
+                c.contact_m * 1000.0,
+                c.contact_points
+            ),
+            Box::new(|r: &Report| r.all.contact_iou_pct),
+        ),
+        (
+            "PD mean over all vertices (GeneOH-style) [mm]".into(),
+            Box::new(|r: &Report| r.all.pd_mean_mm),
+        ),
+        (
+            "PD max per frame, surface (GraspTTA-style) [mm]".into(),
+            Box::new(|r: &Report| r.all.pd_max_mm),
+        ),
+        (
+            "contact frames: MPJPE [mm]".into(),
+            Box::new(|r: &Report| r.contact_frames.mpjpe_mm),
+        ),
+        (
+            "contact frames: contact IoU [%]".into(),
+            Box::new(|r: &Report| r.contact_frames.contact_iou_pct),
+        ),
+        (
+            format!(
+                "approach frames (<= {:.0} mm): MPJPE [mm]",
+                c.approach_m * 1000.0
+            ),
+            Box::new(|r: &Report| r.approach_frames.mpjpe_mm),
+        ),
+        (
+            "approach frames: hand-object distance [mm]".into(),
+            Box::new(|r: &Report| r.approach_frames.min_distance_mm),
+        ),
+        (
+            "joint acceleration [m/s2]".into(),
+            Box::new(|r: &Report| r.temporal.joint_accel_m_s2),
+        ),
+        (
+            "sliding while in contact [mm/frame]".into(),
+            Box::new(|r: &Report| r.temporal.contact_sliding_mm),
+        ),
+    ];
+    let mut s = format!("{:<52}", "metric");
+    for (name, _) in columns {
+        s += &format!("{name:>12}");
+    }
+    s.push('\n');
+    for (label, f) in &rows {
+        s += &format!("{label:<52}");
+        for (_, r) in columns {
+            s += &format!("{:>12.3}", f(r));
+        }
+        s.push('\n');
+    }
+    s += &format!(
+        "frames: {} (contact {}, approach {})\n",
+        first.all.frames, first.contact_frames.frames, first.approach_frames.frames
+    );
+    s
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    let pred = Sequence::read(&args.pred)?;
+    let gt = Sequence::read(&args.gt)?;
+    let model = HandModel::from_spec(&args.hand_model, Some(gt.side), LoadOptions::default())?;
+    let (_, mesh) = load_object(&args.object)?;
+    let config = EvalConfig::default();
+    let object = EvalObject::new(&mesh, &config)?;
+    let report = evaluate(&object, &pred, &gt, &model, &config)?;
+    let gt_report = evaluate(&object, &gt, &gt, &model, &config)?;
+    print!(
+        "{}",
+        table(&[("ground truth", &gt_report), ("prediction", &report)])
+    );
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(
+            &serde_json::json!({ "prediction": report, "ground_truth": gt_report }),
+        )?;
+        toch_formats::write_atomic(path, text.as_bytes())?;
+    }
+    Ok(())
+}

@@ -1,0 +1,148 @@
+//! `toch-cli refine` and `toch-cli transfer`: the TOCH pipeline on a sequence.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use toch::{RefineOptions, Refined};
+use toch_field::Sequence;
+use toch_mano::{HandModel, LoadOptions};
+use toch_net::Checkpoint;
+
+use crate::common::load_object;
+
+/// Arguments of `toch-cli refine`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Object mesh (.ply/.obj/.stl), in the sequence's object frame.
+    #[arg(long)]
+    pub object: PathBuf,
+    /// Noisy sequence (.npz).
+    #[arg(long)]
+    pub seq: PathBuf,
+    /// Refined sequence to write (.npz, with hand_verts and hand_joints).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Checkpoint (.json/.safetensors or their stem); default: the shipped `small` model.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Hand model: `builtin` or a MANO file.
+    #[arg(long, default_value = "builtin")]
+    pub hand_model: String,
+    /// Object points of the fields.
+    #[arg(long, default_value_t = 2000)]
+    pub points: usize,
+    /// Fit the noisy fields directly, without the auto-encoder (a baseline).
+    #[arg(long)]
+    pub no_denoise: bool,
+    /// Weight of the data term to the input translation (0: off, as in the official code).
+    #[arg(long, default_value_t = 0.0)]
+    pub input_transl_weight: f64,
+    /// Weight of the data term to the input orientation and pose (0: off).
+    #[arg(long, default_value_t = 0.0)]
+    pub input_pose_weight: f64,
+    /// Print the timings and fit report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `toch-cli transfer`.
+#[derive(clap::Args)]
+pub struct TransferArgs {
+    /// The object the sequence interacts with.
+    #[arg(long)]
+    pub source_object: PathBuf,
+    /// The object to transfer the grasp to (placed where the source is).
+    #[arg(long)]
+    pub target_object: PathBuf,
+    /// The sequence (.npz).
+    #[arg(long)]
+    pub seq: PathBuf,
+    /// Output sequence (.npz).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Checkpoint; default: the shipped `small` model.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Hand model: `builtin` or a MANO file.
+    #[arg(long, default_value = "builtin")]
+    pub hand_model: String,
+}
+
+/// The checkpoint named, or the shipped one.
+pub fn checkpoint(path: Option<&Path>, device: &Device) -> Result<Checkpoint> {
+    Ok(match path {
+        Some(p) => Checkpoint::load(p, device)?,
+        None => toch::default_checkpoint(device)?,
+    })
+}
+
+fn summary(r: &Refined, json: bool) -> Result<()> {
+    let rep = serde_json::json!({
+        "times_s": r.times,
+        "fit": {
+            "stage1": format!("{:?}", r.fit.stage1),
+            "stage2": format!("{:?}", r.fit.stage2),
+            "corr_rmse_mm": r.fit.corr_rmse_m * 1000.0,
+            "correspondences": r.fit.correspondences,
+        },
+        "frames": r.sequence.len(),
+    });
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rep)?);
+    } else {
+        let t = &r.times;
+        let n = r.sequence.len().max(1) as f64;
+        println!(
+            "{} frames: fields {:.2} s, network {:.2} s, fit {:.2} s, total {:.2} s ({:.1} frames/s); {} correspondences, final RMSE {:.2} mm",
+            r.sequence.len(),
+            t.field_s,
+            t.network_s,
+            t.fit_s,
+            t.total_s,
+            n / t.total_s.max(1e-9),
+            r.fit.correspondences,
+            r.fit.corr_rmse_m * 1000.0
+        );
+    }
+    Ok(())
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    let seq = Sequence::read(&args.seq)?;
+    let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
+    let (_, object) = load_object(&args.object)?;
+    let device = Device::Cpu;
+    let ck = checkpoint(args.checkpoint.as_deref(), &device)?;
+    let mut options = RefineOptions {
+        num_points: args.points,
+        denoise: !args.no_denoise,
+        ..RefineOptions::default()
+    };
+    options.fit.weights.input_transl = args.input_transl_weight;
+    options.fit.weights.input_pose = args.input_pose_weight;
+    let r = toch::refine(&seq, &object, &model, &ck, &options, &device)
+        .with_context(|| format!("{}", args.seq.display()))?;
+    r.sequence.write(&args.out)?;
+    summary(&r, args.json)
+}
+
+pub fn transfer(args: &TransferArgs) -> Result<()> {
+    let seq = Sequence::read(&args.seq)?;
+    let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
+    let (_, source) = load_object(&args.source_object)?;
+    let (_, target) = load_object(&args.target_object)?;
+    let device = Device::Cpu;
+    let ck = checkpoint(args.checkpoint.as_deref(), &device)?;
+    let r = toch::transfer(
+        &seq,
+        &source,
+        &target,
+        &model,
+        &ck,
+        &RefineOptions::default(),
+        &device,
+    )?;
+    r.sequence.write(&args.out)?;
+    summary(&r, false)
+}

@@ -1,0 +1,271 @@
+//! The data and refinement commands end to end on fixture objects: synth → perturb →
+//! dataset build → refine → eval → export, the demo, and bad inputs failing cleanly.
+
+mod common;
+
+use common::{fixture, toch};
+use toch_field::{Manifest, Sequence};
+
+fn ok(out: &std::process::Output) -> String {
+    assert!(
+        out.status.success(),
+        "stderr: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn one_line_error(out: &std::process::Output, needles: &[&str]) {
+    assert!(!out.status.success());
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(e.trim().lines().count(), 1, "{e}");
+    for n in needles {
+        assert!(e.contains(n), "`{n}` not in: {e}");
+    }
+}
+
+#[test]
+fn synth_perturb_build_refine_eval_export() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |p: &str| dir.path().join(p).display().to_string();
+    let can = fixture("005_tomato_soup_can.ply").display().to_string();
+    let report = ok(&toch(&[
+        "synth",
+        "--objects",
+        &can,
+        "--sequences",
+        "2",
+        "--side",
+        "both",
+        "--out",
+        &d("seq"),
+        "--min-frames",
+        "60",
+        "--max-frames",
+        "70",
+        "--seed",
+        "3",
+    ]));
+    assert!(
+        report.contains("right hand: 2/2") && report.contains("left hand: 2/2"),
+        "{report}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d("seq/report.json")).unwrap()).unwrap();
+    assert_eq!(json[0]["sequences_generated"], 2);
+    let gt = d("seq/005_tomato_soup_can_right_000.npz");
+    let seq = Sequence::read(&gt).unwrap();
+    assert_eq!(seq.object_name.as_deref(), Some("005_tomato_soup_can"));
+    // Same seed, same bytes.
+    ok(&toch(&[
+        "synth",
+        "--objects",
+        &can,
+        "--sequences",
+        "2",
+        "--out",
+        &d("again"),
+        "--min-frames",
+        "60",
+        "--max-frames",
+        "70",
+        "--seed",
+        "3",
+    ]));
+    assert_eq!(
+        std::fs::read(&gt).unwrap(),
+        std::fs::read(d("again/005_tomato_soup_can_right_000.npz")).unwrap()
+    );
+
+    ok(&toch(&[
+        "perturb",
+        "--seq",
+        &gt,
+        "--out",
+        &d("noisy.npz"),
+        "--protocol",
+        "T",
+        "--seed",
+        "1",
+    ]));
+    let noisy = Sequence::read(d("noisy.npz")).unwrap();
+    let shift = (noisy.hand_transl[0] - seq.hand_transl[0]).length();
+    assert!(shift > 0.0 && shift < 0.06, "{shift}");
+    assert_eq!(
+        noisy.hand_pose, seq.hand_pose,
+        "protocol T moves the translation only"
+    );
+    ok(&toch(&[
+        "perturb",
+        "--seq",
+        &gt,
+        "--out",
+        &d("noisy_c.npz"),
+        "--correlated",
+    ]));
+
+    let built = ok(&toch(&[
+        "dataset",
+        "build",
+        "--sequences",
+        &d("seq"),
+        "--objects",
+        &can,
+        "--out",
+        &d("ds"),
+        "--points",
+        "500",
+        "--variants",
+        "2",
+        "--test",
+        "none",
+    ]));
+    assert!(built.contains("train: 4 clips"), "{built}");
+    let m = Manifest::read(d("ds")).unwrap();
+    assert_eq!(m.shards.len(), 4);
+    assert_eq!(m.num_points, 500);
+
+    ok(&toch(&[
+        "refine",
+        "--object",
+        &can,
+        "--seq",
+        &d("noisy.npz"),
+        "--out",
+        &d("refined.npz"),
+        "--points",
+        "500",
+    ]));
+    let refined = Sequence::read(d("refined.npz")).unwrap();
+    assert_eq!(refined.len(), seq.len());
+    assert!(refined.hand_verts.is_some() && refined.hand_joints.is_some());
+    let table = ok(&toch(&[
+        "eval",
+        "--object",
+        &can,
+        "--pred",
+        &d("noisy.npz"),
+        "--gt",
+        &gt,
+        "--json",
+        &d("eval.json"),
+    ]));
+    assert!(
+        table.contains("MPJPE unaligned") && table.contains("IV solid, pitch 2 mm"),
+        "{table}"
+    );
+    let ev: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d("eval.json")).unwrap()).unwrap();
+    let mpjpe = ev["prediction"]["all"]["mpjpe_mm"].as_f64().unwrap();
+    assert!(mpjpe > 1.0 && mpjpe < 60.0, "{mpjpe}");
+    assert_eq!(ev["ground_truth"]["all"]["mpjpe_mm"].as_f64().unwrap(), 0.0);
+
+    ok(&toch(&[
+        "export",
+        "--object",
+        &can,
+        "--seq",
+        &gt,
+        "--out",
+        &d("seq.glb"),
+    ]));
+    let glb = std::fs::read(d("seq.glb")).unwrap();
+    assert_eq!(&glb[..4], b"glTF");
+    let doc = gltf::Gltf::from_slice(&glb).expect("a valid glTF binary");
+    assert_eq!(doc.animations().count(), 1);
+    assert_eq!(doc.meshes().count(), 1 + seq.len());
+    ok(&toch(&[
+        "export",
+        "--object",
+        &can,
+        "--seq",
+        &gt,
+        "--out",
+        &d("ply"),
+        "--format",
+        "ply",
+    ]));
+    assert!(
+        dir.path().join("ply/hand_0000.ply").is_file()
+            && dir.path().join("ply/object_0000.ply").is_file()
+    );
+
+    // Bad inputs: one line naming the file, no output left behind.
+    std::fs::write(d("cut.npz"), &std::fs::read(&gt).unwrap()[..100]).unwrap();
+    one_line_error(
+        &toch(&[
+            "refine",
+            "--object",
+            &can,
+            "--seq",
+            &d("cut.npz"),
+            "--out",
+            &d("x.npz"),
+        ]),
+        &["cut.npz"],
+    );
+    assert!(!dir.path().join("x.npz").exists());
+    one_line_error(
+        &toch(&[
+            "perturb",
+            "--seq",
+            &gt,
+            "--out",
+            &d("y.npz"),
+            "--protocol",
+            "Q",
+        ]),
+        &["protocol"],
+    );
+    one_line_error(
+        &toch(&[
+            "refine",
+            "--object",
+            &can,
+            "--seq",
+            &gt,
+            "--out",
+            &d("x.npz"),
+            "--checkpoint",
+            &d("nothing"),
+        ]),
+        &["nothing.json"],
+    );
+    one_line_error(
+        &toch(&[
+            "synth",
+            "--objects",
+            &d("seq"),
+            "--sequences",
+            "1",
+            "--out",
+            &d("z"),
+        ]),
+        &["no .ply"],
+    );
+}
+
+#[test]
+fn the_demo_runs_with_no_arguments_but_the_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let stdout = ok(&toch(&["demo", "--out", &out.display().to_string()]));
+    assert!(
+        stdout.contains("refined") && stdout.contains("contact IoU"),
+        "{stdout}"
+    );
+    for f in [
+        "ground_truth.npz",
+        "input.npz",
+        "refined.npz",
+        "ground_truth.glb",
+        "input.glb",
+        "refined.glb",
+        "report.json",
+        "per_frame.png",
+    ] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    let png = std::fs::read(out.join("per_frame.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+}

@@ -1,0 +1,476 @@
+//! Metrics for hand-object interaction sequences, each named by its variant (papers
+//! disagree on definitions; see `docs/METRICS.md`), computed alike on predictions, inputs
+//! and ground truth (ground truth is not penetration-free).
+//!
+//! What this crate is for: [`evaluate`] a predicted sequence against a ground truth on
+//! one object, and [`plausibility`] of any sequence alone (intersection, penetration,
+//! jitter, sliding). Per-frame values are kept, and every figure is also split into
+//! contact frames and approach frames (ground-truth hand near the object but not touching
+//! it: TOCH's claim is that it does not snap those onto the object).
+//!
+//! What it is not: no refinement, no I/O beyond what callers pass in.
+
+use glam::{DMat3, DVec3, Vec3};
+use rayon::prelude::*;
+use toch_field::Sequence;
+use toch_geom::{Aabb, Mesh, MeshBvh, VoxelGridSpec, sample_surface, voxelize};
+use toch_mano::HandModel;
+
+/// Errors of the metrics.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// Inputs that do not fit together.
+    #[error("{0}")]
+    Mismatch(String),
+    /// From the hand model.
+    #[error(transparent)]
+    Mano(#[from] toch_mano::ManoError),
+    /// From the geometry layer.
+    #[error(transparent)]
+    Geom(#[from] toch_geom::GeomError),
+    /// From sequences.
+    #[error(transparent)]
+    Field(#[from] toch_field::FieldError),
+}
+
+/// Shorthand for results of this crate.
+pub type Result<T, E = EvalError> = std::result::Result<T, E>;
+
+/// Parameters of the metrics (reported with every result).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct EvalConfig {
+    /// Voxel pitches of the solid intersection volume, metres (default 2 mm and 5 mm).
+    pub iv_pitches_m: Vec<f32>,
+    /// Contact threshold of contact IoU and of contact frames, metres (default 2 mm).
+    pub contact_m: f32,
+    /// Object surface points of contact IoU (default 2000, seeded).
+    pub contact_points: usize,
+    /// Seed of those points.
+    pub seed: u64,
+    /// A ground-truth frame not in contact is an approach frame when its hand is within
+    /// this of the object, metres (default 5 cm).
+    pub approach_m: f32,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            iv_pitches_m: vec![0.002, 0.005],
+            contact_m: 0.002,
+            contact_points: 2000,
+            seed: 0,
+            approach_m: 0.05,
+        }
+    }
+}
+
+/// The object, prepared once.
+pub struct EvalObject {
+    mesh: Mesh,
+    bvh: MeshBvh,
+    points: Vec<Vec3>,
+}
+
+impl EvalObject {
+    /// Prepares a closed object mesh (object frame).
+    pub fn new(mesh: &Mesh, config: &EvalConfig) -> Result<EvalObject> {
+        let bvh = MeshBvh::new(mesh)?;
+        let points = sample_surface(mesh, config.contact_points.max(1), config.seed)?.points;
+        Ok(EvalObject {
+            mesh: mesh.clone(),
+            bvh,
+            points,
+        })
+    }
+}
+
+/// Per-frame plausibility of one hand sequence (object frame).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct FrameValues {
+    /// Solid intersection volume per pitch, cm³.
+    pub iv_cm3: Vec<f64>,
+    /// Mean over all hand vertices of their depth inside the object (0 outside), mm
+    /// (`pd_mean_all`, surface distance).
+    pub pd_mean_mm: f64,
+    /// Deepest hand vertex inside the object, mm (`pd_max_surface`).
+    pub pd_max_mm: f64,
+    /// Closest hand vertex to the object surface (0 when inside), mm.
+    pub min_distance_mm: f64,
+    /// Object points within the contact threshold of the hand.
+    pub contact: Vec<bool>,
+}
+
+/// Means of a set of frames.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct Summary {
+    /// Frames averaged.
+    pub frames: usize,
+    /// `mpjpe_unaligned` (object frame, 21 joints incl. fingertips), mm.
+    pub mpjpe_mm: f64,
+    /// `mpjpe_root` (joint 0 subtracted), mm.
+    pub mpjpe_root_mm: f64,
+    /// `mpjpe_procrustes` (rotation + translation, no scale, per frame), mm.
+    pub mpjpe_pa_mm: f64,
+    /// `mpvpe_unaligned`, mm.
+    pub mpvpe_mm: f64,
+    /// `mpvpe_root`, mm.
+    pub mpvpe_root_mm: f64,
+    /// `mpvpe_procrustes`, mm.
+    pub mpvpe_pa_mm: f64,
+    /// `iv_solid` at the first pitch, cm³.
+    pub iv_cm3: f64,
+    /// `iv_solid` at the second pitch (if any), cm³.
+    pub iv2_cm3: f64,
+    /// `contact_iou` (object points within the threshold; frames where either is in
+    /// contact), %.
+    pub contact_iou_pct: f64,
+    /// `pd_mean_all`, mm.
+    pub pd_mean_mm: f64,
+    /// `pd_max_surface` (mean over frames of the per-frame max), mm.
+    pub pd_max_mm: f64,
+    /// Mean closest hand–object distance, mm.
+    pub min_distance_mm: f64,
+}
+
+/// Temporal figures of one sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct Temporal {
+    /// Mean joint acceleration magnitude (second difference × fps²), m/s².
+    pub joint_accel_m_s2: f64,
+    /// Mean joint speed, m/s.
+    pub joint_speed_m_s: f64,
+    /// Mean displacement per frame, in the object frame, of hand vertices that are in
+    /// contact in two consecutive frames (the hand sliding on the object), mm.
+    pub contact_sliding_mm: f64,
+}
+
+/// Everything computed for one predicted sequence against its ground truth.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Report {
+    /// The parameters.
+    pub config: EvalConfig,
+    /// All frames.
+    pub all: Summary,
+    /// Ground-truth contact frames.
+    pub contact_frames: Summary,
+    /// Ground-truth approach frames (near, not touching).
+    pub approach_frames: Summary,
+    /// Temporal figures of the prediction.
+    pub temporal: Temporal,
+    /// Per-frame MPJPE (unaligned), mm.
+    pub per_frame_mpjpe_mm: Vec<f64>,
+    /// Per-frame contact IoU, % (NaN-free: frames with no contact on either side are 100).
+    pub per_frame_contact_iou_pct: Vec<f64>,
+    /// Per-frame penetration (max), mm.
+    pub per_frame_pd_max_mm: Vec<f64>,
+}
+
+/// Hand vertices and joints (with fingertips) of every frame in the object frame.
+pub fn object_frame_hand(
+    seq: &Sequence,
+    model: &HandModel,
+) -> Result<(Vec<Vec<DVec3>>, Vec<Vec<DVec3>>)> {
+    let params: Vec<_> = (0..seq.len()).map(|f| seq.hand_params(f)).collect();
+    let outs = model.forward_batch(&params)?;
+    let mut verts = Vec::with_capacity(seq.len());
+    let mut joints = Vec::with_capacity(seq.len());
+    for (f, o) in outs.iter().enumerate() {
+        let rt = seq.object_rotation(f).transpose();
+        let t = seq.obj_transl[f];
+        let v: Vec<DVec3> = match &seq.hand_verts {
+            Some(hv) => hv[f].clone(),
+            None => o.vertices.clone(),
+        };
+        verts.push(v.iter().map(|p| rt * (*p - t)).collect());
+        joints.push(
+            model
+                .joints_with_tips(o)
+                .iter()
+                .map(|p| rt * (*p - t))
+                .collect(),
+        );
+    }
+    Ok((verts, joints))
+}
+
+/// `iv_solid`: the volume of the voxel cells (pitch in metres, grid anchored at multiples
+/// of the pitch) whose centres lie inside both closed meshes, cm³. Only the overlap of the
+/// two bounding boxes is voxelised.
+pub fn solid_intersection_cm3(a: &Mesh, b: &Mesh, pitch: f32) -> Result<f64> {
+    let (ba, bb) = (a.aabb(), b.aabb());
+    let overlap = Aabb {
+        min: ba.min.max(bb.min),
+        max: ba.max.min(bb.max),
+    };
+    if !overlap.min.cmplt(overlap.max).all() {
+        return Ok(0.0);
+    }
+    let spec = VoxelGridSpec::covering(&overlap, pitch)?;
+    let va = voxelize(a, &spec);
+    let vb = voxelize(b, &spec);
+    Ok(va.intersection_count(&vb)? as f64 * spec.voxel_volume() * 1e6)
+}
+
+/// Per-frame plausibility values of hands given in the object frame.
+pub fn frame_values(
+    object: &EvalObject,
+    model: &HandModel,
+    hands: &[Vec<DVec3>],
+    config: &EvalConfig,
+) -> Result<Vec<FrameValues>> {
+    hands
+        .par_iter()
+        .map(|h| {
+            let mesh = model.sealed_mesh(h)?;
+            let sd: Vec<f64> = h
+                .iter()
+                .map(|v| object.bvh.signed_distance(v.as_vec3()) as f64)
+                .collect();
+            let depth: Vec<f64> = sd.iter().map(|d| (-d).max(0.0)).collect();
+            let hand_box = mesh.aabb();
+            let iv = config
+                .iv_pitches_m
+                .iter()
+                .map(|&pitch| solid_intersection_cm3(&mesh, &object.mesh, pitch))
+                .collect::<Result<Vec<f64>>>()?;
+            let hand_bvh = MeshBvh::new(&mesh)?;
+            let near = config.contact_m;
+            let contact = object
+                .points
+                .iter()
+                .map(|p| {
+                    let q = (hand_box.min - *p).max(*p - hand_box.max).max(Vec3::ZERO);
+                    q.length() <= near
+                        && hand_bvh
+                            .closest_point(*p)
+                            .is_some_and(|c| c.inside || c.distance <= near)
+                })
+                .collect();
+            Ok(FrameValues {
+                iv_cm3: iv,
+                pd_mean_mm: 1000.0 * depth.iter().sum::<f64>() / depth.len().max(1) as f64,
+                pd_max_mm: 1000.0 * depth.iter().fold(0.0f64, |m, &d| m.max(d)),
+                min_distance_mm: 1000.0 * sd.iter().fold(f64::INFINITY, |m, &d| m.min(d)).max(0.0),
+                contact,
+            })
+        })
+        .collect()
+}
+
+/// Rotation and translation aligning `a` onto `b` (Kabsch, no scale), applied to `a`.
+fn procrustes(a: &[DVec3], b: &[DVec3]) -> Vec<DVec3> {
+    let n = a.len().max(1) as f64;
+    let ca = a.iter().copied().sum::<DVec3>() / n;
+    let cb = b.iter().copied().sum::<DVec3>() / n;
+    let mut h = DMat3::ZERO;
+    for (p, q) in a.iter().zip(b) {
+        let (x, y) = (*p - ca, *q - cb);
+        h += DMat3::from_cols(x * y.x, x * y.y, x * y.z);
+    }
+    // H = Σ x yᵀ; R = argmax tr(R H) via polar decomposition by iteration (robust, no SVD
+    // dependency): Newton iterations R ← (R + R⁻ᵀ)/2 from R₀ = Hᵀ.
+    let mut r = h.transpose();
+    if r.determinant().abs() < 1e-18 {
+        return a.iter().map(|p| *p - ca + cb).collect();
+    }
+    for _ in 0..30 {
+        let next = (r + r.inverse().transpose()) * 0.5;
+        if (next - r).to_cols_array().iter().all(|d| d.abs() < 1e-13) {
+            r = next;
+            break;
+        }
+        r = next;
+    }
+    if r.determinant() < 0.0 {
+        // Reflection: fall back to the closest proper rotation by flipping the weakest
+        // axis (rare for hands).
+        let m = DMat3::from_diagonal(DVec3::new(1.0, 1.0, -1.0));
+        r = r * m;
+    }
+    a.iter().map(|p| r * (*p - ca) + cb).collect()
+}
+
+fn mean_dist(a: &[DVec3], b: &[DVec3]) -> f64 {
+    1000.0
+        * a.iter()
+            .zip(b)
+            .map(|(p, q)| (*p - *q).length())
+            .sum::<f64>()
+        / a.len().max(1) as f64
+}
+
+fn root_aligned(a: &[DVec3], ra: DVec3) -> Vec<DVec3> {
+    a.iter().map(|p| *p - ra).collect()
+}
+
+/// Plausibility and temporal figures of a sequence alone.
+pub fn plausibility(
+    object: &EvalObject,
+    seq: &Sequence,
+    model: &HandModel,
+    config: &EvalConfig,
+) -> Result<(Vec<FrameValues>, Temporal)> {
+    let (verts, joints) = object_frame_hand(seq, model)?;
+    let values = frame_values(object, model, &verts, config)?;
+    let mut t = temporal(seq, &joints);
+    t.contact_sliding_mm = sliding(object, &verts, config.contact_m);
+    Ok((values, t))
+}
+
+fn temporal(seq: &Sequence, joints_obj: &[Vec<DVec3>]) -> Temporal {
+    // Joints in the world for speed and acceleration.
+    let world: Vec<Vec<DVec3>> = joints_obj
+        .iter()
+        .enumerate()
+        .map(|(f, js)| {
+            let r = seq.object_rotation(f);
+            js.iter().map(|p| r * *p + seq.obj_transl[f]).collect()
+        })
+        .collect();
+    let fps = seq.fps;
+    let (mut acc, mut na) = (0.0, 0usize);
+    for f in 1..world.len().saturating_sub(1) {
+        for j in 0..world[f].len() {
+            acc += (world[f + 1][j] - world[f][j] * 2.0 + world[f - 1][j]).length() * fps * fps;
+            na += 1;
+        }
+    }
+    let (mut sp, mut ns) = (0.0, 0usize);
+    for f in 1..world.len() {
+        for j in 0..world[f].len() {
+            sp += (world[f][j] - world[f - 1][j]).length() * fps;
+            ns += 1;
+        }
+    }
+    Temporal {
+        joint_accel_m_s2: acc / na.max(1) as f64,
+        joint_speed_m_s: sp / ns.max(1) as f64,
+        contact_sliding_mm: 0.0,
+    }
+}
+
+fn sliding(object: &EvalObject, verts: &[Vec<DVec3>], contact_m: f32) -> f64 {
+    let (mut sum, mut n) = (0.0, 0usize);
+    let touching = |v: &DVec3| object.bvh.signed_distance(v.as_vec3()) <= contact_m;
+    for f in 1..verts.len() {
+        for (a, b) in verts[f - 1].iter().zip(&verts[f]) {
+            if touching(a) && touching(b) {
+                sum += (*b - *a).length();
+                n += 1;
+            }
+        }
+    }
+    1000.0 * sum / n.max(1) as f64
+}
+
+/// Evaluates `pred` against `gt` (same object, same frames, same side) with `model`.
+pub fn evaluate(
+    object: &EvalObject,
+    pred: &Sequence,
+    gt: &Sequence,
+    model: &HandModel,
+    config: &EvalConfig,
+) -> Result<Report> {
+    if pred.len() != gt.len() {
+        return Err(EvalError::Mismatch(format!(
+            "the prediction has {} frames, the ground truth {}",
+            pred.len(),
+            gt.len()
+        )));
+    }
+    if pred.side != gt.side || model.side() != gt.side {
+        return Err(EvalError::Mismatch(
+            "the prediction, the ground truth and the hand model disagree on the side".into(),
+        ));
+    }
+    if gt.is_empty() {
+        return Err(EvalError::Mismatch("empty sequences".into()));
+    }
+    let (pv, pj) = object_frame_hand(pred, model)?;
+    let (gv, gj) = object_frame_hand(gt, model)?;
+    let pvals = frame_values(object, model, &pv, config)?;
+    let gvals = frame_values(object, model, &gv, config)?;
+    let mut temporal = temporal(pred, &pj);
+    temporal.contact_sliding_mm = sliding(object, &pv, config.contact_m);
+    let t = gt.len();
+    let mpjpe: Vec<f64> = (0..t).map(|f| mean_dist(&pj[f], &gj[f])).collect();
+    let iou: Vec<f64> = (0..t)
+        .map(|f| {
+            let (mut i, mut u) = (0usize, 0usize);
+            for (a, b) in pvals[f].contact.iter().zip(&gvals[f].contact) {
+                i += (*a && *b) as usize;
+                u += (*a || *b) as usize;
+            }
+            if u == 0 {
+                100.0
+            } else {
+                100.0 * i as f64 / u as f64
+            }
+        })
+        .collect();
+    let summarise = |frames: &[usize]| -> Summary {
+        let n = frames.len().max(1) as f64;
+        let m = |g: &dyn Fn(usize) -> f64| frames.iter().map(|&f| g(f)).sum::<f64>() / n;
+        let (mut ci, mut cu) = (0usize, 0usize);
+        for &f in frames {
+            for (a, b) in pvals[f].contact.iter().zip(&gvals[f].contact) {
+                ci += (*a && *b) as usize;
+                cu += (*a || *b) as usize;
+            }
+        }
+        Summary {
+            frames: frames.len(),
+            mpjpe_mm: m(&|f| mpjpe[f]),
+            mpjpe_root_mm: m(&|f| {
+                mean_dist(
+                    &root_aligned(&pj[f], pj[f][0]),
+                    &root_aligned(&gj[f], gj[f][0]),
+                )
+            }),
+            mpjpe_pa_mm: m(&|f| mean_dist(&procrustes(&pj[f], &gj[f]), &gj[f])),
+            mpvpe_mm: m(&|f| mean_dist(&pv[f], &gv[f])),
+            mpvpe_root_mm: m(&|f| {
+                mean_dist(
+                    &root_aligned(&pv[f], pj[f][0]),
+                    &root_aligned(&gv[f], gj[f][0]),
+                )
+            }),
+            mpvpe_pa_mm: m(&|f| mean_dist(&procrustes(&pv[f], &gv[f]), &gv[f])),
+            iv_cm3: m(&|f| pvals[f].iv_cm3.first().copied().unwrap_or(0.0)),
+            iv2_cm3: m(&|f| pvals[f].iv_cm3.get(1).copied().unwrap_or(0.0)),
+            contact_iou_pct: if cu == 0 {
+                100.0
+            } else {
+                100.0 * ci as f64 / cu as f64
+            },
+            pd_mean_mm: m(&|f| pvals[f].pd_mean_mm),
+            pd_max_mm: m(&|f| pvals[f].pd_max_mm),
+            min_distance_mm: m(&|f| pvals[f].min_distance_mm),
+        }
+    };
+    let all: Vec<usize> = (0..t).collect();
+    let contact_mm = config.contact_m as f64 * 1000.0;
+    let approach_mm = config.approach_m as f64 * 1000.0;
+    let contact: Vec<usize> = all
+        .iter()
+        .copied()
+        .filter(|&f| gvals[f].min_distance_mm <= contact_mm)
+        .collect();
+    let approach: Vec<usize> = all
+        .iter()
+        .copied()
+        .filter(|&f| {
+            gvals[f].min_distance_mm > contact_mm && gvals[f].min_distance_mm <= approach_mm
+        })
+        .collect();
+    Ok(Report {
+        config: config.clone(),
+        all: summarise(&all),
+        contact_frames: summarise(&contact),
+        approach_frames: summarise(&approach),
+        temporal,
+        per_frame_mpjpe_mm: mpjpe,
+        per_frame_contact_iou_pct: iou,
+        per_frame_pd_max_mm: pvals.iter().map(|v| v.pd_max_mm).collect(),
+    })
+}

@@ -1,0 +1,262 @@
+//! The whole TOCH job: give it a noisy hand-object sequence from any tracker and the
+//! object mesh, get back a refined sequence.
+//!
+//! [`refine`]: sample object points → TOCH fields of the noisy input (`toch-field`) →
+//! denoise them with the auto-encoder (`toch-net`; the shipped checkpoint by default,
+//! [`default_checkpoint`]) → fit the hand model to the denoised fields, initialised from
+//! the input (`toch-fit`) → refined parameters, vertices and joints. Left hands run through
+//! the right-hand frame by mirroring and come back mirrored. [`transfer`] decodes the
+//! source object's fields on another object (paper §4.5). [`smooth_parameters`] is the
+//! simple temporal-smoothing baseline the benchmark compares against.
+//!
+//! What it is not: no command-line concerns and no file formats beyond the crates below.
+
+use std::time::Instant;
+
+use candle_core::Device;
+use toch_field::{FieldComputer, FieldConfig, ObjectPoints, Sequence, TochField};
+use toch_fit::{FitConfig, FitReport, fit_sequence};
+use toch_geom::{Mesh, MeshReport};
+use toch_mano::HandModel;
+use toch_net::{Checkpoint, InferOptions};
+
+/// Everything that can go wrong in the pipeline, each with what to do about it.
+#[derive(Debug, thiserror::Error)]
+pub enum TochError {
+    /// The object mesh cannot be used as is.
+    #[error(
+        "the object mesh is not closed ({0}); clean it first (`toch_geom::clean`, which `toch-cli` applies to every mesh it reads)"
+    )]
+    OpenObject(String),
+    /// Inputs that do not fit together.
+    #[error("{0}")]
+    Mismatch(String),
+    /// From the field layer.
+    #[error(transparent)]
+    Field(#[from] toch_field::FieldError),
+    /// From the network.
+    #[error(transparent)]
+    Net(#[from] toch_net::NetError),
+    /// From the fitter.
+    #[error(transparent)]
+    Fit(#[from] toch_fit::FitError),
+    /// From the hand model.
+    #[error(transparent)]
+    Mano(#[from] toch_mano::ManoError),
+    /// From the geometry layer.
+    #[error(transparent)]
+    Geom(#[from] toch_geom::GeomError),
+}
+
+/// Shorthand for results of this crate.
+pub type Result<T, E = TochError> = std::result::Result<T, E>;
+
+/// Settings of [`refine`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RefineOptions {
+    /// Object points sampled for the fields (TOCH: 2000 at inference).
+    pub num_points: usize,
+    /// Seed of the point sampling.
+    pub seed: u64,
+    /// Field settings.
+    pub field: FieldConfig,
+    /// Inference settings.
+    pub infer: InferOptions,
+    /// Fitting settings (initialised from the input by default).
+    pub fit: FitConfig,
+    /// Denoise with the network; `false` fits the noisy field directly (a baseline).
+    pub denoise: bool,
+}
+
+impl Default for RefineOptions {
+    fn default() -> Self {
+        RefineOptions {
+            num_points: 2000,
+            seed: 0,
+            field: FieldConfig::default(),
+            infer: InferOptions::default(),
+            fit: FitConfig::default(),
+            denoise: true,
+        }
+    }
+}
+
+/// Wall time of each stage, seconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct StageTimes {
+    /// Sampling points and computing the input fields.
+    pub field_s: f64,
+    /// The auto-encoder.
+    pub network_s: f64,
+    /// Hand fitting.
+    pub fit_s: f64,
+    /// Everything.
+    pub total_s: f64,
+}
+
+/// What [`refine`] returns.
+#[derive(Debug, Clone)]
+pub struct Refined {
+    /// The refined sequence (world frame, with `hand_verts` and `hand_joints`).
+    pub sequence: Sequence,
+    /// Fields of the input.
+    pub input_field: TochField,
+    /// Fields the hand was fitted to (denoised, or the input's when not denoising).
+    pub target_field: TochField,
+    /// What the fitter did.
+    pub fit: FitReport,
+    /// Stage timings.
+    pub times: StageTimes,
+}
+
+/// The checkpoint shipped in `fixtures/checkpoints/` (the `small` configuration trained
+/// on the synthetic dataset with the built-in hand), embedded in the binary.
+pub fn default_checkpoint(device: &Device) -> Result<Checkpoint> {
+    const JSON: &str = include_str!("../../../fixtures/checkpoints/small.json");
+    const WEIGHTS: &[u8] = include_bytes!("../../../fixtures/checkpoints/small.safetensors");
+    Ok(Checkpoint::from_bytes(
+        JSON,
+        WEIGHTS,
+        "<embedded small checkpoint>",
+        device,
+    )?)
+}
+
+fn check_object(object: &Mesh) -> Result<()> {
+    let report = MeshReport::of(object);
+    if !report.watertight {
+        return Err(TochError::OpenObject(format!(
+            "{} boundary loops{}",
+            report.boundary_loops,
+            if report.manifold {
+                ""
+            } else {
+                ", non-manifold edges"
+            }
+        )));
+    }
+    Ok(())
+}
+
+/// The hand vertices of `seq` in its object frame.
+fn hands(seq: &Sequence, model: &HandModel) -> Result<Vec<Vec<glam::DVec3>>> {
+    if model.side() != seq.side {
+        return Err(TochError::Mismatch(format!(
+            "the sequence is a {} hand, the model `{}` a {} hand",
+            seq.side.as_str(),
+            model.name(),
+            model.side().as_str()
+        )));
+    }
+    Ok(seq.hand_vertices_object_frame(model)?)
+}
+
+/// Refines `noisy` (world frame; the object frame is `object`'s mesh frame).
+pub fn refine(
+    noisy: &Sequence,
+    object: &Mesh,
+    model: &HandModel,
+    checkpoint: &Checkpoint,
+    options: &RefineOptions,
+    device: &Device,
+) -> Result<Refined> {
+    let start = Instant::now();
+    check_object(object)?;
+    noisy.validate(Some(model))?;
+    let points = ObjectPoints::sample(object, options.num_points, options.seed)?;
+    let fc = FieldComputer::new(object, &points, model, options.field)?;
+    let input_field = fc.compute(&hands(noisy, model)?)?;
+    let field_s = start.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    let target_field = if options.denoise {
+        toch_net::denoise(checkpoint, &input_field, &options.infer, device)?
+    } else {
+        input_field.clone()
+    };
+    let network_s = t1.elapsed().as_secs_f64();
+    let t2 = Instant::now();
+    let (sequence, fit) = fit_sequence(model, &target_field, noisy, &options.fit)?;
+    let fit_s = t2.elapsed().as_secs_f64();
+    Ok(Refined {
+        sequence,
+        input_field,
+        target_field,
+        fit,
+        times: StageTimes {
+            field_s,
+            network_s,
+            fit_s,
+            total_s: start.elapsed().as_secs_f64(),
+        },
+    })
+}
+
+/// Grasp transfer (paper §4.5): the fields of `seq` on `source` are encoded and decoded on
+/// `target`'s points, and the hand is fitted there. `seq`'s object poses are kept (the
+/// target object is placed where the source was).
+pub fn transfer(
+    seq: &Sequence,
+    source: &Mesh,
+    target: &Mesh,
+    model: &HandModel,
+    checkpoint: &Checkpoint,
+    options: &RefineOptions,
+    device: &Device,
+) -> Result<Refined> {
+    let start = Instant::now();
+    check_object(source)?;
+    check_object(target)?;
+    seq.validate(Some(model))?;
+    let src_points = ObjectPoints::sample(source, options.num_points, options.seed)?;
+    let fc = FieldComputer::new(source, &src_points, model, options.field)?;
+    let input_field = fc.compute(&hands(seq, model)?)?;
+    let tgt = ObjectPoints::sample(target, options.num_points, options.seed)?;
+    let tgt = if input_field.mirrored {
+        tgt.mirrored()
+    } else {
+        tgt
+    };
+    let field_s = start.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    let target_field = toch_net::transfer(checkpoint, &input_field, &tgt, &options.infer, device)?;
+    let network_s = t1.elapsed().as_secs_f64();
+    let t2 = Instant::now();
+    let (sequence, fit) = fit_sequence(model, &target_field, seq, &options.fit)?;
+    Ok(Refined {
+        sequence,
+        input_field,
+        target_field,
+        fit,
+        times: StageTimes {
+            field_s,
+            network_s,
+            fit_s: t2.elapsed().as_secs_f64(),
+            total_s: start.elapsed().as_secs_f64(),
+        },
+    })
+}
+
+/// The temporal-smoothing baseline: a centred moving average of the hand parameters
+/// over `radius` frames on each side (axis-angles averaged component-wise, which is
+/// accurate for the small frame-to-frame changes of a tracked hand).
+pub fn smooth_parameters(seq: &Sequence, radius: usize) -> Sequence {
+    let t = seq.len();
+    let mut out = seq.clone();
+    for f in 0..t {
+        let (a, b) = (f.saturating_sub(radius), (f + radius + 1).min(t));
+        let n = (b - a) as f64;
+        out.hand_transl[f] = seq.hand_transl[a..b].iter().copied().sum::<glam::DVec3>() / n;
+        out.hand_global_orient[f] = seq.hand_global_orient[a..b]
+            .iter()
+            .copied()
+            .sum::<glam::DVec3>()
+            / n;
+        for k in 0..seq.hand_pose[f].len() {
+            out.hand_pose[f][k] = seq.hand_pose[a..b].iter().map(|p| p[k]).sum::<f64>() / n;
+        }
+    }
+    out.hand_verts = None;
+    out.hand_joints = None;
+    out.contact = None;
+    out
+}
