@@ -29,6 +29,9 @@ pub struct Args {
     pub hand_model: String,
 }
 
+/// How a table row reads its value from a report.
+type Row = Box<dyn Fn(&Report) -> f64>;
+
 /// The metric table: one row per metric variant with its parameters, one column per
 /// named report.
 pub fn table(columns: &[(&str, &Report)]) -> String {
@@ -38,7 +41,7 @@ pub fn table(columns: &[(&str, &Report)]) -> String {
     let c = &first.config;
     let p1 = c.iv_pitches_m.first().map_or(0.0, |p| p * 1000.0);
     let p2 = c.iv_pitches_m.get(1).map_or(0.0, |p| p * 1000.0);
-    let rows: Vec<(String, Box<dyn Fn(&Report) -> f64>)> = vec![
+    let rows: Vec<(String, Row)> = vec![
         (
             "MPJPE unaligned, object frame, 21 joints [mm]".into(),
             Box::new(|r: &Report| r.all.mpjpe_mm),

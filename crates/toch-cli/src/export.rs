@@ -73,7 +73,7 @@ struct Bin {
 
 impl Bin {
     fn push(&mut self, bytes: &[u8], target: Option<u32>) -> usize {
-        while self.data.len() % 4 != 0 {
+        while !self.data.len().is_multiple_of(4) {
             self.data.push(0);
         }
         let offset = self.data.len();
@@ -202,7 +202,7 @@ pub fn write_glb(path: &Path, object: &Mesh, seq: &Sequence, model: &HandModel) 
             json!({ "sampler": samplers.len() - 1, "target": { "node": node, "path": "scale" } }),
         );
     }
-    while bin.data.len() % 4 != 0 {
+    while !bin.data.len().is_multiple_of(4) {
         bin.data.push(0);
     }
     let doc = json!({
@@ -221,7 +221,7 @@ pub fn write_glb(path: &Path, object: &Mesh, seq: &Sequence, model: &HandModel) 
         "accessors": bin.accessors,
     });
     let mut text = serde_json::to_vec(&doc)?;
-    while text.len() % 4 != 0 {
+    while !text.len().is_multiple_of(4) {
         text.push(b' ');
     }
     let total = 12 + 8 + text.len() + 8 + bin.data.len();

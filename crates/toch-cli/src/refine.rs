@@ -41,6 +41,10 @@ pub struct Args {
     /// Weight of the data term to the input orientation and pose (0: off).
     #[arg(long, default_value_t = 0.0)]
     pub input_pose_weight: f64,
+    /// σ(logit) above which a denoised point is a correspondence (default 6/7, a
+    /// calibrated 0.5 for the official positive weight 6; the official code used 0.5).
+    #[arg(long)]
+    pub threshold: Option<f32>,
     /// Print the timings and fit report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -121,6 +125,9 @@ pub fn run(args: &Args) -> Result<()> {
     };
     options.fit.weights.input_transl = args.input_transl_weight;
     options.fit.weights.input_pose = args.input_pose_weight;
+    if let Some(t) = args.threshold {
+        options.infer.threshold = t;
+    }
     let r = toch::refine(&seq, &object, &model, &ck, &options, &device)
         .with_context(|| format!("{}", args.seq.display()))?;
     r.sequence.write(&args.out)?;

@@ -165,11 +165,11 @@ pub struct Report {
     pub per_frame_pd_max_mm: Vec<f64>,
 }
 
+/// Per-frame point lists.
+pub type Frames = Vec<Vec<DVec3>>;
+
 /// Hand vertices and joints (with fingertips) of every frame in the object frame.
-pub fn object_frame_hand(
-    seq: &Sequence,
-    model: &HandModel,
-) -> Result<(Vec<Vec<DVec3>>, Vec<Vec<DVec3>>)> {
+pub fn object_frame_hand(seq: &Sequence, model: &HandModel) -> Result<(Frames, Frames)> {
     let params: Vec<_> = (0..seq.len()).map(|f| seq.hand_params(f)).collect();
     let outs = model.forward_batch(&params)?;
     let mut verts = Vec::with_capacity(seq.len());
@@ -285,7 +285,7 @@ fn procrustes(a: &[DVec3], b: &[DVec3]) -> Vec<DVec3> {
         // Reflection: fall back to the closest proper rotation by flipping the weakest
         // axis (rare for hands).
         let m = DMat3::from_diagonal(DVec3::new(1.0, 1.0, -1.0));
-        r = r * m;
+        r *= m;
     }
     a.iter().map(|p| r * (*p - ca) + cb).collect()
 }
@@ -329,16 +329,16 @@ fn temporal(seq: &Sequence, joints_obj: &[Vec<DVec3>]) -> Temporal {
         .collect();
     let fps = seq.fps;
     let (mut acc, mut na) = (0.0, 0usize);
-    for f in 1..world.len().saturating_sub(1) {
-        for j in 0..world[f].len() {
-            acc += (world[f + 1][j] - world[f][j] * 2.0 + world[f - 1][j]).length() * fps * fps;
+    for w in world.windows(3) {
+        for ((a, b), c) in w[0].iter().zip(&w[1]).zip(&w[2]) {
+            acc += (*c - *b * 2.0 + *a).length() * fps * fps;
             na += 1;
         }
     }
     let (mut sp, mut ns) = (0.0, 0usize);
-    for f in 1..world.len() {
-        for j in 0..world[f].len() {
-            sp += (world[f][j] - world[f - 1][j]).length() * fps;
+    for w in world.windows(2) {
+        for (a, b) in w[0].iter().zip(&w[1]) {
+            sp += (*b - *a).length() * fps;
             ns += 1;
         }
     }

@@ -202,8 +202,8 @@ pub fn transfer(
         model: source.model.clone(),
         mirrored: source.mirrored,
     };
-    for f in 0..frames {
-        let w = acc_w[f].max(1e-12);
+    for (f, w) in acc_w.iter().enumerate() {
+        let w = w.max(1e-12);
         for i in 0..nt {
             let k = f * nt + i;
             if acc_p[k] / w > opts.threshold {

@@ -341,6 +341,8 @@ fn save_optimiser(opt: &Adam, path: &Path) -> Result<()> {
     })
 }
 
+// The run's inputs are all distinct things a caller chooses; a struct would only rename them.
+#[allow(clippy::too_many_arguments)]
 /// Trains `ck` on `train` (validating on `val`) writing into `out`: `last.*` after every
 /// epoch (weights, description, optimiser state) and `best.*` whenever the validation
 /// loss improves, plus `log.json`. With `resume`, continues from `out/last.*`.

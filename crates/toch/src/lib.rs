@@ -68,13 +68,25 @@ pub struct RefineOptions {
     pub denoise: bool,
 }
 
+/// The contact threshold on σ(logit) that corresponds to a calibrated probability of 0.5
+/// for a network trained with BCE positive weight `w` (the weight shifts the optimal logit
+/// by log w): `w / (1 + w)`. The official code thresholds σ(logit) at 0.5, which with
+/// w = 6 marks a point as a correspondence at a calibrated 14 %; an under-trained network
+/// that predicts the base rate everywhere then turns every point into a correspondence.
+pub fn calibrated_threshold(pos_weight: f64) -> f32 {
+    (pos_weight / (1.0 + pos_weight)) as f32
+}
+
 impl Default for RefineOptions {
     fn default() -> Self {
         RefineOptions {
             num_points: 2000,
             seed: 0,
             field: FieldConfig::default(),
-            infer: InferOptions::default(),
+            infer: InferOptions {
+                threshold: calibrated_threshold(6.0),
+                ..InferOptions::default()
+            },
             fit: FitConfig::default(),
             denoise: true,
         }
