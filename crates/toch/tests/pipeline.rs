@@ -1,0 +1,120 @@
+//! The pipeline on short synthetic sequences: both sides, transfer, baselines and the
+//! errors a user meets first.
+
+use std::path::Path;
+
+use candle_core::Device;
+use toch::{RefineOptions, TochError, calibrated_threshold, refine, smooth_parameters, transfer};
+use toch_data::grasp::GraspObject;
+use toch_data::motion::{MotionConfig, synthesize_sequence};
+use toch_data::perturb::{PerturbConfig, Protocol, perturb};
+use toch_geom::{Mesh, clean, read_mesh};
+use toch_mano::{HandModel, Side};
+
+fn mesh(name: &str) -> Mesh {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fixtures/objects")
+        .join(format!("{name}.ply"));
+    clean(&read_mesh(&p).unwrap()).unwrap().0
+}
+
+fn options() -> RefineOptions {
+    RefineOptions {
+        num_points: 400,
+        ..RefineOptions::default()
+    }
+}
+
+fn noisy_sequence(object: &Mesh, side: Side) -> (toch_field::Sequence, toch_field::Sequence) {
+    let model = HandModel::builtin(side).unwrap();
+    let g = GraspObject::new("can", object.clone(), 0).unwrap();
+    let config = MotionConfig {
+        frames: (40, 45),
+        ..MotionConfig::default()
+    };
+    let gt = synthesize_sequence(&g, &model, &config, 11)
+        .unwrap()
+        .unwrap()
+        .sequence;
+    let noisy = perturb(&gt, &model, &PerturbConfig::protocol(Protocol::B, None), 1).unwrap();
+    (gt, noisy)
+}
+
+#[test]
+fn refine_runs_on_both_sides_and_keeps_the_sequence_shape() {
+    let can = mesh("005_tomato_soup_can");
+    let device = Device::Cpu;
+    let ck = toch::default_checkpoint(&device).unwrap();
+    for side in [Side::Right, Side::Left] {
+        let model = HandModel::builtin(side).unwrap();
+        let (_, noisy) = noisy_sequence(&can, side);
+        let r = refine(&noisy, &can, &model, &ck, &options(), &device).unwrap();
+        assert_eq!(r.sequence.len(), noisy.len());
+        assert_eq!(r.sequence.side, side);
+        assert_eq!(r.input_field.mirrored, side == Side::Left);
+        assert_eq!(r.target_field.num_points(), 400);
+        let verts = r.sequence.hand_verts.as_ref().unwrap();
+        assert!(verts.iter().flatten().all(|v| v.is_finite()));
+        // The object poses are the input's.
+        assert_eq!(r.sequence.obj_transl, noisy.obj_transl);
+        assert!(r.times.total_s >= r.times.fit_s);
+    }
+}
+
+#[test]
+fn transfer_decodes_on_the_target_object() {
+    let (can, brick) = (mesh("005_tomato_soup_can"), mesh("061_foam_brick"));
+    let device = Device::Cpu;
+    let ck = toch::default_checkpoint(&device).unwrap();
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let (gt, _) = noisy_sequence(&can, Side::Right);
+    let r = transfer(&gt, &can, &brick, &model, &ck, &options(), &device).unwrap();
+    assert_eq!(r.sequence.len(), gt.len());
+    // The target field lives on the brick's points.
+    let bb = brick.aabb();
+    assert!(
+        r.target_field
+            .points
+            .iter()
+            .all(|p| p.cmpge(bb.min - 1e-4).all() && p.cmple(bb.max + 1e-4).all())
+    );
+}
+
+#[test]
+fn open_meshes_and_mismatched_models_are_refused_with_advice() {
+    let can = mesh("005_tomato_soup_can");
+    let device = Device::Cpu;
+    let ck = toch::default_checkpoint(&device).unwrap();
+    let (_, noisy) = noisy_sequence(&can, Side::Right);
+    let open = Mesh::new(can.vertices().to_vec(), can.faces()[1..].to_vec()).unwrap();
+    let right = HandModel::builtin(Side::Right).unwrap();
+    let e = refine(&noisy, &open, &right, &ck, &options(), &device).unwrap_err();
+    assert!(
+        matches!(e, TochError::OpenObject(_)) && e.to_string().contains("clean"),
+        "{e}"
+    );
+    let left = HandModel::builtin(Side::Left).unwrap();
+    assert!(refine(&noisy, &can, &left, &ck, &options(), &device).is_err());
+}
+
+#[test]
+fn smoothing_averages_and_the_threshold_is_calibrated() {
+    let can = mesh("005_tomato_soup_can");
+    let (gt, noisy) = noisy_sequence(&can, Side::Right);
+    let s = smooth_parameters(&noisy, 2);
+    assert_eq!(s.len(), noisy.len());
+    let rough = |q: &toch_field::Sequence| {
+        q.hand_transl
+            .windows(2)
+            .map(|w| (w[1] - w[0]).length())
+            .sum::<f64>()
+    };
+    assert!(
+        rough(&s) < 0.5 * rough(&noisy),
+        "{} vs {}",
+        rough(&s),
+        rough(&noisy)
+    );
+    assert_eq!(smooth_parameters(&gt, 0).hand_pose, gt.hand_pose);
+    assert!((calibrated_threshold(6.0) - 6.0 / 7.0).abs() < 1e-7);
+}
