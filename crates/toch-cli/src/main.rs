@@ -26,6 +26,9 @@ use clap::{Parser, Subcommand};
 #[derive(Parser)]
 #[command(name = "toch-cli", version, about, long_about = None)]
 struct Cli {
+    /// Log details of each stage (solver reports, timings) to stderr.
+    #[arg(short, long, global = true)]
+    verbose: bool,
     #[command(subcommand)]
     command: Command,
 }
@@ -62,6 +65,7 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    common::set_verbose(cli.verbose);
     let result = match cli.command {
         Command::Inspect(args) => inspect::run(&args),
         Command::Mano(args) => mano::run(&args),

@@ -82,6 +82,23 @@ pub fn checkpoint(path: Option<&Path>, device: &Device) -> Result<Checkpoint> {
 }
 
 fn summary(r: &Refined, json: bool) -> Result<()> {
+    crate::common::log(|| format!("fit stage 1: {:?}", r.fit.stage1));
+    crate::common::log(|| format!("fit stage 2: {:?}", r.fit.stage2));
+    crate::common::log(|| {
+        let c: usize = r
+            .target_field
+            .c
+            .iter()
+            .map(|f| f.iter().filter(|&&x| x).count())
+            .sum();
+        let ci: usize = r
+            .input_field
+            .c
+            .iter()
+            .map(|f| f.iter().filter(|&&x| x).count())
+            .sum();
+        format!("correspondences: input field {ci}, fitted field {c}")
+    });
     let rep = serde_json::json!({
         "times_s": r.times,
         "fit": {
