@@ -172,35 +172,7 @@ pub fn refine(
     options: &RefineOptions,
     device: &Device,
 ) -> Result<Refined> {
-    let start = Instant::now();
-    check_object(object)?;
-    noisy.validate(Some(model))?;
-    let points = ObjectPoints::sample(object, options.num_points, options.seed)?;
-    let fc = FieldComputer::new(object, &points, model, options.field)?;
-    let input_field = fc.compute(&hands(noisy, model)?)?;
-    let field_s = start.elapsed().as_secs_f64();
-    let t1 = Instant::now();
-    let target_field = if options.denoise {
-        toch_net::denoise(checkpoint, &input_field, &options.infer, device)?
-    } else {
-        input_field.clone()
-    };
-    let network_s = t1.elapsed().as_secs_f64();
-    let t2 = Instant::now();
-    let (sequence, fit) = fit_sequence(model, &target_field, noisy, &options.fit)?;
-    let fit_s = t2.elapsed().as_secs_f64();
-    Ok(Refined {
-        sequence,
-        input_field,
-        target_field,
-        fit,
-        times: StageTimes {
-            field_s,
-            network_s,
-            fit_s,
-            total_s: start.elapsed().as_secs_f64(),
-        },
-    })
+    pipeline(noisy, object, None, model, checkpoint, options, device)
 }
 
 /// Grasp transfer (paper §4.5): the fields of `seq` on `source` are encoded and decoded on
@@ -215,22 +187,55 @@ pub fn transfer(
     options: &RefineOptions,
     device: &Device,
 ) -> Result<Refined> {
+    pipeline(
+        seq,
+        source,
+        Some(target),
+        model,
+        checkpoint,
+        options,
+        device,
+    )
+}
+
+/// Fields of `seq` on `source` → decoded on `target` (transfer), or denoised on the same
+/// points (refine), or kept (`options.denoise == false`) → fitted.
+fn pipeline(
+    seq: &Sequence,
+    source: &Mesh,
+    target: Option<&Mesh>,
+    model: &HandModel,
+    checkpoint: &Checkpoint,
+    options: &RefineOptions,
+    device: &Device,
+) -> Result<Refined> {
     let start = Instant::now();
     check_object(source)?;
-    check_object(target)?;
+    if let Some(t) = target {
+        check_object(t)?;
+    }
     seq.validate(Some(model))?;
-    let src_points = ObjectPoints::sample(source, options.num_points, options.seed)?;
-    let fc = FieldComputer::new(source, &src_points, model, options.field)?;
+    let points = ObjectPoints::sample(source, options.num_points, options.seed)?;
+    let fc = FieldComputer::new(source, &points, model, options.field)?;
     let input_field = fc.compute(&hands(seq, model)?)?;
-    let tgt = ObjectPoints::sample(target, options.num_points, options.seed)?;
-    let tgt = if input_field.mirrored {
-        tgt.mirrored()
-    } else {
-        tgt
-    };
     let field_s = start.elapsed().as_secs_f64();
     let t1 = Instant::now();
-    let target_field = toch_net::transfer(checkpoint, &input_field, &tgt, &options.infer, device)?;
+    let target_field = match target {
+        Some(t) => {
+            let tgt = ObjectPoints::sample(t, options.num_points, options.seed)?;
+            // The field lives in the mirrored frame for left hands; so must the target.
+            let tgt = if input_field.mirrored {
+                tgt.mirrored()
+            } else {
+                tgt
+            };
+            toch_net::transfer(checkpoint, &input_field, &tgt, &options.infer, device)?
+        }
+        None if options.denoise => {
+            toch_net::denoise(checkpoint, &input_field, &options.infer, device)?
+        }
+        None => input_field.clone(),
+    };
     let network_s = t1.elapsed().as_secs_f64();
     let t2 = Instant::now();
     let (sequence, fit) = fit_sequence(model, &target_field, seq, &options.fit)?;
