@@ -198,8 +198,13 @@ fn vec3s(a: &Array, frames: usize, what: &str, name: &str) -> Result<Vec<DVec3>>
 
 /// Reads one GRAB sequence file.
 pub fn read_grab_sequence(path: &Path) -> Result<GrabSequence> {
-    let name = path.display().to_string();
     let z = Npz::read(path).map_err(|e| DataError::file(path, e))?;
+    grab_sequence_from_npz(&z, &path.display().to_string())
+}
+
+/// One GRAB sequence from an already-read archive (`name` is used in errors). The
+/// pickled dictionaries go through the allow-listed pickle reader, which never executes.
+pub fn grab_sequence_from_npz(z: &Npz, name: &str) -> Result<GrabSequence> {
     let text = |k: &str| -> Result<String> {
         z.get(k)
             .and_then(scalar_text)
@@ -220,35 +225,35 @@ pub fn read_grab_sequence(path: &Path) -> Result<GrabSequence> {
     }
     let frames = frames as usize;
     let hand = |key: &str| -> Result<GrabHand> {
-        let d = pickle_dict(&z, key, &name)?;
+        let d = pickle_dict(z, key, name)?;
         let vtemp = d
             .get("vtemp")
             .and_then(Value::as_text)
             .ok_or_else(|| DataError::Invalid(format!("{name}: `{key}.vtemp` missing")))?;
         Ok(GrabHand {
             global_orient: vec3s(
-                &dict_array(&d, &["params", "global_orient"], &name)?,
+                &dict_array(&d, &["params", "global_orient"], name)?,
                 frames,
                 "global_orient",
-                &name,
+                name,
             )?,
             hand_pose: rows(
-                &dict_array(&d, &["params", "hand_pose"], &name)?,
+                &dict_array(&d, &["params", "hand_pose"], name)?,
                 None,
                 frames,
                 "hand_pose",
-                &name,
+                name,
             )?,
             transl: vec3s(
-                &dict_array(&d, &["params", "transl"], &name)?,
+                &dict_array(&d, &["params", "transl"], name)?,
                 frames,
                 "transl",
-                &name,
+                name,
             )?,
             vtemp,
         })
     };
-    let obj = pickle_dict(&z, "object", &name)?;
+    let obj = pickle_dict(z, "object", name)?;
     let object_mesh = obj
         .get("object_mesh")
         .and_then(Value::as_text)
@@ -256,7 +261,7 @@ pub fn read_grab_sequence(path: &Path) -> Result<GrabSequence> {
     let contact_object = match z.get("contact") {
         None => None,
         Some(_) => {
-            let c = pickle_dict(&z, "contact", &name)?;
+            let c = pickle_dict(z, "contact", name)?;
             match c.get("object") {
                 None => None,
                 Some(v) => {
@@ -290,16 +295,16 @@ pub fn read_grab_sequence(path: &Path) -> Result<GrabSequence> {
         rhand: hand("rhand")?,
         lhand: hand("lhand")?,
         object_orient_rowvec: vec3s(
-            &dict_array(&obj, &["params", "global_orient"], &name)?,
+            &dict_array(&obj, &["params", "global_orient"], name)?,
             frames,
             "object.global_orient",
-            &name,
+            name,
         )?,
         object_transl: vec3s(
-            &dict_array(&obj, &["params", "transl"], &name)?,
+            &dict_array(&obj, &["params", "transl"], name)?,
             frames,
             "object.transl",
-            &name,
+            name,
         )?,
         object_mesh,
         contact_object,

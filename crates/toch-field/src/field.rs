@@ -180,8 +180,14 @@ impl TochField {
     /// Reads a field file.
     pub fn read(path: impl AsRef<Path>) -> Result<TochField> {
         let (z, name) = read_npz(path.as_ref())?;
+        TochField::from_npz(&z, &name)
+    }
+
+    /// A field from an already-read archive (`name` is used in errors). Every shape is
+    /// checked against `points` and `c` and every value must be finite.
+    pub fn from_npz(z: &Npz, name: &str) -> Result<TochField> {
         let invalid = |m: String| FieldError::Invalid {
-            path: name.clone(),
+            path: name.to_string(),
             message: m,
         };
         let get = |k: &str| z.require(k).map_err(|e| invalid(e.to_string()));

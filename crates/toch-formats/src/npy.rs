@@ -38,6 +38,11 @@ impl DType {
     /// type and whether the data is big-endian.
     pub fn parse(descr: &str) -> Result<(DType, bool)> {
         let bad = || FormatError::malformed(format!("unsupported dtype {descr:?}"));
+        // Every valid type string is ASCII; checking first keeps the byte slicing below
+        // on character boundaries.
+        if !descr.is_ascii() {
+            return Err(bad());
+        }
         let (order, code) = match descr.chars().next() {
             Some(c @ ('<' | '>' | '|' | '=')) => (c, &descr[1..]),
             _ => ('=', descr),
@@ -491,6 +496,15 @@ pub fn write_npy(a: &Array) -> Vec<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn non_ascii_type_strings_are_errors() {
+        // Found by fuzzing: a multi-byte character after the byte-order mark.
+        for descr in ["\u{219}4", "<\u{97}", "\u{97}"] {
+            assert!(DType::parse(descr).is_err(), "{descr:?}");
+        }
+        assert_eq!(DType::parse("<f8").unwrap(), (DType::Float(8), false));
+    }
 
     #[test]
     fn round_trip_and_conversions() {
