@@ -14,7 +14,7 @@ pub struct Args {
     /// Dataset folder (manifest.json, objects/, shards/), from `toch-cli dataset build`.
     #[arg(long)]
     pub data: PathBuf,
-    /// Output folder: best.{safetensors,json}, last.*, log.json.
+    /// Output folder: best.{safetensors,json}, last.*, resume.safetensors, log.json.
     #[arg(long)]
     pub out: PathBuf,
     /// Model configuration: paper, small or tiny.
@@ -38,7 +38,8 @@ pub struct Args {
     /// Seed of initialisation, sampling and augmentation.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Continue from OUT/last.* (same configuration).
+    /// Continue after the last completed epoch recorded in OUT/resume.safetensors (same
+    /// configuration); starts from the beginning when no epoch has completed.
     #[arg(long)]
     pub resume: bool,
     /// Run on the first CUDA device (needs a build with `--features cuda`).

@@ -37,7 +37,9 @@ pub enum Value {
     Tuple(Vec<Value>),
     /// A list.
     List(Vec<Value>),
-    /// A dict, in insertion order.
+    /// A dict, in insertion order. A key set twice appears twice and the later entry is
+    /// the value (Python's semantics, which [`Value::get`] and [`Value::keys`] follow);
+    /// de-duplicating on insertion would make reading quadratic in the number of keys.
     Dict(Vec<(Value, Value)>),
     /// A set or frozenset.
     Set(Vec<Value>),
@@ -111,16 +113,23 @@ impl Value {
         match self {
             Value::Dict(items) => items
                 .iter()
-                .find(|(k, _)| k.as_text().as_deref() == Some(key))
+                .rfind(|(k, _)| k.as_text().as_deref() == Some(key))
                 .map(|(_, v)| v),
             _ => None,
         }
     }
 
-    /// Dict keys as text.
+    /// Dict keys as text, each once, in order of first insertion.
     pub fn keys(&self) -> Vec<String> {
         match self {
-            Value::Dict(items) => items.iter().filter_map(|(k, _)| k.as_text()).collect(),
+            Value::Dict(items) => {
+                let mut seen = std::collections::HashSet::new();
+                items
+                    .iter()
+                    .filter_map(|(k, _)| k.as_text())
+                    .filter(|k| seen.insert(k.clone()))
+                    .collect()
+            }
             _ => vec![],
         }
     }
@@ -211,6 +220,41 @@ struct Machine<'a> {
     marks: Vec<usize>,
     memo: HashMap<u32, (Value, usize)>,
     allow: &'a AllowList,
+    /// Bytes that copying memo entries and `DUP` may still create: a few opcodes can
+    /// otherwise copy a value exponentially often ("billion laughs").
+    copy_budget: usize,
+}
+
+/// Approximate heap size of copying `v`, counting no further than `cap`.
+fn copy_size(v: &Value, cap: usize) -> usize {
+    let mut total = 0usize;
+    let mut todo = vec![v];
+    while let Some(v) = todo.pop() {
+        total += std::mem::size_of::<Value>();
+        match v {
+            Value::BigInt(b) | Value::Bytes(b) => total += b.len(),
+            Value::Str(s) => total += s.len(),
+            Value::Global { module, name } => total += module.len() + name.len(),
+            Value::Tuple(items) | Value::List(items) | Value::Set(items) => todo.extend(items),
+            Value::Dict(items) => {
+                for (k, v) in items {
+                    todo.push(k);
+                    todo.push(v);
+                }
+            }
+            Value::Reduce { func: a, args: b }
+            | Value::Object { class: a, args: b }
+            | Value::Build { obj: a, state: b } => {
+                todo.push(a);
+                todo.push(b);
+            }
+            Value::None | Value::Bool(_) | Value::Int(_) | Value::Float(_) => {}
+        }
+        if total > cap {
+            break;
+        }
+    }
+    total
 }
 
 /// Reads one pickle from `data`, refusing globals not in `allow`.
@@ -222,6 +266,7 @@ pub fn read_pickle(data: &[u8], allow: &AllowList) -> Result<Value> {
         marks: Vec::new(),
         memo: HashMap::new(),
         allow,
+        copy_budget: 64 << 20 | data.len().saturating_mul(16),
     };
     m.run()
 }
@@ -325,18 +370,36 @@ impl Machine<'_> {
     }
 
     fn memo_put(&mut self, idx: u32) -> Result<()> {
+        let (top, _) = self
+            .stack
+            .last()
+            .ok_or_else(|| self.err("stack underflow"))?;
+        let size = copy_size(top, self.copy_budget);
+        self.charge_size(size)?;
         let top = self.top_mut()?.clone();
         self.memo.insert(idx, top);
         Ok(())
     }
 
     fn memo_get(&mut self, idx: u32) -> Result<()> {
-        let (v, d) = self
+        let (v, _) = self
             .memo
             .get(&idx)
-            .cloned()
             .ok_or_else(|| self.err(format!("memo entry {idx} was never stored")))?;
+        let size = copy_size(v, self.copy_budget);
+        self.charge_size(size)?;
+        let (v, d) = self.memo[&idx].clone();
         self.push_nested(v, d)
+    }
+
+    /// Charges a copy of `size` bytes to the copy budget, before the copy is made.
+    fn charge_size(&mut self, size: usize) -> Result<()> {
+        self.copy_budget = self.copy_budget.checked_sub(size).ok_or_else(|| {
+            self.err(
+                "the pickle copies memoised values far beyond its own size (a decompression bomb?)",
+            )
+        })?;
+        Ok(())
     }
 
     fn depth_of(items: &[(Value, usize)]) -> usize {
@@ -368,6 +431,12 @@ impl Machine<'_> {
                     self.pop_mark()?;
                 }
                 b'2' => {
+                    let (top, _) = self
+                        .stack
+                        .last()
+                        .ok_or_else(|| self.err("stack underflow"))?;
+                    let size = copy_size(top, self.copy_budget);
+                    self.charge_size(size)?;
                     let top = self.top_mut()?.clone();
                     self.stack.push(top);
                 }
@@ -674,12 +743,7 @@ impl Machine<'_> {
                 }
                 let mut it = items.into_iter().map(|(v, _)| v);
                 while let (Some(k), Some(v)) = (it.next(), it.next()) {
-                    // Python dict semantics: a repeated key replaces the earlier value.
-                    if let Some(slot) = d.iter_mut().find(|(k2, _)| *k2 == k) {
-                        slot.1 = v;
-                    } else {
-                        d.push((k, v));
-                    }
+                    d.push((k, v));
                 }
             }
             // `obj.append` / `obj[k] = v` on an object being built: keep it as state.
@@ -832,6 +896,37 @@ mod tests {
         let p4 = b"\x80\x04\x8c\x08builtins\x8c\x04eval\x93\x8c\x031+1\x85R.";
         let e = read_pickle(p4, &allow()).unwrap_err();
         assert!(e.to_string().contains("builtins.eval"), "{e}");
+    }
+
+    #[test]
+    fn copies_of_memoised_values_are_bounded() {
+        // Found by fuzzing: each level holds two copies of the previous one, so 64 levels
+        // in under 500 bytes would build 2^64 nodes.
+        let mut p = vec![0x80, 2, b']', b'q', 0];
+        for level in 0u8..64 {
+            p.extend_from_slice(&[b'(', b'h', level, b'h', level, b'l', b'q', level + 1]);
+        }
+        p.push(b'.');
+        let err = read_pickle(&p, &AllowList::numpy())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("decompression bomb"), "{err}");
+        // A handful of shared references, as real files have, is fine.
+        let mut ok = vec![0x80, 2, b']', b'q', 0, b'('];
+        ok.extend(std::iter::repeat_n([b'h', 0], 100).flatten());
+        ok.extend_from_slice(b"l.");
+        let v = read_pickle(&ok, &AllowList::numpy()).unwrap();
+        assert_eq!(v.as_seq().map(<[Value]>::len), Some(100));
+    }
+
+    #[test]
+    fn repeated_dict_keys_keep_the_last_value() {
+        // {"a": 1, "b": 2, "a": 3} built with SETITEMS.
+        let p =
+            b"\x80\x02}(X\x01\x00\x00\x00aK\x01X\x01\x00\x00\x00bK\x02X\x01\x00\x00\x00aK\x03u.";
+        let v = read_pickle(p, &AllowList::numpy()).unwrap();
+        assert_eq!(v.get("a").and_then(Value::as_int), Some(3));
+        assert_eq!(v.keys(), vec!["a".to_string(), "b".to_string()]);
     }
 
     #[test]

@@ -120,6 +120,19 @@ impl Checkpoint {
         Ok(Checkpoint { model, vars, meta })
     }
 
+    /// The trainable variables with their names, sorted by name.
+    pub fn named_vars(&self) -> Result<Vec<(String, candle_core::Var)>> {
+        let data = self
+            .vars
+            .data()
+            .lock()
+            .map_err(|_| NetError::Invalid("variable map poisoned".into()))?;
+        let mut named: Vec<(String, candle_core::Var)> =
+            data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(named)
+    }
+
     /// Number of trainable parameters.
     pub fn num_parameters(&self) -> usize {
         self.vars.all_vars().iter().map(|v| v.elem_count()).sum()

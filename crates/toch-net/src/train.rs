@@ -10,7 +10,7 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::Checkpoint;
+use crate::checkpoint::{Checkpoint, CheckpointMeta};
 use crate::data::{Batch, FieldDataset, Sampling};
 use crate::error::{NetError, Result};
 use crate::model::Prediction;
@@ -322,30 +322,103 @@ pub fn evaluate(
     })
 }
 
-fn save_optimiser(opt: &Adam, path: &Path) -> Result<()> {
+/// Name of the file that holds everything a resumed run needs (weights, Adam moments and
+/// step, the run log and the checkpoint description). It is one file written atomically
+/// after each epoch, so an interruption at any moment leaves either the previous epoch's
+/// state or the new one, never a mixture.
+pub const RESUME_FILE: &str = "resume.safetensors";
+
+fn json_tensor(value: &impl Serialize) -> Result<Tensor> {
+    let bytes = serde_json::to_vec(value).map_err(|e| NetError::Invalid(e.to_string()))?;
+    let n = bytes.len();
+    Ok(Tensor::from_vec(bytes, n, &Device::Cpu)?)
+}
+
+fn tensor_json<T: serde::de::DeserializeOwned>(t: Option<&Tensor>, what: &str) -> Result<T> {
+    let t = t.ok_or_else(|| NetError::Invalid(format!("the resume state lacks `{what}`")))?;
+    let bytes = t.to_vec1::<u8>()?;
+    serde_json::from_slice(&bytes)
+        .map_err(|e| NetError::Invalid(format!("the resume state's `{what}`: {e}")))
+}
+
+fn save_resume_state(ck: &Checkpoint, opt: &Adam, log: &RunLog, out: &Path) -> Result<()> {
     let (step, state) = opt.state();
     let mut map = std::collections::HashMap::new();
     for (name, m, v) in state {
         map.insert(format!("m.{name}"), m);
         map.insert(format!("v.{name}"), v);
     }
+    for (name, var) in ck.named_vars()? {
+        map.insert(format!("w.{name}"), var.as_tensor().clone());
+    }
     map.insert(
         "step".to_string(),
-        Tensor::new(&[step as f32], &Device::Cpu)?,
+        Tensor::new(&[step as i64], &Device::Cpu)?,
     );
-    let tmp = path.with_extension("tmp");
-    candle_core::safetensors::save(&map, &tmp)?;
-    std::fs::rename(&tmp, path).map_err(|e| NetError::Io {
+    map.insert("log".to_string(), json_tensor(log)?);
+    map.insert("meta".to_string(), json_tensor(&ck.meta)?);
+    let path = out.join(RESUME_FILE);
+    let tmp = out.join(format!(".{RESUME_FILE}.{}.tmp", std::process::id()));
+    let io = |e: std::io::Error| NetError::Io {
         path: path.display().to_string(),
         source: e,
-    })
+    };
+    candle_core::safetensors::save(&map, &tmp)?;
+    std::fs::File::open(&tmp)
+        .and_then(|f| f.sync_all())
+        .map_err(io)?;
+    std::fs::rename(&tmp, &path).map_err(io)
+}
+
+/// Restores weights, optimiser and log from `out/resume.safetensors`; `None` when no epoch
+/// has completed yet.
+fn load_resume_state(
+    ck: &mut Checkpoint,
+    opt: &mut Adam,
+    out: &Path,
+    device: &Device,
+) -> Result<Option<RunLog>> {
+    let path = out.join(RESUME_FILE);
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let bad = |m: String| NetError::Checkpoint {
+        path: path.display().to_string(),
+        message: m,
+    };
+    let stored = candle_core::safetensors::load(&path, device).map_err(|e| bad(e.to_string()))?;
+    let meta: CheckpointMeta = tensor_json(stored.get("meta"), "meta")?;
+    if meta.config != ck.meta.config {
+        return Err(bad(format!(
+            "it was written by a `{}` run, this run is `{}`",
+            meta.config.name, ck.meta.config.name
+        )));
+    }
+    for (name, var) in ck.named_vars()? {
+        let t = stored
+            .get(&format!("w.{name}"))
+            .ok_or_else(|| bad(format!("no weights `{name}`")))?;
+        var.set(t).map_err(|e| bad(format!("`{name}`: {e}")))?;
+    }
+    let step = stored
+        .get("step")
+        .ok_or_else(|| bad("no `step`".into()))?
+        .to_vec1::<i64>()?
+        .first()
+        .copied()
+        .unwrap_or(0) as usize;
+    opt.restore(step, &stored)?;
+    ck.meta = meta;
+    Ok(Some(tensor_json(stored.get("log"), "log")?))
 }
 
 // The run's inputs are all distinct things a caller chooses; a struct would only rename them.
 #[allow(clippy::too_many_arguments)]
-/// Trains `ck` on `train` (validating on `val`) writing into `out`: `last.*` after every
-/// epoch (weights, description, optimiser state) and `best.*` whenever the validation
-/// loss improves, plus `log.json`. With `resume`, continues from `out/last.*`.
+/// Trains `ck` on `train` (validating on `val`) writing into `out`: after every epoch the
+/// resume state ([`RESUME_FILE`]), `last.*` (weights and description) and `log.json`, and
+/// `best.*` whenever the validation loss improves; every file is replaced atomically. With
+/// `resume`, continues after the last completed epoch (from the start when there is none),
+/// and the result equals an uninterrupted run's.
 pub fn train(
     ck: &mut Checkpoint,
     train: &FieldDataset,
@@ -360,14 +433,7 @@ pub fn train(
         path: out.display().to_string(),
         source: e,
     })?;
-    let named: Vec<(String, Var)> = {
-        let data = ck
-            .vars
-            .data()
-            .lock()
-            .map_err(|_| NetError::Invalid("variable map poisoned".into()))?;
-        data.iter().map(|(k, v)| (k.clone(), v.clone())).collect()
-    };
+    let named = ck.named_vars()?;
     let mut opt = Adam::new(named, config.weight_decay)?;
     let mut log = RunLog {
         config: config.clone(),
@@ -375,28 +441,8 @@ pub fn train(
         best: None,
     };
     let log_path = out.join("log.json");
-    if resume {
-        let last = Checkpoint::load(&out.join("last"), device)?;
-        if last.meta.config != ck.meta.config {
-            return Err(NetError::Invalid(
-                "the checkpoint to resume has another configuration".into(),
-            ));
-        }
-        ck.vars.load(out.join("last.safetensors"))?;
-        let moments = candle_core::safetensors::load(out.join("last.optim.safetensors"), device)?;
-        let step = moments
-            .get("step")
-            .map(|t| t.to_vec1::<f32>())
-            .transpose()?
-            .and_then(|v| v.first().copied())
-            .unwrap_or(0.0) as usize;
-        opt.restore(step, &moments)?;
-        let text = std::fs::read_to_string(&log_path).map_err(|e| NetError::Io {
-            path: log_path.display().to_string(),
-            source: e,
-        })?;
-        log = serde_json::from_str(&text)
-            .map_err(|e| NetError::Invalid(format!("{}: {e}", log_path.display())))?;
+    if resume && let Some(saved) = load_resume_state(ck, &mut opt, out, device)? {
+        log = saved;
         log.config = config.clone();
     }
     let first_epoch = log.epochs.len() + 1;
@@ -489,8 +535,8 @@ pub fn train(
             log.best = Some((epoch, score));
             ck.save(&out.join("best"))?;
         }
+        save_resume_state(ck, &opt, &log, out)?;
         ck.save(&out.join("last"))?;
-        save_optimiser(&opt, &out.join("last.optim.safetensors"))?;
         let text =
             serde_json::to_string_pretty(&log).map_err(|e| NetError::Invalid(e.to_string()))?;
         toch_formats::write_atomic(&log_path, text.as_bytes())

@@ -116,7 +116,7 @@ fn a_tiny_model_overfits_a_few_windows() {
         "best.json",
         "last.safetensors",
         "last.json",
-        "last.optim.safetensors",
+        "resume.safetensors",
         "log.json",
     ] {
         assert!(dir.path().join("run").join(f).is_file(), "{f}");
@@ -155,6 +155,12 @@ fn save_load_round_trip_and_resume_are_exact() {
         &mut |_| {},
     )
     .unwrap();
+    // An interruption during epoch 3 can leave a half-written temporary file; the user may
+    // also have deleted or damaged the convenience copies. Resuming reads neither.
+    let run_b = dir.path().join("b");
+    std::fs::write(run_b.join(".resume.safetensors.999.tmp"), b"half a file").unwrap();
+    std::fs::remove_file(run_b.join("last.safetensors")).unwrap();
+    std::fs::write(run_b.join("log.json"), b"").unwrap();
     let mut b2 = Checkpoint::init(&config, common::meta(&config), 99, &cpu()).unwrap();
     let log = train(
         &mut b2,
@@ -191,6 +197,42 @@ fn save_load_round_trip_and_resume_are_exact() {
             .unwrap()
     };
     assert!(out(&a) == out(&b2), "resumed run differs");
+    // Resuming where no epoch has completed yet starts from the beginning.
+    let mut c = Checkpoint::init(&config, common::meta(&config), 3, &cpu()).unwrap();
+    train(
+        &mut c,
+        &data,
+        None,
+        &dir.path().join("c"),
+        &tiny_run(4),
+        true,
+        &cpu(),
+        &mut |_| {},
+    )
+    .unwrap();
+    assert!(
+        out(&a) == out(&c),
+        "a resumed run with nothing to resume differs"
+    );
+    // A resume state of another configuration is refused, naming the file.
+    let small = NetConfig::small();
+    let mut d = Checkpoint::init(&small, common::meta(&small), 3, &cpu()).unwrap();
+    let err = train(
+        &mut d,
+        &data,
+        None,
+        &dir.path().join("a"),
+        &tiny_run(5),
+        true,
+        &cpu(),
+        &mut |_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("resume.safetensors") && err.contains("tiny"),
+        "{err}"
+    );
     // Save → load gives identical outputs.
     let loaded = Checkpoint::load(&dir.path().join("a/last.json"), &cpu()).unwrap();
     assert!(out(&a) == out(&loaded), "loaded checkpoint differs");
