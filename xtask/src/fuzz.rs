@@ -200,7 +200,7 @@ fn write_seeds(root: &Path) -> Result<()> {
         ("binary_le", PlyEncoding::BinaryLittleEndian),
     ] {
         write_ply(
-            &ply.join(format!("tet_{name}.ply")),
+            ply.join(format!("tet_{name}.ply")),
             &tet,
             enc,
             &["seed".to_string()],
