@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use toch_eval::{EvalConfig, EvalObject, Report, evaluate};
 use toch_field::Sequence;
 use toch_mano::{HandModel, LoadOptions};
@@ -139,9 +139,12 @@ pub fn run(args: &Args) -> Result<()> {
     let model = HandModel::from_spec(&args.hand_model, Some(gt.side), LoadOptions::default())?;
     let (_, mesh) = load_object(&args.object)?;
     let config = EvalConfig::default();
-    let object = EvalObject::new(&mesh, &config)?;
-    let report = evaluate(&object, &pred, &gt, &model, &config)?;
-    let gt_report = evaluate(&object, &gt, &gt, &model, &config)?;
+    let object =
+        EvalObject::new(&mesh, &config).with_context(|| args.object.display().to_string())?;
+    let report = evaluate(&object, &pred, &gt, &model, &config)
+        .with_context(|| format!("{} against {}", args.pred.display(), args.gt.display()))?;
+    let gt_report = evaluate(&object, &gt, &gt, &model, &config)
+        .with_context(|| args.gt.display().to_string())?;
     print!(
         "{}",
         table(&[("ground truth", &gt_report), ("prediction", &report)])

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use toch_field::{Sequence, TochField};
 use toch_fit::{FitConfig, Init, Solver, fit_sequence};
 use toch_mano::{HandModel, LoadOptions, Side};
@@ -79,7 +79,11 @@ pub fn run(args: &Args) -> Result<()> {
         init: start,
         ..FitConfig::default()
     };
-    let (seq, report) = fit_sequence(&model, &field, &init, &config)?;
+    let (seq, report) =
+        fit_sequence(&model, &field, &init, &config).with_context(|| match &args.init {
+            Some(p) => format!("{} with {}", args.field.display(), p.display()),
+            None => args.field.display().to_string(),
+        })?;
     seq.write(&args.out)?;
     eprintln!(
         "fit: {} correspondences, RMSE {:.3} mm; stage 1 {} iterations ({}), stage 2 {} iterations ({})",

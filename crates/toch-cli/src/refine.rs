@@ -2,9 +2,9 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use candle_core::Device;
-use toch::{RefineOptions, Refined};
+use toch::{RefineOptions, Refined, TochError};
 use toch_field::Sequence;
 use toch_mano::{HandModel, LoadOptions};
 use toch_net::Checkpoint;
@@ -129,6 +129,15 @@ fn summary(r: &Refined, json: bool) -> Result<()> {
     Ok(())
 }
 
+/// Names the file an error is about: the object for an open mesh, else the sequence.
+fn blame(e: TochError, object: &Path, seq: &Path) -> anyhow::Error {
+    let file = match e {
+        TochError::OpenObject(_) => object,
+        _ => seq,
+    };
+    anyhow::Error::new(e).context(file.display().to_string())
+}
+
 pub fn run(args: &Args) -> Result<()> {
     let seq = Sequence::read(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
@@ -146,7 +155,7 @@ pub fn run(args: &Args) -> Result<()> {
         options.infer.threshold = t;
     }
     let r = toch::refine(&seq, &object, &model, &ck, &options, &device)
-        .with_context(|| format!("{}", args.seq.display()))?;
+        .map_err(|e| blame(e, &args.object, &args.seq))?;
     r.sequence.write(&args.out)?;
     summary(&r, args.json)
 }
@@ -166,7 +175,15 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
         &ck,
         &RefineOptions::default(),
         &device,
-    )?;
+    )
+    .map_err(|e| {
+        let objects = format!(
+            "{} or {}",
+            args.source_object.display(),
+            args.target_object.display()
+        );
+        blame(e, Path::new(&objects), &args.seq)
+    })?;
     r.sequence.write(&args.out)?;
     summary(&r, false)
 }

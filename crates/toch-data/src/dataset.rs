@@ -144,7 +144,8 @@ pub fn object_frame_hands(seq: &Sequence, model: &HandModel) -> Result<Vec<Vec<D
 }
 
 /// Builds (or resumes) a dataset in `out` from `sequences` (files whose `object_name`
-/// names one of `objects`). `progress` is called once per sequence.
+/// names one of `objects`). `progress` is called once per sequence. Every sequence is
+/// read (which validates it) before `out` is created or touched.
 pub fn build_dataset(
     sequences: &[PathBuf],
     objects: &[DatasetObject],
@@ -169,6 +170,11 @@ pub fn build_dataset(
             "the right and left models differ in topology".into(),
         ));
     }
+    // Every input is read and checked before anything is written, so a broken file in the
+    // list fails the build without leaving a half-made dataset behind.
+    sequences
+        .par_iter()
+        .try_for_each(|p| Sequence::read(p).map(drop))?;
     for split in ["train", "val", "test"] {
         std::fs::create_dir_all(out.join("shards").join(split))
             .map_err(|e| DataError::file(out, e))?;

@@ -19,6 +19,11 @@ use toch_mano::HandModel;
 /// Errors of the metrics.
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
+    /// The object does not bound a solid, so intersection volumes are undefined.
+    #[error(
+        "the object mesh is not closed ({0}): intersection volumes need a solid; clean it first (`toch_geom::clean`)"
+    )]
+    OpenObject(String),
     /// Inputs that do not fit together.
     #[error("{0}")]
     Mismatch(String),
@@ -74,6 +79,9 @@ pub struct EvalObject {
 impl EvalObject {
     /// Prepares a closed object mesh (object frame).
     pub fn new(mesh: &Mesh, config: &EvalConfig) -> Result<EvalObject> {
+        if let Some(reason) = toch_geom::MeshReport::of(mesh).open_reason() {
+            return Err(EvalError::OpenObject(reason));
+        }
         let bvh = MeshBvh::new(mesh)?;
         let points = sample_surface(mesh, config.contact_points.max(1), config.seed)?.points;
         Ok(EvalObject {

@@ -56,6 +56,9 @@ impl Sequence {
     pub fn validate(&self, model: Option<&HandModel>) -> Result<()> {
         let t = self.len();
         let mismatch = |m: String| FieldError::Mismatch(m);
+        if t == 0 {
+            return Err(mismatch("the sequence has no frames".into()));
+        }
         for (name, n) in [
             ("hand_global_orient", self.hand_global_orient.len()),
             ("hand_pose", self.hand_pose.len()),

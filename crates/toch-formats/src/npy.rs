@@ -361,6 +361,13 @@ pub fn read_npy(bytes: &[u8]) -> Result<Array> {
         .try_fold(1usize, |a, d| a.checked_mul(*d))
         .ok_or_else(|| FormatError::malformed(format!("shape {shape:?} overflows")))?;
     let size = dtype.itemsize();
+    // Zero-byte items would let a tiny file declare any number of elements (found by
+    // fuzzing); NumPy itself stores empty strings as one-character items.
+    if size == 0 && n > 0 {
+        return Err(FormatError::malformed(format!(
+            "{descr} items have zero bytes but shape {shape:?} declares {n} of them"
+        )));
+    }
     let need = n
         .checked_mul(size)
         .ok_or_else(|| FormatError::malformed(format!("shape {shape:?} overflows")))?;
@@ -504,6 +511,17 @@ mod tests {
             assert!(DType::parse(descr).is_err(), "{descr:?}");
         }
         assert_eq!(DType::parse("<f8").unwrap(), (DType::Float(8), false));
+    }
+
+    #[test]
+    fn zero_byte_items_cannot_declare_elements() {
+        // Found by fuzzing: `<U0` with a shape of 2^40 elements in a 130-byte file.
+        let header = "{'descr': '<U0', 'fortran_order': False, 'shape': (1, 1099511627776), }";
+        let mut b = b"\x93NUMPY\x01\x00".to_vec();
+        b.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        b.extend_from_slice(header.as_bytes());
+        let e = read_npy(&b).unwrap_err().to_string();
+        assert!(e.contains("zero bytes"), "{e}");
     }
 
     #[test]

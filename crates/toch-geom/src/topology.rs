@@ -144,6 +144,23 @@ impl MeshReport {
     pub fn extents(&self) -> Vec3 {
         Vec3::from_array(self.bbox_max) - Vec3::from_array(self.bbox_min)
     }
+
+    /// Why the mesh does not bound a solid (e.g. `2 boundary loops, non-manifold
+    /// edges`), or `None` when it is watertight. Solid measures (inside tests, volumes,
+    /// intersection volumes) need a closed surface.
+    pub fn open_reason(&self) -> Option<String> {
+        (!self.watertight).then(|| {
+            format!(
+                "{} boundary loops{}",
+                self.boundary_loops,
+                if self.manifold {
+                    ""
+                } else {
+                    ", non-manifold edges"
+                }
+            )
+        })
+    }
 }
 
 /// True when the faces around every vertex form one fan (connected through the edges at

@@ -135,19 +135,10 @@ pub fn default_checkpoint(device: &Device) -> Result<Checkpoint> {
 }
 
 fn check_object(object: &Mesh) -> Result<()> {
-    let report = MeshReport::of(object);
-    if !report.watertight {
-        return Err(TochError::OpenObject(format!(
-            "{} boundary loops{}",
-            report.boundary_loops,
-            if report.manifold {
-                ""
-            } else {
-                ", non-manifold edges"
-            }
-        )));
+    match MeshReport::of(object).open_reason() {
+        Some(reason) => Err(TochError::OpenObject(reason)),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 /// The hand vertices of `seq` in its object frame.

@@ -1,0 +1,559 @@
+//! Every subcommand on broken and hostile inputs: truncated files, wrong shapes, NaN and
+//! infinite values, empty and open meshes, sequences of 0 frames, left/right mismatches,
+//! checkpoints for another model. Each must exit non-zero with one line naming the file
+//! and the problem, and leave no output file (final or temporary) behind. Sequences of 1
+//! and 29 frames are valid input and must refine to finite results.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::{fixture, toch};
+use toch_field::{Sequence, TochField};
+use toch_formats::{Array, Npz};
+use toch_geom::Mesh;
+use toch_geom::io::{PlyEncoding, write_ply};
+use toch_mano::Side;
+
+struct Files {
+    dir: tempfile::TempDir,
+}
+
+impl Files {
+    fn p(&self, name: &str) -> String {
+        self.dir.path().join(name).display().to_string()
+    }
+}
+
+fn run_ok(args: &[&str]) {
+    let out = toch(args);
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// Writes `seq` with frames `range` only.
+fn clip(seq: &Sequence, range: std::ops::Range<usize>) -> Sequence {
+    let mut s = seq.clone();
+    s.hand_global_orient = seq.hand_global_orient[range.clone()].to_vec();
+    s.hand_pose = seq.hand_pose[range.clone()].to_vec();
+    s.hand_transl = seq.hand_transl[range.clone()].to_vec();
+    s.obj_global_orient = seq.obj_global_orient[range.clone()].to_vec();
+    s.obj_transl = seq.obj_transl[range].to_vec();
+    s.hand_verts = None;
+    s.hand_joints = None;
+    s.contact = None;
+    s
+}
+
+fn with_array(src: &str, dst: &str, key: &str, a: Array) {
+    let mut z = Npz::read(src).unwrap();
+    z.insert(key, a);
+    z.write(dst).unwrap();
+}
+
+fn truncated(src: &str, dst: &str, len: usize) {
+    std::fs::write(dst, &std::fs::read(src).unwrap()[..len]).unwrap();
+}
+
+fn setup() -> Files {
+    let f = Files {
+        dir: tempfile::tempdir().unwrap(),
+    };
+    let cube = fixture("077_rubiks_cube.ply").display().to_string();
+    run_ok(&[
+        "synth",
+        "--objects",
+        &cube,
+        "--sequences",
+        "1",
+        "--out",
+        &f.p("seq"),
+        "--min-frames",
+        "40",
+        "--max-frames",
+        "45",
+        "--seed",
+        "5",
+    ]);
+    let gt_path = f.p("seq/077_rubiks_cube_right_000.npz");
+    std::fs::copy(&gt_path, f.p("gt.npz")).unwrap();
+    let gt = Sequence::read(&gt_path).unwrap();
+    let frames = gt.len();
+    run_ok(&[
+        "field",
+        "--object",
+        &cube,
+        "--seq",
+        &f.p("gt.npz"),
+        "--out",
+        &f.p("field.npz"),
+        "--points",
+        "500",
+    ]);
+
+    // Truncated files.
+    truncated(&f.p("gt.npz"), &f.p("cut_seq.npz"), 200);
+    truncated(&f.p("field.npz"), &f.p("cut_field.npz"), 300);
+    truncated(&cube, &f.p("cut_mesh.ply"), 500);
+    // Wrong shapes and values.
+    with_array(
+        &f.p("gt.npz"),
+        &f.p("shape_seq.npz"),
+        "hand_transl",
+        Array::from_f64(&[frames, 2], &vec![0.0; frames * 2]).unwrap(),
+    );
+    let mut transl: Vec<f64> = gt.hand_transl.iter().flat_map(|v| v.to_array()).collect();
+    transl[4] = f64::NAN;
+    with_array(
+        &f.p("gt.npz"),
+        &f.p("nan_seq.npz"),
+        "hand_transl",
+        Array::from_f64(&[frames, 3], &transl).unwrap(),
+    );
+    transl[4] = f64::INFINITY;
+    with_array(
+        &f.p("gt.npz"),
+        &f.p("inf_seq.npz"),
+        "hand_transl",
+        Array::from_f64(&[frames, 3], &transl).unwrap(),
+    );
+    let field = TochField::read(f.p("field.npz")).unwrap();
+    let n = field.num_points();
+    let mut d: Vec<f32> = field.d.iter().flatten().copied().collect();
+    d[7] = f32::NAN;
+    with_array(
+        &f.p("field.npz"),
+        &f.p("nan_field.npz"),
+        "d",
+        Array::from_f32(&[frames, n], &d).unwrap(),
+    );
+    with_array(
+        &f.p("field.npz"),
+        &f.p("shape_field.npz"),
+        "d",
+        Array::from_f32(&[frames, n - 1], &d[..frames * (n - 1)]).unwrap(),
+    );
+    // Sequence lengths 0, 1 and 29; the other hand.
+    clip(&gt, 0..0).write(f.p("seq0.npz")).unwrap();
+    clip(&gt, 0..1).write(f.p("seq1.npz")).unwrap();
+    clip(&gt, 0..29).write(f.p("seq29.npz")).unwrap();
+    let mut left = clip(&gt, 0..frames);
+    left.side = Side::Left;
+    left.write(f.p("left.npz")).unwrap();
+    clip(&gt, 0..frames - 3).write(f.p("short.npz")).unwrap();
+    // Meshes: empty, with an infinite coordinate, open (one face removed).
+    std::fs::write(
+        f.p("empty.ply"),
+        "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n\
+         property float z\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n",
+    )
+    .unwrap();
+    std::fs::write(
+        f.p("inf.ply"),
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n\
+         property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n\
+         0 0 0\n1 0 inf\n0 1 0\n3 0 1 2\n",
+    )
+    .unwrap();
+    let mesh = toch_geom::read_mesh(&cube).unwrap();
+    let (mesh, _) = toch_geom::clean(&mesh).unwrap();
+    let open = Mesh::new(
+        mesh.vertices().to_vec(),
+        mesh.faces()[..mesh.num_faces() - 40].to_vec(),
+    )
+    .unwrap();
+    write_ply(
+        &f.dir.path().join("open.ply"),
+        &open,
+        PlyEncoding::Ascii,
+        &[],
+    )
+    .unwrap();
+    // Checkpoints: another configuration's description over these weights; another hand.
+    let ck = common::root().join("fixtures/checkpoints/small");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ck.with_extension("json")).unwrap()).unwrap();
+    for (name, edit) in [("other_config", "config"), ("other_hand", "hand_models")] {
+        let mut j = json.clone();
+        match edit {
+            "config" => j["config"]["encoder_widths"][0] = serde_json::json!(24),
+            // As a checkpoint trained on MANO would be: TOCH's MANO canonical space.
+            _ => {
+                j["hand_models"] = serde_json::json!(["MANO_RIGHT"]);
+                j["canonical_scale"] = serde_json::json!(toch_field::TOCH_MANO_SCALE);
+            }
+        }
+        std::fs::write(f.p(&format!("{name}.json")), j.to_string()).unwrap();
+        std::fs::copy(
+            ck.with_extension("safetensors"),
+            f.p(&format!("{name}.safetensors")),
+        )
+        .unwrap();
+    }
+    // Hand-model parameters with NaN for `mano`.
+    let mut z = Npz::new();
+    z.insert("pose", Array::from_f64(&[1, 45], &[f64::NAN; 45]).unwrap());
+    z.write(f.p("nan_params.npz")).unwrap();
+    // A folder of sequences with one broken file, and a folder that is not a dataset.
+    std::fs::create_dir(f.p("broken_seqs")).unwrap();
+    std::fs::copy(f.p("gt.npz"), f.p("broken_seqs/a.npz")).unwrap();
+    std::fs::copy(f.p("cut_seq.npz"), f.p("broken_seqs/b.npz")).unwrap();
+    std::fs::create_dir(f.p("not_a_dataset")).unwrap();
+    f
+}
+
+/// Nothing named `out` and no temporary file may be left in its folder.
+fn left_behind(out: &Path, before: &[PathBuf]) -> Option<String> {
+    if out.exists() {
+        return Some(format!("{} was left behind", out.display()));
+    }
+    let dir = out.parent()?;
+    std::fs::read_dir(dir)
+        .ok()?
+        .map(|e| e.unwrap().path())
+        .find(|p| !before.contains(p))
+        .map(|p| format!("{} appeared", p.display()))
+}
+
+#[test]
+fn every_command_refuses_broken_input_cleanly() {
+    let f = setup();
+    let cube = fixture("077_rubiks_cube.ply").display().to_string();
+    let p = |n: &str| f.p(n);
+    // (arguments with OUT for the output path, words the one-line error must contain)
+    let cases: Vec<(Vec<String>, Vec<&str>)> = vec![
+        (
+            vec!["inspect".into(), p("cut_mesh.ply")],
+            vec!["cut_mesh.ply"],
+        ),
+        (vec!["inspect".into(), p("empty.ply")], vec!["empty.ply"]),
+        (vec!["inspect".into(), p("inf.ply")], vec!["inf.ply"]),
+        (
+            args(&[
+                "field",
+                "--object",
+                &p("cut_mesh.ply"),
+                "--seq",
+                &p("gt.npz"),
+            ]),
+            vec!["cut_mesh.ply"],
+        ),
+        (
+            args(&["field", "--object", &p("empty.ply"), "--seq", &p("gt.npz")]),
+            vec!["empty.ply"],
+        ),
+        (
+            args(&["field", "--object", &cube, "--seq", &p("cut_seq.npz")]),
+            vec!["cut_seq.npz"],
+        ),
+        (
+            args(&["field", "--object", &cube, "--seq", &p("shape_seq.npz")]),
+            vec!["shape_seq.npz", "hand_transl"],
+        ),
+        (
+            args(&["field", "--object", &cube, "--seq", &p("nan_seq.npz")]),
+            vec!["nan_seq.npz", "NaN"],
+        ),
+        (
+            args(&["field", "--object", &cube, "--seq", &p("inf_seq.npz")]),
+            vec!["inf_seq.npz", "infinite"],
+        ),
+        (
+            args(&["field", "--object", &cube, "--seq", &p("seq0.npz")]),
+            vec!["seq0.npz", "frames"],
+        ),
+        (
+            args(&["fit", "--object", &cube, "--field", &p("cut_field.npz")]),
+            vec!["cut_field.npz"],
+        ),
+        (
+            args(&["fit", "--object", &cube, "--field", &p("nan_field.npz")]),
+            vec!["nan_field.npz", "NaN"],
+        ),
+        (
+            args(&["fit", "--object", &cube, "--field", &p("shape_field.npz")]),
+            vec!["shape_field.npz", "`d`"],
+        ),
+        (
+            args(&[
+                "fit",
+                "--object",
+                &cube,
+                "--field",
+                &p("field.npz"),
+                "--init",
+                &p("nan_seq.npz"),
+            ]),
+            vec!["nan_seq.npz", "NaN"],
+        ),
+        (
+            args(&[
+                "fit",
+                "--object",
+                &cube,
+                "--field",
+                &p("field.npz"),
+                "--init",
+                &p("short.npz"),
+            ]),
+            vec!["short.npz", "frames"],
+        ),
+        (
+            args(&[
+                "fit",
+                "--object",
+                &cube,
+                "--field",
+                &p("field.npz"),
+                "--init",
+                &p("left.npz"),
+            ]),
+            vec!["left.npz", "left"],
+        ),
+        (
+            args(&["perturb", "--seq", &p("cut_seq.npz")]),
+            vec!["cut_seq.npz"],
+        ),
+        (
+            args(&["perturb", "--seq", &p("seq0.npz")]),
+            vec!["seq0.npz", "frames"],
+        ),
+        (
+            args(&["refine", "--object", &cube, "--seq", &p("nan_seq.npz")]),
+            vec!["nan_seq.npz", "NaN"],
+        ),
+        (
+            args(&["refine", "--object", &cube, "--seq", &p("shape_seq.npz")]),
+            vec!["shape_seq.npz", "hand_transl"],
+        ),
+        (
+            args(&["refine", "--object", &cube, "--seq", &p("seq0.npz")]),
+            vec!["seq0.npz", "frames"],
+        ),
+        (
+            args(&["refine", "--object", &p("open.ply"), "--seq", &p("gt.npz")]),
+            vec!["open.ply", "closed"],
+        ),
+        (
+            args(&["refine", "--object", &p("inf.ply"), "--seq", &p("gt.npz")]),
+            vec!["inf.ply"],
+        ),
+        (
+            args(&[
+                "refine",
+                "--object",
+                &cube,
+                "--seq",
+                &p("gt.npz"),
+                "--checkpoint",
+                &p("other_config.json"),
+            ]),
+            vec!["other_config", "configuration"],
+        ),
+        (
+            args(&[
+                "refine",
+                "--object",
+                &cube,
+                "--seq",
+                &p("gt.npz"),
+                "--checkpoint",
+                &p("other_hand.json"),
+            ]),
+            vec!["gt.npz", "canonical space", "MANO_RIGHT"],
+        ),
+        (
+            args(&[
+                "transfer",
+                "--source-object",
+                &cube,
+                "--target-object",
+                &p("cut_mesh.ply"),
+                "--seq",
+                &p("gt.npz"),
+            ]),
+            vec!["cut_mesh.ply"],
+        ),
+        (
+            vec![
+                "eval".into(),
+                "--object".into(),
+                cube.clone(),
+                "--pred".into(),
+                p("cut_seq.npz"),
+                "--gt".into(),
+                p("gt.npz"),
+                "--json".into(),
+                "OUT".into(),
+            ],
+            vec!["cut_seq.npz"],
+        ),
+        (
+            vec![
+                "eval".into(),
+                "--object".into(),
+                cube.clone(),
+                "--pred".into(),
+                p("short.npz"),
+                "--gt".into(),
+                p("gt.npz"),
+                "--json".into(),
+                "OUT".into(),
+            ],
+            vec!["short.npz", "frames"],
+        ),
+        (
+            vec![
+                "eval".into(),
+                "--object".into(),
+                cube.clone(),
+                "--pred".into(),
+                p("left.npz"),
+                "--gt".into(),
+                p("gt.npz"),
+                "--json".into(),
+                "OUT".into(),
+            ],
+            vec!["left.npz", "left"],
+        ),
+        (
+            vec![
+                "eval".into(),
+                "--object".into(),
+                p("open.ply"),
+                "--pred".into(),
+                p("gt.npz"),
+                "--gt".into(),
+                p("gt.npz"),
+                "--json".into(),
+                "OUT".into(),
+            ],
+            vec!["open.ply", "closed"],
+        ),
+        (
+            args(&["export", "--object", &cube, "--seq", &p("nan_seq.npz")]),
+            vec!["nan_seq.npz", "NaN"],
+        ),
+        (
+            args(&["export", "--object", &p("empty.ply"), "--seq", &p("gt.npz")]),
+            vec!["empty.ply"],
+        ),
+        (
+            vec![
+                "mano".into(),
+                "--params".into(),
+                p("nan_params.npz"),
+                "--out".into(),
+                "OUT".into(),
+            ],
+            vec!["nan_params.npz"],
+        ),
+        (
+            vec![
+                "synth".into(),
+                "--objects".into(),
+                p("empty.ply"),
+                "--sequences".into(),
+                "1".into(),
+                "--out".into(),
+                "OUT".into(),
+            ],
+            vec!["empty.ply"],
+        ),
+        (
+            vec![
+                "dataset".into(),
+                "build".into(),
+                "--sequences".into(),
+                p("broken_seqs"),
+                "--objects".into(),
+                cube.clone(),
+                "--out".into(),
+                "OUT".into(),
+            ],
+            vec!["b.npz"],
+        ),
+        (
+            vec![
+                "train".into(),
+                "--data".into(),
+                p("not_a_dataset"),
+                "--out".into(),
+                "OUT".into(),
+            ],
+            vec!["not_a_dataset", "manifest.json"],
+        ),
+    ];
+    let mut failures = Vec::new();
+    for (i, (argv, needles)) in cases.iter().enumerate() {
+        let out_path = f.dir.path().join(format!("out_{i}.npz"));
+        let out_str = out_path.display().to_string();
+        let argv: Vec<&str> = argv
+            .iter()
+            .map(|a| {
+                if a == "OUT" {
+                    out_str.as_str()
+                } else {
+                    a.as_str()
+                }
+            })
+            .collect();
+        let mut full = argv.clone();
+        if !argv.contains(&out_str.as_str()) && !matches!(argv[0], "inspect") {
+            full.extend(["--out", out_str.as_str()]);
+        }
+        let before: Vec<PathBuf> = std::fs::read_dir(f.dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        let result = toch(&full);
+        let stderr = String::from_utf8_lossy(&result.stderr).into_owned();
+        let problem = if result.status.success() {
+            Some("succeeded".to_string())
+        } else if stderr.trim().lines().count() != 1 {
+            Some(format!("not one line: {stderr}"))
+        } else {
+            needles
+                .iter()
+                .find(|n| !stderr.contains(**n))
+                .map(|n| format!("`{n}` missing from: {}", stderr.trim()))
+        };
+        if let Some(problem) = problem.or_else(|| left_behind(&out_path, &before)) {
+            failures.push(format!(
+                "case {i} {:?}: {problem}",
+                &argv[..2.min(argv.len())]
+            ));
+        }
+        let _ = std::fs::remove_dir_all(&out_path).or_else(|_| std::fs::remove_file(&out_path));
+    }
+    assert!(failures.is_empty(), "\n{}", failures.join("\n"));
+}
+
+fn args(a: &[&str]) -> Vec<String> {
+    a.iter().map(|s| s.to_string()).collect()
+}
+
+#[test]
+fn one_and_twenty_nine_frames_refine_to_finite_results() {
+    let f = setup();
+    let cube = fixture("077_rubiks_cube.ply").display().to_string();
+    for (name, frames) in [("seq1.npz", 1), ("seq29.npz", 29)] {
+        let out = f.p(&format!("refined_{name}"));
+        run_ok(&[
+            "refine",
+            "--object",
+            &cube,
+            "--seq",
+            &f.p(name),
+            "--out",
+            &out,
+        ]);
+        let r = Sequence::read(&out).unwrap();
+        assert_eq!(r.len(), frames);
+        let verts = r.hand_verts.expect("refine writes vertices");
+        assert!(verts.iter().flatten().all(|v| v.is_finite()), "{name}");
+    }
+}
