@@ -166,7 +166,7 @@ fn setup() -> Files {
     )
     .unwrap();
     write_ply(
-        &f.dir.path().join("open.ply"),
+        f.dir.path().join("open.ply"),
         &open,
         PlyEncoding::Ascii,
         &[],
