@@ -102,16 +102,13 @@ pub fn run(args: &Args) -> Result<()> {
         t.total_s,
         gt.len()
     );
-    let with_verts = |s: &toch_field::Sequence| -> Result<toch_field::Sequence> {
-        let mut s = s.clone();
-        let params: Vec<_> = (0..s.len()).map(|f| s.hand_params(f)).collect();
-        let outs = model.forward_batch(&params)?;
-        s.hand_verts = Some(outs.iter().map(|o| o.vertices.clone()).collect());
-        s.hand_joints = Some(outs.iter().map(|o| model.joints_with_tips(o)).collect());
-        Ok(s)
-    };
-    with_verts(&gt)?.write(args.out.join("ground_truth.npz"))?;
-    with_verts(&noisy)?.write(args.out.join("input.npz"))?;
+    gt.clone()
+        .with_posed_hand(&model)?
+        .write(args.out.join("ground_truth.npz"))?;
+    noisy
+        .clone()
+        .with_posed_hand(&model)?
+        .write(args.out.join("input.npz"))?;
     refined.sequence.write(args.out.join("refined.npz"))?;
     for (file, seq) in [
         ("ground_truth.glb", &gt),

@@ -96,12 +96,7 @@ pub fn run(args: &Args) -> Result<()> {
             ));
             *k += 1;
             if args.vertices {
-                let mut seq = s.sequence.clone();
-                let params: Vec<_> = (0..seq.len()).map(|f| seq.hand_params(f)).collect();
-                let outs = model.forward_batch(&params)?;
-                seq.hand_verts = Some(outs.iter().map(|o| o.vertices.clone()).collect());
-                seq.hand_joints = Some(outs.iter().map(|o| model.joints_with_tips(o)).collect());
-                seq.write(&path)?;
+                s.sequence.clone().with_posed_hand(&model)?.write(&path)?;
             } else {
                 s.sequence.write(&path)?;
             }

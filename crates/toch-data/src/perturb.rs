@@ -17,7 +17,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use toch_field::Sequence;
-use toch_mano::{HandModel, HandParams};
+use toch_mano::HandModel;
 
 use crate::error::{DataError, Result};
 
@@ -246,15 +246,9 @@ pub fn perturb(
         }
     }
     out.contact = None;
+    // Posed vertices and joints of the input would describe the clean hand: re-pose them.
     if seq.hand_verts.is_some() || seq.hand_joints.is_some() {
-        let params: Vec<HandParams> = (0..out.len()).map(|f| out.hand_params(f)).collect();
-        let outs = model.forward_batch(&params)?;
-        if seq.hand_verts.is_some() {
-            out.hand_verts = Some(outs.iter().map(|o| o.vertices.clone()).collect());
-        }
-        if seq.hand_joints.is_some() {
-            out.hand_joints = Some(outs.iter().map(|o| model.joints_with_tips(o)).collect());
-        }
+        out = out.with_posed_hand(model)?;
     }
     Ok(out)
 }

@@ -141,8 +141,9 @@ impl Sequence {
         rodrigues(self.obj_global_orient[f])
     }
 
-    /// Posed hand vertices of every frame, in world coordinates.
-    pub fn hand_vertices_world(&self, model: &HandModel) -> Result<Vec<Vec<DVec3>>> {
+    /// The model's output for every frame (world coordinates), after checking the
+    /// sequence against the model.
+    fn posed(&self, model: &HandModel) -> Result<Vec<toch_mano::HandOutput>> {
         self.validate(Some(model))?;
         if model.side() != self.side {
             return Err(FieldError::Mismatch(format!(
@@ -152,11 +153,21 @@ impl Sequence {
             )));
         }
         let params: Vec<HandParams> = (0..self.len()).map(|f| self.hand_params(f)).collect();
-        Ok(model
-            .forward_batch(&params)?
-            .into_iter()
-            .map(|o| o.vertices)
-            .collect())
+        Ok(model.forward_batch(&params)?)
+    }
+
+    /// Posed hand vertices of every frame, in world coordinates.
+    pub fn hand_vertices_world(&self, model: &HandModel) -> Result<Vec<Vec<DVec3>>> {
+        Ok(self.posed(model)?.into_iter().map(|o| o.vertices).collect())
+    }
+
+    /// The sequence with `hand_verts` and `hand_joints` (J + 5, fingertips included) set
+    /// from `model`, in world coordinates, so any tool can score it without a hand model.
+    pub fn with_posed_hand(mut self, model: &HandModel) -> Result<Sequence> {
+        let outs = self.posed(model)?;
+        self.hand_joints = Some(outs.iter().map(|o| model.joints_with_tips(o)).collect());
+        self.hand_verts = Some(outs.into_iter().map(|o| o.vertices).collect());
+        Ok(self)
     }
 
     /// Posed hand vertices of every frame in the object's frame: `Rᵀ (v − t)`.

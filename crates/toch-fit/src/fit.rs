@@ -303,7 +303,6 @@ pub fn fit_sequence(
             if left { mirror_params(&q) } else { q }
         })
         .collect();
-    let outs = model.forward_batch(&world)?;
     let mut seq = init.clone();
     seq.hand_betas = betas;
     for (f, p) in world.iter().enumerate() {
@@ -313,7 +312,5 @@ pub fn fit_sequence(
             seq.hand_pose[f] = a.clone();
         }
     }
-    seq.hand_verts = Some(outs.iter().map(|o| o.vertices.clone()).collect());
-    seq.hand_joints = Some(outs.iter().map(|o| model.joints_with_tips(o)).collect());
-    Ok((seq, report))
+    Ok((seq.with_posed_hand(model)?, report))
 }
