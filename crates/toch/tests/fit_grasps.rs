@@ -1,0 +1,120 @@
+//! The fitting issue's accuracy target on real grasps: synthetic grasp sequences (the
+//! auto-grasp of `toch-data`, fingers closed on the object), their ground-truth fields at
+//! 2,000 points, and a start perturbed by the official noise (protocol B: 1 cm, 0.05 rad,
+//! σ = 0.3 articulation), scored on frames with ≥ 30 correspondences.
+//!
+//! Measured (can + brick, 112 such frames; 2026-12-15): with the official weights the
+//! median MPVPE is 2.7 mm (worst 16 mm, an approach frame that sees only fingertips; one
+//! such frame ends worse than it started, 12.7 → 15.1 mm) —
+//! the shape and pose priors pull the solution off the ground truth, and more iterations
+//! do not help (1,000: 2.9 mm). With the priors and temporal terms off the correspondences
+//! alone bring the median to 0.76 mm, which meets the ≤ 1 mm target; frames that see only
+//! a few fingers stay worse (the unobserved fingers are free).
+
+use std::path::Path;
+
+use glam::DVec3;
+use toch_data::grasp::GraspObject;
+use toch_data::motion::{MotionConfig, synthesize_sequence};
+use toch_data::perturb::{PerturbConfig, Protocol, perturb};
+use toch_field::{FieldComputer, FieldConfig, ObjectPoints};
+use toch_fit::{FitConfig, Solver, fit_sequence};
+use toch_geom::{Mesh, clean, read_mesh};
+use toch_mano::{HandModel, Side};
+
+fn mesh(name: &str) -> Mesh {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fixtures/objects")
+        .join(format!("{name}.ply"));
+    clean(&read_mesh(&p).unwrap()).unwrap().0
+}
+
+fn mean_error(a: &[DVec3], b: &[DVec3]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (*x - *y).length())
+        .sum::<f64>()
+        / a.len() as f64
+}
+
+/// (MPVPE of the start, MPVPE of the fit) on every frame with ≥ 30 correspondences.
+fn contact_frame_errors(config: &FitConfig) -> Vec<(f64, f64)> {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let mut out = Vec::new();
+    for (name, seed) in [("005_tomato_soup_can", 3), ("061_foam_brick", 5)] {
+        let object = mesh(name);
+        let g = GraspObject::new(name, object.clone(), 0).unwrap();
+        let motion = MotionConfig {
+            frames: (60, 60),
+            ..MotionConfig::default()
+        };
+        let gt = synthesize_sequence(&g, &model, &motion, seed)
+            .unwrap()
+            .unwrap()
+            .sequence;
+        let points = ObjectPoints::sample(&object, 2000, 1).unwrap();
+        let fc = FieldComputer::new(&object, &points, &model, FieldConfig::default()).unwrap();
+        let field = fc
+            .compute(&gt.hand_vertices_object_frame(&model).unwrap())
+            .unwrap();
+        let start = perturb(&gt, &model, &PerturbConfig::protocol(Protocol::B, None), 9).unwrap();
+        let (fitted, _) = fit_sequence(&model, &field, &start, config).unwrap();
+        let gt_v = gt.hand_vertices_world(&model).unwrap();
+        let in_v = start.hand_vertices_world(&model).unwrap();
+        let fit_v = fitted.hand_verts.unwrap();
+        for t in 0..gt.len() {
+            if field.c[t].iter().filter(|c| **c).count() >= 30 {
+                out.push((
+                    mean_error(&in_v[t], &gt_v[t]),
+                    mean_error(&fit_v[t], &gt_v[t]),
+                ));
+            }
+        }
+    }
+    out
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+#[test]
+fn official_weights_improve_the_contact_frames() {
+    let errors = contact_frame_errors(&FitConfig::default());
+    assert!(errors.len() >= 100, "{} contact frames", errors.len());
+    // An approach frame or two, seen through a few fingertips only, may get worse.
+    let improved = errors
+        .iter()
+        .filter(|(before, after)| after < before)
+        .count();
+    assert!(
+        improved * 100 >= errors.len() * 95,
+        "{improved} of {} frames improved",
+        errors.len()
+    );
+    let m = median(errors.iter().map(|e| e.1).collect());
+    assert!(m < 3.5e-3, "median MPVPE {m:e} m");
+}
+
+#[test]
+fn correspondences_alone_recover_the_hand_to_a_millimetre() {
+    let defaults = FitConfig::default();
+    let config = FitConfig {
+        stage2: Solver::Lbfgs {
+            max_iters: 1000,
+            memory: 20,
+        },
+        weights: toch_fit::FitWeights {
+            shape: 0.0,
+            pose: 0.0,
+            pose_velocity: 0.0,
+            joint_accel: 0.0,
+            ..defaults.weights
+        },
+        ..defaults
+    };
+    let errors = contact_frame_errors(&config);
+    let m = median(errors.iter().map(|e| e.1).collect());
+    assert!(m <= 1e-3, "median MPVPE {m:e} m");
+}
