@@ -38,10 +38,10 @@ fn mean_error(a: &[DVec3], b: &[DVec3]) -> f64 {
 }
 
 /// (MPVPE of the start, MPVPE of the fit) on every frame with ≥ 30 correspondences.
-fn contact_frame_errors(config: &FitConfig) -> Vec<(f64, f64)> {
+fn contact_frame_errors(config: &FitConfig, objects: &[(&str, u64)]) -> Vec<(f64, f64)> {
     let model = HandModel::builtin(Side::Right).unwrap();
     let mut out = Vec::new();
-    for (name, seed) in [("005_tomato_soup_can", 3), ("061_foam_brick", 5)] {
+    for &(name, seed) in objects {
         let object = mesh(name);
         let g = GraspObject::new(name, object.clone(), 0).unwrap();
         let motion = MotionConfig {
@@ -74,6 +74,8 @@ fn contact_frame_errors(config: &FitConfig) -> Vec<(f64, f64)> {
     out
 }
 
+const BOTH: &[(&str, u64)] = &[("005_tomato_soup_can", 3), ("061_foam_brick", 5)];
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
@@ -81,7 +83,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 #[test]
 fn official_weights_improve_the_contact_frames() {
-    let errors = contact_frame_errors(&FitConfig::default());
+    let errors = contact_frame_errors(&FitConfig::default(), BOTH);
     assert!(errors.len() >= 100, "{} contact frames", errors.len());
     // An approach frame or two, seen through a few fingertips only, may get worse.
     let improved = errors
@@ -114,7 +116,43 @@ fn correspondences_alone_recover_the_hand_to_a_millimetre() {
         },
         ..defaults
     };
-    let errors = contact_frame_errors(&config);
+    let errors = contact_frame_errors(&config, BOTH);
     let m = median(errors.iter().map(|e| e.1).collect());
     assert!(m <= 1e-3, "median MPVPE {m:e} m");
+}
+
+/// The official random start (every parameter ~ N(0, 1), the hand about a metre away)
+/// with 300 + 1,500 L-BFGS iterations. Measured over seeds 0–7 on the can (2026-12-15):
+/// median contact-frame MPVPE 18.3, 15.0, 8.3, 12.9, 13.4, 5.5, 24.3, 7.0 mm — every start
+/// reaches the object, none reaches the basin the tracker's start gives (2.7 mm), 3 of 8
+/// come within 10 mm. Two minutes on two cores, so not part of `cargo xtask ci`: run with
+/// `cargo test -p toch --test fit_grasps -- --ignored --nocapture`.
+#[test]
+#[ignore = "a two-minute measurement"]
+fn random_starts_basin() {
+    let mut medians = Vec::new();
+    for seed in 0..8 {
+        let config = FitConfig {
+            init: toch_fit::Init::Random { seed },
+            stage1: Solver::Lbfgs {
+                max_iters: 300,
+                memory: 10,
+            },
+            stage2: Solver::Lbfgs {
+                max_iters: 1500,
+                memory: 20,
+            },
+            ..FitConfig::default()
+        };
+        let errors = contact_frame_errors(&config, &BOTH[..1]);
+        medians.push(median(errors.iter().map(|e| e.1).collect()));
+    }
+    assert!(medians.iter().all(|m| *m < 0.03), "{medians:?}");
+    eprintln!(
+        "random-start medians (mm): {:?}",
+        medians
+            .iter()
+            .map(|m| (m * 1e4).round() / 10.0)
+            .collect::<Vec<_>>()
+    );
 }
