@@ -266,7 +266,7 @@ pub fn read_pickle(data: &[u8], allow: &AllowList) -> Result<Value> {
         marks: Vec::new(),
         memo: HashMap::new(),
         allow,
-        copy_budget: 64 << 20 | data.len().saturating_mul(16),
+        copy_budget: (64usize << 20).saturating_add(data.len().saturating_mul(16)),
     };
     m.run()
 }
