@@ -12,7 +12,7 @@ use toch_data::dataset::SplitSpec;
 use toch_data::grasp::GraspObject;
 use toch_data::motion::{MotionConfig, sequence_seed, synthesize_sequence};
 use toch_data::perturb::{PerturbConfig, Protocol, perturb};
-use toch_eval::{EvalConfig, EvalObject, Summary, evaluate};
+use toch_eval::{EvalConfig, EvalObject, PreparedTruth, Summary};
 use toch_geom::{clean, read_mesh};
 use toch_mano::{HandModel, Side};
 
@@ -94,7 +94,8 @@ pub fn run(per_object: usize) -> Result<()> {
             };
             let gt = s.sequence;
             frames += gt.len();
-            gt_acc.add(&evaluate(&eobj, &gt, &gt, &model, &ecfg)?.all);
+            let truth = PreparedTruth::new(&eobj, &gt, &model, &ecfg)?;
+            gt_acc.add(&truth.score(&gt)?.all);
             for (pi, (label, p, level)) in protocols.iter().enumerate() {
                 eprintln!("{name} #{k}: {label}");
                 let noisy = perturb(
@@ -127,7 +128,7 @@ pub fn run(per_object: usize) -> Result<()> {
                     .into_iter()
                     .enumerate()
                 {
-                    table[pi][mi].add(&evaluate(&eobj, seq, &gt, &model, &ecfg)?.all);
+                    table[pi][mi].add(&truth.score(seq)?.all);
                 }
             }
         }

@@ -8,7 +8,7 @@ use toch::RefineOptions;
 use toch_data::grasp::GraspObject;
 use toch_data::motion::{MotionConfig, synthesize_sequence};
 use toch_data::perturb::{PerturbConfig, Protocol, perturb};
-use toch_eval::{EvalConfig, EvalObject, evaluate};
+use toch_eval::{EvalConfig, EvalObject, PreparedTruth};
 use toch_mano::{HandModel, Side};
 
 use crate::common::load_object;
@@ -79,10 +79,11 @@ pub fn run(args: &Args) -> Result<()> {
     eprintln!("4/4 evaluating…");
     let ecfg = EvalConfig::default();
     let eobj = EvalObject::new(&mesh, &ecfg)?;
-    let r_gt = evaluate(&eobj, &gt, &gt, &model, &ecfg)?;
-    let r_in = evaluate(&eobj, &noisy, &gt, &model, &ecfg)?;
-    let r_sm = evaluate(&eobj, &smoothed, &gt, &model, &ecfg)?;
-    let r_out = evaluate(&eobj, &refined.sequence, &gt, &model, &ecfg)?;
+    let truth = PreparedTruth::new(&eobj, &gt, &model, &ecfg)?;
+    let r_gt = truth.score(&gt)?;
+    let r_in = truth.score(&noisy)?;
+    let r_sm = truth.score(&smoothed)?;
+    let r_out = truth.score(&refined.sequence)?;
     println!();
     print!(
         "{}",

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use toch_eval::{EvalConfig, EvalObject, Report, evaluate};
+use toch_eval::{EvalConfig, EvalObject, PreparedTruth, Report};
 use toch_field::Sequence;
 use toch_mano::{HandModel, LoadOptions};
 
@@ -141,10 +141,12 @@ pub fn run(args: &Args) -> Result<()> {
     let config = EvalConfig::default();
     let object =
         EvalObject::new(&mesh, &config).with_context(|| args.object.display().to_string())?;
-    let report = evaluate(&object, &pred, &gt, &model, &config)
-        .with_context(|| format!("{} against {}", args.pred.display(), args.gt.display()))?;
-    let gt_report = evaluate(&object, &gt, &gt, &model, &config)
+    let truth = PreparedTruth::new(&object, &gt, &model, &config)
         .with_context(|| args.gt.display().to_string())?;
+    let report = truth
+        .score(&pred)
+        .with_context(|| format!("{} against {}", args.pred.display(), args.gt.display()))?;
+    let gt_report = truth.score(&gt)?;
     print!(
         "{}",
         table(&[("ground truth", &gt_report), ("prediction", &report)])

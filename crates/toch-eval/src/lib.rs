@@ -371,7 +371,9 @@ fn sliding(object: &EvalObject, verts: &[Vec<DVec3>], contact_m: f32) -> f64 {
     1000.0 * sum / n.max(1) as f64
 }
 
-/// Evaluates `pred` against `gt` (same object, same frames, same side) with `model`.
+/// Evaluates `pred` against `gt` (same object, same frames, same side) with `model`. To
+/// score several predictions against one ground truth, prepare it once with
+/// [`PreparedTruth`].
 pub fn evaluate(
     object: &EvalObject,
     pred: &Sequence,
@@ -379,106 +381,151 @@ pub fn evaluate(
     model: &HandModel,
     config: &EvalConfig,
 ) -> Result<Report> {
-    if pred.len() != gt.len() {
-        return Err(EvalError::Mismatch(format!(
-            "the prediction has {} frames, the ground truth {}",
-            pred.len(),
-            gt.len()
-        )));
-    }
-    if pred.side != gt.side || model.side() != gt.side {
-        return Err(EvalError::Mismatch(
-            "the prediction, the ground truth and the hand model disagree on the side".into(),
-        ));
-    }
-    if gt.is_empty() {
-        return Err(EvalError::Mismatch("empty sequences".into()));
-    }
-    let (pv, pj) = object_frame_hand(pred, model)?;
-    let (gv, gj) = object_frame_hand(gt, model)?;
-    let pvals = frame_values(object, model, &pv, config)?;
-    let gvals = frame_values(object, model, &gv, config)?;
-    let mut temporal = temporal(pred, &pj);
-    temporal.contact_sliding_mm = sliding(object, &pv, config.contact_m);
-    let t = gt.len();
-    let mpjpe: Vec<f64> = (0..t).map(|f| mean_dist(&pj[f], &gj[f])).collect();
-    let iou: Vec<f64> = (0..t)
-        .map(|f| {
-            let (mut i, mut u) = (0usize, 0usize);
-            for (a, b) in pvals[f].contact.iter().zip(&gvals[f].contact) {
-                i += (*a && *b) as usize;
-                u += (*a || *b) as usize;
-            }
-            if u == 0 {
-                100.0
-            } else {
-                100.0 * i as f64 / u as f64
-            }
-        })
-        .collect();
-    let summarise = |frames: &[usize]| -> Summary {
-        let n = frames.len().max(1) as f64;
-        let m = |g: &dyn Fn(usize) -> f64| frames.iter().map(|&f| g(f)).sum::<f64>() / n;
-        let (mut ci, mut cu) = (0usize, 0usize);
-        for &f in frames {
-            for (a, b) in pvals[f].contact.iter().zip(&gvals[f].contact) {
-                ci += (*a && *b) as usize;
-                cu += (*a || *b) as usize;
-            }
+    PreparedTruth::new(object, gt, model, config)?.score(pred)
+}
+
+/// The ground truth of an evaluation, prepared once — its hand in the object frame and
+/// its per-frame values (voxelised intersection, contacts, distances) — so that several
+/// predictions are scored against it without recomputing them.
+pub struct PreparedTruth<'a> {
+    object: &'a EvalObject,
+    gt: &'a Sequence,
+    model: &'a HandModel,
+    config: &'a EvalConfig,
+    verts: Frames,
+    joints: Frames,
+    values: Vec<FrameValues>,
+}
+
+impl<'a> PreparedTruth<'a> {
+    /// Prepares `gt` (posed by `model`, which must be of its side) on `object`.
+    pub fn new(
+        object: &'a EvalObject,
+        gt: &'a Sequence,
+        model: &'a HandModel,
+        config: &'a EvalConfig,
+    ) -> Result<PreparedTruth<'a>> {
+        if model.side() != gt.side {
+            return Err(EvalError::Mismatch(
+                "the ground truth and the hand model disagree on the side".into(),
+            ));
         }
-        Summary {
-            frames: frames.len(),
-            mpjpe_mm: m(&|f| mpjpe[f]),
-            mpjpe_root_mm: m(&|f| {
-                mean_dist(
-                    &root_aligned(&pj[f], pj[f][0]),
-                    &root_aligned(&gj[f], gj[f][0]),
-                )
-            }),
-            mpjpe_pa_mm: m(&|f| mean_dist(&procrustes(&pj[f], &gj[f]), &gj[f])),
-            mpvpe_mm: m(&|f| mean_dist(&pv[f], &gv[f])),
-            mpvpe_root_mm: m(&|f| {
-                mean_dist(
-                    &root_aligned(&pv[f], pj[f][0]),
-                    &root_aligned(&gv[f], gj[f][0]),
-                )
-            }),
-            mpvpe_pa_mm: m(&|f| mean_dist(&procrustes(&pv[f], &gv[f]), &gv[f])),
-            iv_cm3: m(&|f| pvals[f].iv_cm3.first().copied().unwrap_or(0.0)),
-            iv2_cm3: m(&|f| pvals[f].iv_cm3.get(1).copied().unwrap_or(0.0)),
-            contact_iou_pct: if cu == 0 {
-                100.0
-            } else {
-                100.0 * ci as f64 / cu as f64
-            },
-            pd_mean_mm: m(&|f| pvals[f].pd_mean_mm),
-            pd_max_mm: m(&|f| pvals[f].pd_max_mm),
-            min_distance_mm: m(&|f| pvals[f].min_distance_mm),
+        if gt.is_empty() {
+            return Err(EvalError::Mismatch("empty sequences".into()));
         }
-    };
-    let all: Vec<usize> = (0..t).collect();
-    let contact_mm = config.contact_m as f64 * 1000.0;
-    let approach_mm = config.approach_m as f64 * 1000.0;
-    let contact: Vec<usize> = all
-        .iter()
-        .copied()
-        .filter(|&f| gvals[f].min_distance_mm <= contact_mm)
-        .collect();
-    let approach: Vec<usize> = all
-        .iter()
-        .copied()
-        .filter(|&f| {
-            gvals[f].min_distance_mm > contact_mm && gvals[f].min_distance_mm <= approach_mm
+        let (verts, joints) = object_frame_hand(gt, model)?;
+        let values = frame_values(object, model, &verts, config)?;
+        Ok(PreparedTruth {
+            object,
+            gt,
+            model,
+            config,
+            verts,
+            joints,
+            values,
         })
-        .collect();
-    Ok(Report {
-        config: config.clone(),
-        all: summarise(&all),
-        contact_frames: summarise(&contact),
-        approach_frames: summarise(&approach),
-        temporal,
-        per_frame_mpjpe_mm: mpjpe,
-        per_frame_contact_iou_pct: iou,
-        per_frame_pd_max_mm: pvals.iter().map(|v| v.pd_max_mm).collect(),
-    })
+    }
+
+    /// Scores `pred` against the prepared ground truth.
+    pub fn score(&self, pred: &Sequence) -> Result<Report> {
+        let (object, gt, model, config) = (self.object, self.gt, self.model, self.config);
+        if pred.len() != gt.len() {
+            return Err(EvalError::Mismatch(format!(
+                "the prediction has {} frames, the ground truth {}",
+                pred.len(),
+                gt.len()
+            )));
+        }
+        if pred.side != gt.side {
+            return Err(EvalError::Mismatch(
+                "the prediction, the ground truth and the hand model disagree on the side".into(),
+            ));
+        }
+        let (gv, gj, gvals) = (&self.verts, &self.joints, &self.values);
+        let (pv, pj) = object_frame_hand(pred, model)?;
+        let pvals = frame_values(object, model, &pv, config)?;
+        let mut temporal = temporal(pred, &pj);
+        temporal.contact_sliding_mm = sliding(object, &pv, config.contact_m);
+        let t = gt.len();
+        let mpjpe: Vec<f64> = (0..t).map(|f| mean_dist(&pj[f], &gj[f])).collect();
+        let iou: Vec<f64> = (0..t)
+            .map(|f| {
+                let (mut i, mut u) = (0usize, 0usize);
+                for (a, b) in pvals[f].contact.iter().zip(&gvals[f].contact) {
+                    i += (*a && *b) as usize;
+                    u += (*a || *b) as usize;
+                }
+                if u == 0 {
+                    100.0
+                } else {
+                    100.0 * i as f64 / u as f64
+                }
+            })
+            .collect();
+        let summarise = |frames: &[usize]| -> Summary {
+            let n = frames.len().max(1) as f64;
+            let m = |g: &dyn Fn(usize) -> f64| frames.iter().map(|&f| g(f)).sum::<f64>() / n;
+            let (mut ci, mut cu) = (0usize, 0usize);
+            for &f in frames {
+                for (a, b) in pvals[f].contact.iter().zip(&gvals[f].contact) {
+                    ci += (*a && *b) as usize;
+                    cu += (*a || *b) as usize;
+                }
+            }
+            Summary {
+                frames: frames.len(),
+                mpjpe_mm: m(&|f| mpjpe[f]),
+                mpjpe_root_mm: m(&|f| {
+                    mean_dist(
+                        &root_aligned(&pj[f], pj[f][0]),
+                        &root_aligned(&gj[f], gj[f][0]),
+                    )
+                }),
+                mpjpe_pa_mm: m(&|f| mean_dist(&procrustes(&pj[f], &gj[f]), &gj[f])),
+                mpvpe_mm: m(&|f| mean_dist(&pv[f], &gv[f])),
+                mpvpe_root_mm: m(&|f| {
+                    mean_dist(
+                        &root_aligned(&pv[f], pj[f][0]),
+                        &root_aligned(&gv[f], gj[f][0]),
+                    )
+                }),
+                mpvpe_pa_mm: m(&|f| mean_dist(&procrustes(&pv[f], &gv[f]), &gv[f])),
+                iv_cm3: m(&|f| pvals[f].iv_cm3.first().copied().unwrap_or(0.0)),
+                iv2_cm3: m(&|f| pvals[f].iv_cm3.get(1).copied().unwrap_or(0.0)),
+                contact_iou_pct: if cu == 0 {
+                    100.0
+                } else {
+                    100.0 * ci as f64 / cu as f64
+                },
+                pd_mean_mm: m(&|f| pvals[f].pd_mean_mm),
+                pd_max_mm: m(&|f| pvals[f].pd_max_mm),
+                min_distance_mm: m(&|f| pvals[f].min_distance_mm),
+            }
+        };
+        let all: Vec<usize> = (0..t).collect();
+        let contact_mm = config.contact_m as f64 * 1000.0;
+        let approach_mm = config.approach_m as f64 * 1000.0;
+        let contact: Vec<usize> = all
+            .iter()
+            .copied()
+            .filter(|&f| gvals[f].min_distance_mm <= contact_mm)
+            .collect();
+        let approach: Vec<usize> = all
+            .iter()
+            .copied()
+            .filter(|&f| {
+                gvals[f].min_distance_mm > contact_mm && gvals[f].min_distance_mm <= approach_mm
+            })
+            .collect();
+        Ok(Report {
+            config: config.clone(),
+            all: summarise(&all),
+            contact_frames: summarise(&contact),
+            approach_frames: summarise(&approach),
+            temporal,
+            per_frame_mpjpe_mm: mpjpe,
+            per_frame_contact_iou_pct: iou,
+            per_frame_pd_max_mm: pvals.iter().map(|v| v.pd_max_mm).collect(),
+        })
+    }
 }
