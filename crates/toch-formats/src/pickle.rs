@@ -369,14 +369,16 @@ impl Machine<'_> {
         Ok(())
     }
 
-    fn memo_put(&mut self, idx: u32) -> Result<()> {
-        let (top, _) = self
-            .stack
-            .last()
-            .ok_or_else(|| self.err("stack underflow"))?;
-        let size = copy_size(top, self.copy_budget);
+    /// A copy of the top of the stack, charged to the copy budget before it is made.
+    fn copy_of_top(&mut self) -> Result<(Value, usize)> {
+        let cap = self.copy_budget;
+        let size = copy_size(&self.top_mut()?.0, cap);
         self.charge_size(size)?;
-        let top = self.top_mut()?.clone();
+        Ok(self.top_mut()?.clone())
+    }
+
+    fn memo_put(&mut self, idx: u32) -> Result<()> {
+        let top = self.copy_of_top()?;
         self.memo.insert(idx, top);
         Ok(())
     }
@@ -431,13 +433,7 @@ impl Machine<'_> {
                     self.pop_mark()?;
                 }
                 b'2' => {
-                    let (top, _) = self
-                        .stack
-                        .last()
-                        .ok_or_else(|| self.err("stack underflow"))?;
-                    let size = copy_size(top, self.copy_budget);
-                    self.charge_size(size)?;
-                    let top = self.top_mut()?.clone();
+                    let top = self.copy_of_top()?;
                     self.stack.push(top);
                 }
                 b'N' => self.push(Value::None),
