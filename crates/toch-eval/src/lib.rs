@@ -395,6 +395,10 @@ pub struct PreparedTruth<'a> {
     verts: Frames,
     joints: Frames,
     values: Vec<FrameValues>,
+    /// Frames where the ground truth touches the object (within `contact_m`).
+    contact_frames: Vec<usize>,
+    /// Frames where it is near but not touching (within `approach_m`).
+    approach_frames: Vec<usize>,
 }
 
 impl<'a> PreparedTruth<'a> {
@@ -415,6 +419,15 @@ impl<'a> PreparedTruth<'a> {
         }
         let (verts, joints) = object_frame_hand(gt, model)?;
         let values = frame_values(object, model, &verts, config)?;
+        let contact_mm = config.contact_m as f64 * 1000.0;
+        let approach_mm = config.approach_m as f64 * 1000.0;
+        let frames_where = |keep: &dyn Fn(f64) -> bool| -> Vec<usize> {
+            (0..values.len())
+                .filter(|&f| keep(values[f].min_distance_mm))
+                .collect()
+        };
+        let contact_frames = frames_where(&|d| d <= contact_mm);
+        let approach_frames = frames_where(&|d| d > contact_mm && d <= approach_mm);
         Ok(PreparedTruth {
             object,
             gt,
@@ -423,6 +436,8 @@ impl<'a> PreparedTruth<'a> {
             verts,
             joints,
             values,
+            contact_frames,
+            approach_frames,
         })
     }
 
@@ -503,25 +518,11 @@ impl<'a> PreparedTruth<'a> {
             }
         };
         let all: Vec<usize> = (0..t).collect();
-        let contact_mm = config.contact_m as f64 * 1000.0;
-        let approach_mm = config.approach_m as f64 * 1000.0;
-        let contact: Vec<usize> = all
-            .iter()
-            .copied()
-            .filter(|&f| gvals[f].min_distance_mm <= contact_mm)
-            .collect();
-        let approach: Vec<usize> = all
-            .iter()
-            .copied()
-            .filter(|&f| {
-                gvals[f].min_distance_mm > contact_mm && gvals[f].min_distance_mm <= approach_mm
-            })
-            .collect();
         Ok(Report {
             config: config.clone(),
             all: summarise(&all),
-            contact_frames: summarise(&contact),
-            approach_frames: summarise(&approach),
+            contact_frames: summarise(&self.contact_frames),
+            approach_frames: summarise(&self.approach_frames),
             temporal,
             per_frame_mpjpe_mm: mpjpe,
             per_frame_contact_iou_pct: iou,
