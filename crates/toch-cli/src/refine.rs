@@ -130,12 +130,12 @@ fn summary(r: &Refined, json: bool) -> Result<()> {
 }
 
 /// Names the file an error is about: the object for an open mesh, else the sequence.
-fn blame(e: TochError, object: &Path, seq: &Path) -> anyhow::Error {
+fn blame(e: TochError, object: String, seq: &Path) -> anyhow::Error {
     let file = match e {
         TochError::OpenObject(_) => object,
-        _ => seq,
+        _ => seq.display().to_string(),
     };
-    anyhow::Error::new(e).context(file.display().to_string())
+    anyhow::Error::new(e).context(file)
 }
 
 pub fn run(args: &Args) -> Result<()> {
@@ -155,7 +155,7 @@ pub fn run(args: &Args) -> Result<()> {
         options.infer.threshold = t;
     }
     let r = toch::refine(&seq, &object, &model, &ck, &options, &device)
-        .map_err(|e| blame(e, &args.object, &args.seq))?;
+        .map_err(|e| blame(e, args.object.display().to_string(), &args.seq))?;
     r.sequence.write(&args.out)?;
     summary(&r, args.json)
 }
@@ -182,7 +182,7 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
             args.source_object.display(),
             args.target_object.display()
         );
-        blame(e, Path::new(&objects), &args.seq)
+        blame(e, objects, &args.seq)
     })?;
     r.sequence.write(&args.out)?;
     summary(&r, false)
