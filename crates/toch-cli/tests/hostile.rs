@@ -8,7 +8,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{fixture, toch};
+use common::{fixture, toch, toch_ok};
 use toch_field::{Sequence, TochField};
 use toch_formats::{Array, Npz};
 use toch_geom::Mesh;
@@ -23,15 +23,6 @@ impl Files {
     fn p(&self, name: &str) -> String {
         self.dir.path().join(name).display().to_string()
     }
-}
-
-fn run_ok(args: &[&str]) {
-    let out = toch(args);
-    assert!(
-        out.status.success(),
-        "{args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
 }
 
 /// Writes `seq` with frames `range` only.
@@ -63,7 +54,7 @@ fn setup() -> Files {
         dir: tempfile::tempdir().unwrap(),
     };
     let cube = fixture("077_rubiks_cube.ply").display().to_string();
-    run_ok(&[
+    toch_ok(&[
         "synth",
         "--objects",
         &cube,
@@ -82,7 +73,7 @@ fn setup() -> Files {
     std::fs::copy(&gt_path, f.p("gt.npz")).unwrap();
     let gt = Sequence::read(&gt_path).unwrap();
     let frames = gt.len();
-    run_ok(&[
+    toch_ok(&[
         "field",
         "--object",
         &cube,
@@ -225,12 +216,9 @@ fn every_command_refuses_broken_input_cleanly() {
     let p = |n: &str| f.p(n);
     // (arguments with OUT for the output path, words the one-line error must contain)
     let cases: Vec<(Vec<String>, Vec<&str>)> = vec![
-        (
-            vec!["inspect".into(), p("cut_mesh.ply")],
-            vec!["cut_mesh.ply"],
-        ),
-        (vec!["inspect".into(), p("empty.ply")], vec!["empty.ply"]),
-        (vec!["inspect".into(), p("inf.ply")], vec!["inf.ply"]),
+        (args(&["inspect", &p("cut_mesh.ply")]), vec!["cut_mesh.ply"]),
+        (args(&["inspect", &p("empty.ply")]), vec!["empty.ply"]),
+        (args(&["inspect", &p("inf.ply")]), vec!["inf.ply"]),
         (
             args(&[
                 "field",
@@ -378,59 +366,59 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["cut_mesh.ply"],
         ),
         (
-            vec![
-                "eval".into(),
-                "--object".into(),
-                cube.clone(),
-                "--pred".into(),
-                p("cut_seq.npz"),
-                "--gt".into(),
-                p("gt.npz"),
-                "--json".into(),
-                "OUT".into(),
-            ],
+            args(&[
+                "eval",
+                "--object",
+                &cube,
+                "--pred",
+                &p("cut_seq.npz"),
+                "--gt",
+                &p("gt.npz"),
+                "--json",
+                "OUT",
+            ]),
             vec!["cut_seq.npz"],
         ),
         (
-            vec![
-                "eval".into(),
-                "--object".into(),
-                cube.clone(),
-                "--pred".into(),
-                p("short.npz"),
-                "--gt".into(),
-                p("gt.npz"),
-                "--json".into(),
-                "OUT".into(),
-            ],
+            args(&[
+                "eval",
+                "--object",
+                &cube,
+                "--pred",
+                &p("short.npz"),
+                "--gt",
+                &p("gt.npz"),
+                "--json",
+                "OUT",
+            ]),
             vec!["short.npz", "frames"],
         ),
         (
-            vec![
-                "eval".into(),
-                "--object".into(),
-                cube.clone(),
-                "--pred".into(),
-                p("left.npz"),
-                "--gt".into(),
-                p("gt.npz"),
-                "--json".into(),
-                "OUT".into(),
-            ],
+            args(&[
+                "eval",
+                "--object",
+                &cube,
+                "--pred",
+                &p("left.npz"),
+                "--gt",
+                &p("gt.npz"),
+                "--json",
+                "OUT",
+            ]),
             vec!["left.npz", "left"],
         ),
         (
-            vec![
-                "eval".into(),
-                "--object".into(),
-                p("open.ply"),
-                "--pred".into(),
-                p("gt.npz"),
-                "--gt".into(),
-                p("gt.npz"),
-                "--json".into(),
-                "OUT".into(),
-            ],
+            args(&[
+                "eval",
+                "--object",
+                &p("open.ply"),
+                "--pred",
+                &p("gt.npz"),
+                "--gt",
+                &p("gt.npz"),
+                "--json",
+                "OUT",
+            ]),
             vec!["open.ply", "closed"],
         ),
         (
@@ -442,48 +430,36 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["empty.ply"],
         ),
         (
-            vec![
-                "mano".into(),
-                "--params".into(),
-                p("nan_params.npz"),
-                "--out".into(),
-                "OUT".into(),
-            ],
+            args(&["mano", "--params", &p("nan_params.npz"), "--out", "OUT"]),
             vec!["nan_params.npz"],
         ),
         (
-            vec![
-                "synth".into(),
-                "--objects".into(),
-                p("empty.ply"),
-                "--sequences".into(),
-                "1".into(),
-                "--out".into(),
-                "OUT".into(),
-            ],
+            args(&[
+                "synth",
+                "--objects",
+                &p("empty.ply"),
+                "--sequences",
+                "1",
+                "--out",
+                "OUT",
+            ]),
             vec!["empty.ply"],
         ),
         (
-            vec![
-                "dataset".into(),
-                "build".into(),
-                "--sequences".into(),
-                p("broken_seqs"),
-                "--objects".into(),
-                cube.clone(),
-                "--out".into(),
-                "OUT".into(),
-            ],
+            args(&[
+                "dataset",
+                "build",
+                "--sequences",
+                &p("broken_seqs"),
+                "--objects",
+                &cube,
+                "--out",
+                "OUT",
+            ]),
             vec!["b.npz"],
         ),
         (
-            vec![
-                "train".into(),
-                "--data".into(),
-                p("not_a_dataset"),
-                "--out".into(),
-                "OUT".into(),
-            ],
+            args(&["train", "--data", &p("not_a_dataset"), "--out", "OUT"]),
             vec!["not_a_dataset", "manifest.json"],
         ),
     ];
@@ -542,7 +518,7 @@ fn one_and_twenty_nine_frames_refine_to_finite_results() {
     let cube = fixture("077_rubiks_cube.ply").display().to_string();
     for (name, frames) in [("seq1.npz", 1), ("seq29.npz", 29)] {
         let out = f.p(&format!("refined_{name}"));
-        run_ok(&[
+        toch_ok(&[
             "refine",
             "--object",
             &cube,

@@ -8,17 +8,8 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{fixture, toch};
+use common::{fixture, toch_ok};
 use toch_field::Sequence;
-
-fn ok(args: &[&str]) {
-    let out = toch(args);
-    assert!(
-        out.status.success(),
-        "{args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
 
 /// Starts `toch-cli args`, waits until `ready` holds, kills it. Returns false when the
 /// job had already ended by itself.
@@ -87,9 +78,9 @@ fn killed_synth_leaves_only_complete_files_and_a_rerun_completes_it() {
             Sequence::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         }
     }
-    ok(&argv);
+    toch_ok(&argv);
     let clean = synth(&d("clean"));
-    ok(&clean.iter().map(String::as_str).collect::<Vec<_>>());
+    toch_ok(&clean.iter().map(String::as_str).collect::<Vec<_>>());
     for k in 0..6 {
         let name = format!("061_foam_brick_right_{k:03}.npz");
         assert_eq!(
@@ -105,7 +96,7 @@ fn killed_training_resumes_to_the_uninterrupted_result() {
     let dir = tempfile::tempdir().unwrap();
     let d = |p: &str| dir.path().join(p).display().to_string();
     let brick = fixture("061_foam_brick.ply").display().to_string();
-    ok(&[
+    toch_ok(&[
         "synth",
         "--objects",
         &brick,
@@ -120,7 +111,7 @@ fn killed_training_resumes_to_the_uninterrupted_result() {
         "--seed",
         "1",
     ]);
-    ok(&[
+    toch_ok(&[
         "dataset",
         "build",
         "--sequences",
@@ -156,7 +147,7 @@ fn killed_training_resumes_to_the_uninterrupted_result() {
         a
     };
     let straight = train(&d("straight"), false);
-    ok(&straight.iter().map(String::as_str).collect::<Vec<_>>());
+    toch_ok(&straight.iter().map(String::as_str).collect::<Vec<_>>());
     let killed = train(&d("killed"), false);
     let resume_file = dir.path().join("killed/resume.safetensors");
     assert!(
@@ -167,7 +158,7 @@ fn killed_training_resumes_to_the_uninterrupted_result() {
         "training ended before it could be killed"
     );
     let resumed = train(&d("killed"), true);
-    ok(&resumed.iter().map(String::as_str).collect::<Vec<_>>());
+    toch_ok(&resumed.iter().map(String::as_str).collect::<Vec<_>>());
     // (resume.safetensors also holds the run log, whose timings differ.)
     for file in ["last.safetensors", "best.safetensors"] {
         assert!(

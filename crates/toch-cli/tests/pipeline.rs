@@ -3,17 +3,8 @@
 
 mod common;
 
-use common::{fixture, toch};
+use common::{fixture, toch, toch_ok};
 use toch_field::{Manifest, Sequence};
-
-fn ok(out: &std::process::Output) -> String {
-    assert!(
-        out.status.success(),
-        "stderr: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
 
 fn one_line_error(out: &std::process::Output, needles: &[&str]) {
     assert!(!out.status.success());
@@ -29,7 +20,7 @@ fn synth_perturb_build_refine_eval_export() {
     let dir = tempfile::tempdir().unwrap();
     let d = |p: &str| dir.path().join(p).display().to_string();
     let can = fixture("005_tomato_soup_can.ply").display().to_string();
-    let report = ok(&toch(&[
+    let report = toch_ok(&[
         "synth",
         "--objects",
         &can,
@@ -45,7 +36,7 @@ fn synth_perturb_build_refine_eval_export() {
         "70",
         "--seed",
         "3",
-    ]));
+    ]);
     assert!(
         report.contains("right hand: 2/2") && report.contains("left hand: 2/2"),
         "{report}"
@@ -57,7 +48,7 @@ fn synth_perturb_build_refine_eval_export() {
     let seq = Sequence::read(&gt).unwrap();
     assert_eq!(seq.object_name.as_deref(), Some("005_tomato_soup_can"));
     // Same seed, same bytes.
-    ok(&toch(&[
+    toch_ok(&[
         "synth",
         "--objects",
         &can,
@@ -71,13 +62,13 @@ fn synth_perturb_build_refine_eval_export() {
         "70",
         "--seed",
         "3",
-    ]));
+    ]);
     assert_eq!(
         std::fs::read(&gt).unwrap(),
         std::fs::read(d("again/005_tomato_soup_can_right_000.npz")).unwrap()
     );
 
-    ok(&toch(&[
+    toch_ok(&[
         "perturb",
         "--seq",
         &gt,
@@ -87,7 +78,7 @@ fn synth_perturb_build_refine_eval_export() {
         "T",
         "--seed",
         "1",
-    ]));
+    ]);
     let noisy = Sequence::read(d("noisy.npz")).unwrap();
     let shift = (noisy.hand_transl[0] - seq.hand_transl[0]).length();
     assert!(shift > 0.0 && shift < 0.06, "{shift}");
@@ -95,16 +86,16 @@ fn synth_perturb_build_refine_eval_export() {
         noisy.hand_pose, seq.hand_pose,
         "protocol T moves the translation only"
     );
-    ok(&toch(&[
+    toch_ok(&[
         "perturb",
         "--seq",
         &gt,
         "--out",
         &d("noisy_c.npz"),
         "--correlated",
-    ]));
+    ]);
 
-    let built = ok(&toch(&[
+    let built = toch_ok(&[
         "dataset",
         "build",
         "--sequences",
@@ -119,13 +110,13 @@ fn synth_perturb_build_refine_eval_export() {
         "2",
         "--test",
         "none",
-    ]));
+    ]);
     assert!(built.contains("train: 4 clips"), "{built}");
     let m = Manifest::read(d("ds")).unwrap();
     assert_eq!(m.shards.len(), 4);
     assert_eq!(m.num_points, 500);
 
-    ok(&toch(&[
+    toch_ok(&[
         "refine",
         "--object",
         &can,
@@ -135,11 +126,11 @@ fn synth_perturb_build_refine_eval_export() {
         &d("refined.npz"),
         "--points",
         "500",
-    ]));
+    ]);
     let refined = Sequence::read(d("refined.npz")).unwrap();
     assert_eq!(refined.len(), seq.len());
     assert!(refined.hand_verts.is_some() && refined.hand_joints.is_some());
-    let table = ok(&toch(&[
+    let table = toch_ok(&[
         "eval",
         "--object",
         &can,
@@ -149,7 +140,7 @@ fn synth_perturb_build_refine_eval_export() {
         &gt,
         "--json",
         &d("eval.json"),
-    ]));
+    ]);
     assert!(
         table.contains("MPJPE unaligned") && table.contains("IV solid, pitch 2 mm"),
         "{table}"
@@ -160,7 +151,7 @@ fn synth_perturb_build_refine_eval_export() {
     assert!(mpjpe > 1.0 && mpjpe < 60.0, "{mpjpe}");
     assert_eq!(ev["ground_truth"]["all"]["mpjpe_mm"].as_f64().unwrap(), 0.0);
 
-    ok(&toch(&[
+    toch_ok(&[
         "export",
         "--object",
         &can,
@@ -168,13 +159,13 @@ fn synth_perturb_build_refine_eval_export() {
         &gt,
         "--out",
         &d("seq.glb"),
-    ]));
+    ]);
     let glb = std::fs::read(d("seq.glb")).unwrap();
     assert_eq!(&glb[..4], b"glTF");
     let doc = gltf::Gltf::from_slice(&glb).expect("a valid glTF binary");
     assert_eq!(doc.animations().count(), 1);
     assert_eq!(doc.meshes().count(), 1 + seq.len());
-    ok(&toch(&[
+    toch_ok(&[
         "export",
         "--object",
         &can,
@@ -184,7 +175,7 @@ fn synth_perturb_build_refine_eval_export() {
         &d("ply"),
         "--format",
         "ply",
-    ]));
+    ]);
     assert!(
         dir.path().join("ply/hand_0000.ply").is_file()
             && dir.path().join("ply/object_0000.ply").is_file()
@@ -249,7 +240,7 @@ fn synth_perturb_build_refine_eval_export() {
 fn the_demo_runs_with_no_arguments_but_the_folder() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("demo");
-    let stdout = ok(&toch(&["demo", "--out", &out.display().to_string()]));
+    let stdout = toch_ok(&["demo", "--out", &out.display().to_string()]);
     assert!(
         stdout.contains("refined") && stdout.contains("contact IoU"),
         "{stdout}"

@@ -129,32 +129,25 @@ fn save_load_round_trip_and_resume_are_exact() {
     common::dataset(dir.path(), 200, 2, 30);
     let data = FieldDataset::open(dir.path(), "train").unwrap();
     let config = NetConfig::tiny();
+    // Trains `ck` for `epochs` in `dir/<name>`, resuming there if asked.
+    let run = |ck: &mut Checkpoint, name: &str, epochs: usize, resume: bool| {
+        train(
+            ck,
+            &data,
+            None,
+            &dir.path().join(name),
+            &tiny_run(epochs),
+            resume,
+            &cpu(),
+            &mut |_| {},
+        )
+    };
     // Four epochs straight…
     let mut a = Checkpoint::init(&config, common::meta(&config), 3, &cpu()).unwrap();
-    train(
-        &mut a,
-        &data,
-        None,
-        &dir.path().join("a"),
-        &tiny_run(4),
-        false,
-        &cpu(),
-        &mut |_| {},
-    )
-    .unwrap();
+    run(&mut a, "a", 4, false).unwrap();
     // …equal two epochs, then two more resumed from the saved state.
     let mut b = Checkpoint::init(&config, common::meta(&config), 3, &cpu()).unwrap();
-    train(
-        &mut b,
-        &data,
-        None,
-        &dir.path().join("b"),
-        &tiny_run(2),
-        false,
-        &cpu(),
-        &mut |_| {},
-    )
-    .unwrap();
+    run(&mut b, "b", 2, false).unwrap();
     // An interruption during epoch 3 can leave a half-written temporary file; the user may
     // also have deleted or damaged the convenience copies. Resuming reads neither.
     let run_b = dir.path().join("b");
@@ -162,17 +155,7 @@ fn save_load_round_trip_and_resume_are_exact() {
     std::fs::remove_file(run_b.join("last.safetensors")).unwrap();
     std::fs::write(run_b.join("log.json"), b"").unwrap();
     let mut b2 = Checkpoint::init(&config, common::meta(&config), 99, &cpu()).unwrap();
-    let log = train(
-        &mut b2,
-        &data,
-        None,
-        &dir.path().join("b"),
-        &tiny_run(4),
-        true,
-        &cpu(),
-        &mut |_| {},
-    )
-    .unwrap();
+    let log = run(&mut b2, "b", 4, true).unwrap();
     assert_eq!(log.epochs.len(), 4);
     let batch = data
         .batch(
@@ -199,17 +182,7 @@ fn save_load_round_trip_and_resume_are_exact() {
     assert!(out(&a) == out(&b2), "resumed run differs");
     // Resuming where no epoch has completed yet starts from the beginning.
     let mut c = Checkpoint::init(&config, common::meta(&config), 3, &cpu()).unwrap();
-    train(
-        &mut c,
-        &data,
-        None,
-        &dir.path().join("c"),
-        &tiny_run(4),
-        true,
-        &cpu(),
-        &mut |_| {},
-    )
-    .unwrap();
+    run(&mut c, "c", 4, true).unwrap();
     assert!(
         out(&a) == out(&c),
         "a resumed run with nothing to resume differs"
@@ -217,18 +190,7 @@ fn save_load_round_trip_and_resume_are_exact() {
     // A resume state of another configuration is refused, naming the file.
     let small = NetConfig::small();
     let mut d = Checkpoint::init(&small, common::meta(&small), 3, &cpu()).unwrap();
-    let err = train(
-        &mut d,
-        &data,
-        None,
-        &dir.path().join("a"),
-        &tiny_run(5),
-        true,
-        &cpu(),
-        &mut |_| {},
-    )
-    .unwrap_err()
-    .to_string();
+    let err = run(&mut d, "a", 5, true).unwrap_err().to_string();
     assert!(
         err.contains("resume.safetensors") && err.contains("tiny"),
         "{err}"

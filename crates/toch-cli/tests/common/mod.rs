@@ -21,3 +21,14 @@ pub fn toch(args: &[&str]) -> std::process::Output {
         .output()
         .expect("the binary runs")
 }
+
+/// Runs `toch-cli` and fails the test, with its stderr, unless it succeeds; returns stdout.
+pub fn toch_ok(args: &[&str]) -> String {
+    let out = toch(args);
+    assert!(
+        out.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
