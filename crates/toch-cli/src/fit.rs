@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use toch_field::{Sequence, TochField};
-use toch_fit::{FitConfig, Init, Solver, fit_sequence};
+use toch_fit::{FitConfig, FitWeights, Init, Solver, fit_sequence_with_object};
 use toch_mano::{HandModel, LoadOptions, Side};
 
 /// Arguments of `fit`.
@@ -29,6 +29,14 @@ pub struct Args {
     /// Iteration caps of the two stages (orientation + translation, then everything).
     #[arg(long, num_args = 2, value_names = ["STAGE1", "STAGE2"], default_values_t = [30u64, 800])]
     pub stages: Vec<u64>,
+    /// Convergence threshold of each stage, as a change of the correspondences' RMS
+    /// error in millimetres (0: run every iteration of the caps).
+    #[arg(long, default_value_t = 0.003)]
+    pub tolerance_mm: f64,
+    /// Weight of the penetration penalty against the object (0: off, as in the official
+    /// code).
+    #[arg(long, default_value_t = 0.0)]
+    pub penetration_weight: f64,
     /// Seed of the random start (without --init).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -37,6 +45,12 @@ pub struct Args {
 pub fn run(args: &Args) -> Result<()> {
     if !args.object.exists() {
         bail!("{}: no such object mesh", args.object.display());
+    }
+    if !(args.tolerance_mm >= 0.0 && args.tolerance_mm.is_finite()) {
+        bail!("--tolerance-mm must be a finite number ≥ 0");
+    }
+    if !(args.penetration_weight >= 0.0 && args.penetration_weight.is_finite()) {
+        bail!("--penetration-weight must be a finite number ≥ 0");
     }
     let field = TochField::read(&args.field)?;
     let side = if field.mirrored {
@@ -71,16 +85,32 @@ pub fn run(args: &Args) -> Result<()> {
         stage1: Solver::Lbfgs {
             max_iters: args.stages[0],
             memory: 10,
+            tolerance_m: args.tolerance_mm * 1e-3,
         },
         stage2: Solver::Lbfgs {
             max_iters: args.stages[1],
-            memory: 20,
+            memory: 10,
+            tolerance_m: args.tolerance_mm * 1e-3,
         },
         init: start,
+        weights: FitWeights {
+            penetration: args.penetration_weight,
+            ..FitWeights::default()
+        },
         ..FitConfig::default()
     };
-    let (seq, report) =
-        fit_sequence(&model, &field, &init, &config).with_context(|| match &args.init {
+    // The object matters to the fit only through the penetration term.
+    let grid = if args.penetration_weight > 0.0 {
+        let (_, mesh) = crate::common::load_object(&args.object)?;
+        Some(
+            toch_geom::SdfGrid::new(&mesh, 0.002, 0.01)
+                .with_context(|| args.object.display().to_string())?,
+        )
+    } else {
+        None
+    };
+    let (seq, report) = fit_sequence_with_object(&model, &field, &init, &config, grid.as_ref())
+        .with_context(|| match &args.init {
             Some(p) => format!("{} with {}", args.field.display(), p.display()),
             None => args.field.display().to_string(),
         })?;

@@ -41,6 +41,10 @@ pub struct Args {
     /// Weight of the data term to the input orientation and pose (0: off).
     #[arg(long, default_value_t = 0.0)]
     pub input_pose_weight: f64,
+    /// Weight of the penetration penalty against the object (0: off, as in the official
+    /// code; ~1000 halves the deepest vertex's depth on synthetic grasps).
+    #[arg(long, default_value_t = 0.0)]
+    pub penetration_weight: f64,
     /// σ(logit) above which a denoised point is a correspondence (default 6/7, a
     /// calibrated 0.5 for the official positive weight 6; the official code used 0.5).
     #[arg(long)]
@@ -139,6 +143,15 @@ fn blame(e: TochError, object: String, seq: &Path) -> anyhow::Error {
 }
 
 pub fn run(args: &Args) -> Result<()> {
+    for (flag, w) in [
+        ("--input-transl-weight", args.input_transl_weight),
+        ("--input-pose-weight", args.input_pose_weight),
+        ("--penetration-weight", args.penetration_weight),
+    ] {
+        if !(w >= 0.0 && w.is_finite()) {
+            anyhow::bail!("{flag} must be a finite number ≥ 0");
+        }
+    }
     let seq = Sequence::read(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
     let (_, object) = load_object(&args.object)?;
@@ -151,6 +164,7 @@ pub fn run(args: &Args) -> Result<()> {
     };
     options.fit.weights.input_transl = args.input_transl_weight;
     options.fit.weights.input_pose = args.input_pose_weight;
+    options.fit.weights.penetration = args.penetration_weight;
     if let Some(t) = args.threshold {
         options.infer.threshold = t;
     }

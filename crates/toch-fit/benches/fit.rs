@@ -1,8 +1,10 @@
-//! Fitting speed: `cargo bench -p toch-fit`. An 8-frame window: the built-in hand on
-//! 013_apple (2,000 object points, ~450 correspondences per frame), started from the
-//! ground truth perturbed by the official noise. L-BFGS (30 + 800 iterations, which
-//! converges here) against the official Adam schedule (100 + 2,000 iterations) on the
-//! same analytic gradients; the final correspondence RMSE and MPVPE of each are printed.
+//! Fitting speed: `cargo bench -p toch-fit`. The issue's setting: a 30-frame window, the
+//! built-in hand on 013_apple (2,000 object points, ~420 correspondences per frame),
+//! started from the ground truth perturbed by the official noise, **single-threaded**
+//! (a one-thread rayon pool). The default (block-preconditioned L-BFGS, 30 + 300
+//! iterations, stopping at convergence) against the official Adam schedule (100 + 2,000
+//! iterations) on the same analytic gradients; each one's final objective, correspondence
+//! RMSE, MPVPE and iteration counts are printed once.
 
 mod common;
 
@@ -14,9 +16,11 @@ use toch_field::{FieldComputer, FieldConfig, ObjectPoints};
 use toch_fit::{FitConfig, fit_sequence};
 use toch_mano::{HandModel, Side};
 
+const FRAMES: usize = 30;
+
 fn bench(c: &mut Criterion) {
     let model = HandModel::builtin(Side::Right).unwrap();
-    let (apple, gt) = ground_truth(&model, 8);
+    let (apple, gt) = ground_truth(&model, FRAMES);
     let pts = ObjectPoints::sample(&apple, 2000, 0).unwrap();
     let field = FieldComputer::new(&apple, &pts, &model, FieldConfig::default())
         .unwrap()
@@ -24,17 +28,22 @@ fn bench(c: &mut Criterion) {
         .unwrap();
     let noisy = perturbed(&gt, 7);
     let gt_v = gt.hand_vertices_world(&model).unwrap();
-    let lbfgs = FitConfig::default(); // L-BFGS, 30 + 800 iterations
-    let mut g = c.benchmark_group("fit_8frames_apple_builtin");
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let mut g = c.benchmark_group("fit_30frames_apple_1thread");
     g.sample_size(10);
     for (label, cfg) in [
-        ("lbfgs_30_800", lbfgs),
+        ("lbfgs_default", FitConfig::default()),
         ("official_adam_100_2000", FitConfig::official_adam()),
     ] {
         g.bench_function(label, |b| {
-            b.iter(|| black_box(fit_sequence(&model, &field, &noisy, &cfg).unwrap()))
+            b.iter(|| {
+                one.install(|| black_box(fit_sequence(&model, &field, &noisy, &cfg).unwrap()))
+            })
         });
-        let (fit, report) = fit_sequence(&model, &field, &noisy, &cfg).unwrap();
+        let (fit, report) = one.install(|| fit_sequence(&model, &field, &noisy, &cfg).unwrap());
         let v = fit.hand_verts.unwrap();
         let mpvpe: f64 = v
             .iter()
@@ -49,9 +58,19 @@ fn bench(c: &mut Criterion) {
             .sum::<f64>()
             / v.len() as f64;
         eprintln!(
-            "{label}: correspondence RMSE {:.3} mm, MPVPE {:.2} mm, {report:?}",
+            "{label}: objective {:.6e}, correspondence RMSE {:.4} mm, MPVPE {:.3} mm, \
+             {} correspondences/frame, stage 1 {} iterations / {} evaluations ({}), \
+             stage 2 {} / {} ({})",
+            report.stage2.cost,
             report.corr_rmse_m * 1e3,
-            mpvpe * 1e3
+            mpvpe * 1e3,
+            report.correspondences / FRAMES,
+            report.stage1.iterations,
+            report.stage1.evaluations,
+            report.stage1.stopped,
+            report.stage2.iterations,
+            report.stage2.evaluations,
+            report.stage2.stopped,
         );
     }
     g.finish();

@@ -5,6 +5,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use toch_field::{CanonicalTemplate, Sequence, TochField};
+use toch_geom::SdfGrid;
 use toch_mano::mirror::mirror_params;
 use toch_mano::{Articulation, HandModel, HandParams, PoseMean, Side};
 
@@ -45,14 +46,8 @@ impl Default for FitConfig {
         FitConfig {
             weights: FitWeights::default(),
             pose: PoseParam::AxisAngle,
-            stage1: Solver::Lbfgs {
-                max_iters: 30,
-                memory: 10,
-            },
-            stage2: Solver::Lbfgs {
-                max_iters: 200,
-                memory: 10,
-            },
+            stage1: Solver::lbfgs(30),
+            stage2: Solver::lbfgs(300),
             init: Init::Input,
         }
     }
@@ -126,6 +121,24 @@ pub fn fit_window(
     init: &[HandParams],
     config: &FitConfig,
 ) -> Result<(Vec<HandParams>, FitReport)> {
+    fit_window_impl(model, template, corrs, init, config, None)
+}
+
+/// [`fit_window`] with the object's signed distance for the penetration term (see
+/// [`Objective::with_object`]).
+fn fit_window_impl(
+    model: &HandModel,
+    template: &CanonicalTemplate,
+    corrs: &[Vec<Correspondence>],
+    init: &[HandParams],
+    config: &FitConfig,
+    object: Option<(&SdfGrid, bool)>,
+) -> Result<(Vec<HandParams>, FitReport)> {
+    if config.weights.penetration > 0.0 && object.is_none() {
+        return Err(FitError::Mismatch(
+            "the penetration term needs the object (fit_sequence_with_object)".into(),
+        ));
+    }
     if init.len() != corrs.len() {
         return Err(FitError::Mismatch(format!(
             "{} initial frames for {} field frames",
@@ -133,14 +146,12 @@ pub fn fit_window(
             corrs.len()
         )));
     }
-    let mut objective = Objective {
-        model,
-        faces: &template.faces,
-        correspondences: corrs,
-        weights: config.weights,
-        pose: config.pose,
-        anchor: None,
-    };
+    let mut objective = Objective::new(model, &template.faces, corrs, config.weights, config.pose);
+    if let Some((grid, mirrored)) = object
+        && config.weights.penetration > 0.0
+    {
+        objective = objective.with_object(grid, mirrored);
+    }
     let (s, fl) = (model.num_betas(), objective.frame_len());
     if let PoseParam::Pca(k) = config.pose
         && (k == 0 || k > model.num_pca_components())
@@ -256,6 +267,20 @@ pub fn fit_sequence(
     init: &Sequence,
     config: &FitConfig,
 ) -> Result<(Sequence, FitReport)> {
+    fit_sequence_with_object(model, field, init, config, None)
+}
+
+/// [`fit_sequence`] with the object, for the penetration term
+/// ([`FitWeights::penetration`]): `object` is its signed distance in the object's own
+/// frame (the field's, before any mirroring), e.g. `SdfGrid::new(&mesh, 0.002, 0.01)`.
+/// Without the term's weight the object is not used.
+pub fn fit_sequence_with_object(
+    model: &HandModel,
+    field: &TochField,
+    init: &Sequence,
+    config: &FitConfig,
+    object: Option<&SdfGrid>,
+) -> Result<(Sequence, FitReport)> {
     init.validate(Some(model))?;
     if init.len() != field.num_frames() {
         return Err(FitError::Mismatch(format!(
@@ -291,7 +316,14 @@ pub fn fit_sequence(
             q.to_frame(r, t, j0_init)
         })
         .collect();
-    let (fitted, report) = fit_window(&fit_model, &template, &corrs, &start, config)?;
+    let (fitted, report) = fit_window_impl(
+        &fit_model,
+        &template,
+        &corrs,
+        &start,
+        config,
+        object.map(|g| (g, left)),
+    )?;
     let betas = fitted.first().map(|p| p.betas.clone()).unwrap_or_default();
     let j0 = fit_model.root_joint(&betas)?;
     let world: Vec<HandParams> = fitted

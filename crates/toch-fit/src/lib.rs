@@ -19,6 +19,8 @@ mod objective;
 mod solve;
 
 pub use error::{FitError, Result};
-pub use fit::{FitConfig, FitReport, Init, correspondences, fit_sequence, fit_window};
+pub use fit::{
+    FitConfig, FitReport, Init, correspondences, fit_sequence, fit_sequence_with_object, fit_window,
+};
 pub use objective::{Correspondence, Evaluation, FitWeights, Objective, PoseParam};
 pub use solve::{Solver, StageReport};

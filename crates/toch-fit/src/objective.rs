@@ -2,6 +2,7 @@
 
 use glam::{DVec3, Vec3};
 use rayon::prelude::*;
+use toch_geom::SdfGrid;
 use toch_mano::{Articulation, HandModel, HandParams, PoseMean};
 
 /// Term weights. The defaults are the official code's (`reconstruct_grab_seq.py`), applied
@@ -27,6 +28,11 @@ pub struct FitWeights {
     /// Data term to the input root orientation and articulation (mean of squared radians;
     /// not in the official code; 0 = off).
     pub input_pose: f64,
+    /// Penetration of the object: mean over frames × hand vertices of the squared depth
+    /// (m²) of vertices inside it, from the object's sampled signed distance (not in the
+    /// official code; 0 = off; needs the object, see
+    /// [`fit_sequence_with_object`](crate::fit_sequence_with_object)).
+    pub penetration: f64,
 }
 
 impl Default for FitWeights {
@@ -39,6 +45,7 @@ impl Default for FitWeights {
             pose: 1e-4,
             input_transl: 0.0,
             input_pose: 0.0,
+            penetration: 0.0,
         }
     }
 }
@@ -73,7 +80,46 @@ pub struct Objective<'a> {
     pub(crate) pose: PoseParam,
     /// The input parameters the data terms pull toward (same layout as `x`).
     pub(crate) anchor: Option<Vec<f64>>,
+    /// Per frame, the vertices its correspondences are made of (sorted): the only ones a
+    /// forward pass needs to pose.
+    pub(crate) observed: Vec<Vec<u32>>,
+    /// Per frame, each correspondence's posed vertices and weights (see
+    /// [`Objective::vertex_weights`]), flattened once.
+    stencils: Vec<Stencils>,
+    /// The object's signed distance in the fitting frame, and whether that frame is the
+    /// x-mirror of the grid's (left hands are fitted mirrored).
+    object: Option<(&'a SdfGrid, bool)>,
 }
+
+/// Per correspondence of one frame, the (vertex, weight) pairs its point is made of.
+#[derive(Default)]
+struct Stencils {
+    /// Where correspondence k's pairs start in `pairs` (one more entry than points).
+    starts: Vec<usize>,
+    pairs: Vec<(u32, f64)>,
+}
+
+impl Stencils {
+    fn iter(&self) -> impl Iterator<Item = &[(u32, f64)]> {
+        self.starts.windows(2).map(|w| &self.pairs[w[0]..w[1]])
+    }
+}
+
+/// The Gauss-Newton approximation of the Hessian's diagonal blocks: one dense block per
+/// frame over `[orient | transl | pose]` and one over the shape, row-major. The temporal
+/// terms contribute their diagonal blocks; their couplings between frames (and the
+/// shape–frame couplings) are left out.
+pub(crate) struct HessianBlocks {
+    /// S × S.
+    pub(crate) shape: Vec<f64>,
+    /// One (6 + P) × (6 + P) block per frame.
+    pub(crate) frames: Vec<Vec<f64>>,
+}
+
+/// Correspondences per frame the preconditioner looks at (an even stride through the
+/// frame's list, reweighted to the full count): a preconditioner need not be exact, and
+/// this keeps its cost a small part of a fit.
+const PRECONDITIONER_POINTS: usize = 96;
 
 /// Per-element factors of the mean-normalised terms.
 struct TermScales {
@@ -84,6 +130,7 @@ struct TermScales {
     velocity: f64,
     input_transl: f64,
     input_pose: f64,
+    penetration: f64,
 }
 
 /// Cost and gradient at a point.
@@ -107,14 +154,48 @@ impl<'a> Objective<'a> {
         weights: FitWeights,
         pose: PoseParam,
     ) -> Objective<'a> {
-        Objective {
+        let mut objective = Objective {
             model,
             faces,
             correspondences,
             weights,
             pose,
             anchor: None,
+            observed: Vec::new(),
+            stencils: Vec::new(),
+            object: None,
+        };
+        for frame in correspondences {
+            let mut st = Stencils {
+                starts: vec![0],
+                pairs: Vec::new(),
+            };
+            let mut seen = vec![false; model.num_vertices()];
+            for c in frame {
+                objective.vertex_weights(c, |v, b| {
+                    seen[v] = true;
+                    st.pairs.push((v as u32, b));
+                });
+                st.starts.push(st.pairs.len());
+            }
+            objective.observed.push(
+                (0..seen.len() as u32)
+                    .filter(|&v| seen[v as usize])
+                    .collect(),
+            );
+            objective.stencils.push(st);
         }
+        objective
+    }
+
+    /// Adds the object for the penetration term: its signed distance `grid`, sampled in
+    /// the frame the correspondences' targets are in, or in that frame's x-mirror when
+    /// `mirrored`. Every vertex is then posed in each evaluation (any may penetrate).
+    pub fn with_object(mut self, grid: &'a SdfGrid, mirrored: bool) -> Self {
+        self.object = Some((grid, mirrored));
+        let all: Vec<u32> = (0..self.model.num_vertices() as u32).collect();
+        self.observed.iter_mut().for_each(|o| *o = all.clone());
+        self
     }
 
     /// Pulls the parameters toward `x0` (the input) with the `input_*` weights.
@@ -160,6 +241,11 @@ impl<'a> Objective<'a> {
             } else {
                 0.0
             },
+            penetration: if self.object.is_some() {
+                per(w.penetration, nt * self.model.num_vertices())
+            } else {
+                0.0
+            },
         }
     }
 
@@ -181,29 +267,58 @@ impl<'a> Objective<'a> {
         }
     }
 
-    /// The Gauss-Newton diagonal of the Hessian at `x` (data terms through the closed-form
-    /// vertex Jacobians, priors exactly), for Jacobi preconditioning.
-    pub(crate) fn hessian_diagonal(&self, x: &[f64]) -> Vec<f64> {
+    /// The pass a frame's cost needs: joints, and the vertices its correspondences use.
+    fn frame_state(&self, x: &[f64], t: usize) -> toch_mano::LbsState {
+        self.model
+            .forward_state_subset(&self.params(x, t), &self.observed[t])
+            .expect("parameters have the model's sizes and observed vertices exist")
+    }
+
+    /// The Gauss-Newton blocks of the Hessian at `x` (data terms through the closed-form
+    /// vertex and joint Jacobians, priors exactly), for block-Jacobi preconditioning.
+    pub(crate) fn hessian_blocks(&self, x: &[f64]) -> HessianBlocks {
         let (nt, s, fl, np) = (
             self.frames(),
             self.model.num_betas(),
             self.frame_len(),
             self.pose_len(),
         );
+        let nj = self.model.num_joints();
         let sc = self.scales();
-        let per_frame: Vec<Vec<f64>> = (0..nt)
+        let accel_terms = |t: usize| -> f64 {
+            // Frame t enters the accelerations centred at t − 1, t, t + 1 with
+            // coefficients 1, −2, 1: Σ coefficient².
+            (t.saturating_sub(1)..=t + 1)
+                .filter(|&c| c >= 1 && c + 1 < nt)
+                .map(|c| if c == t { 4.0 } else { 1.0 })
+                .sum()
+        };
+        // Adds w·colsᵀcols to `block` (n × n) over the first n columns, upper triangle.
+        fn add_outer(block: &mut [f64], n: usize, cols: &[DVec3], w: f64) {
+            for p in 0..n {
+                let cp = cols[p] * w;
+                for q in p..n {
+                    block[p * n + q] += cp.dot(cols[q]);
+                }
+            }
+        }
+        let per_frame: Vec<(Vec<f64>, Vec<f64>)> = (0..nt)
             .into_par_iter()
             .map(|t| {
-                let mut d = vec![0.0; s + fl];
-                let state = self
-                    .model
-                    .forward_state(&self.params(x, t))
-                    .expect("sizes checked");
+                let mut frame = vec![0.0; fl * fl];
+                let mut shape = vec![0.0; s * s];
+                let state = self.frame_state(x, t);
+                let corrs = &self.correspondences[t];
+                let stride = corrs.len().div_ceil(PRECONDITIONER_POINTS).max(1);
+                let used = corrs.len().div_ceil(stride);
+                let g = 2.0 * sc.corr * corrs.len() as f64 / used.max(1) as f64;
                 let mut cache: std::collections::HashMap<usize, toch_mano::PointJacobian> =
                     std::collections::HashMap::new();
-                for c in &self.correspondences[t] {
-                    // Columns of ∂h/∂x for this point: Σ_k b_k ∂v_k/∂x.
-                    let mut cols = vec![DVec3::ZERO; 3 + np + s];
+                // Columns ∂h/∂[orient | transl | pose | β] of one point.
+                let mut cols = vec![DVec3::ZERO; fl + s];
+                for c in corrs.iter().step_by(stride) {
+                    cols.iter_mut().for_each(|col| *col = DVec3::ZERO);
+                    cols[3..6].copy_from_slice(&[DVec3::X, DVec3::Y, DVec3::Z]);
                     self.vertex_weights(c, |v, b| {
                         let j = cache
                             .entry(v)
@@ -212,59 +327,67 @@ impl<'a> Objective<'a> {
                             *col += *g * b;
                         }
                         for (k, col) in j.pose.iter().enumerate() {
-                            cols[3 + k] += *col * b;
+                            cols[6 + k] += *col * b;
                         }
                         for (k, col) in j.betas.iter().enumerate() {
-                            cols[3 + np + k] += *col * b;
+                            cols[fl + k] += *col * b;
                         }
                     });
-                    let g = 2.0 * sc.corr;
-                    for a in 0..3 {
-                        d[s + a] += g * cols[a].length_squared();
-                        d[s + 3 + a] += g; // ∂h/∂transl is the identity
-                    }
-                    for k in 0..np {
-                        d[s + 6 + k] += g * cols[3 + k].length_squared();
-                    }
-                    for k in 0..s {
-                        d[k] += g * cols[3 + np + k].length_squared();
+                    add_outer(&mut frame, fl, &cols, g);
+                    add_outer(&mut shape, s, &cols[fl..], g);
+                }
+                let ka = accel_terms(t);
+                if ka > 0.0 {
+                    for j in 0..nj {
+                        let jac = state.joint_jacobian(self.model, j);
+                        cols[..3].copy_from_slice(&jac.global_orient);
+                        cols[3..6].copy_from_slice(&[DVec3::X, DVec3::Y, DVec3::Z]);
+                        cols[6..fl].copy_from_slice(&jac.pose);
+                        add_outer(&mut frame, fl, &cols, 2.0 * sc.accel * ka);
                     }
                 }
-                d
-            })
-            .collect();
-        let mut diag = vec![0.0; self.len()];
-        for (t, d) in per_frame.iter().enumerate() {
-            for k in 0..s {
-                diag[k] += d[k];
-            }
-            let o = s + t * fl;
-            for k in 0..fl {
-                diag[o + k] += d[s + k];
-            }
-        }
-        for t in 0..nt {
-            for p in 0..np {
-                diag[s + t * fl + 6 + p] += 2.0 * sc.pose + 4.0 * sc.velocity;
-            }
-        }
-        for d in diag[..s].iter_mut() {
-            *d += 2.0 * sc.shape;
-        }
-        if self.anchor.is_some() {
-            for t in 0..nt {
-                let o = s + t * fl;
-                for k in 0..fl {
-                    diag[o + k] += 2.0
-                        * if (3..6).contains(&k) {
+                for p in 0..np {
+                    let neighbours = (t > 0) as usize + (t + 1 < nt) as usize;
+                    frame[(6 + p) * fl + 6 + p] +=
+                        2.0 * sc.pose + 2.0 * sc.velocity * neighbours as f64;
+                }
+                if self.anchor.is_some() {
+                    for k in 0..fl {
+                        let w = if (3..6).contains(&k) {
                             sc.input_transl
                         } else {
                             sc.input_pose
                         };
+                        frame[k * fl + k] += 2.0 * w;
+                    }
+                }
+                (frame, shape)
+            })
+            .collect();
+        let mut shape = vec![0.0; s * s];
+        for k in 0..s {
+            shape[k * s + k] = 2.0 * sc.shape;
+        }
+        let mut frames = Vec::with_capacity(nt);
+        for (frame, sh) in per_frame {
+            for (a, b) in shape.iter_mut().zip(&sh) {
+                *a += b;
+            }
+            frames.push(frame);
+        }
+        // Mirror the upper triangles.
+        let symmetrise = |m: &mut [f64], n: usize| {
+            for p in 0..n {
+                for q in 0..p {
+                    m[p * n + q] = m[q * n + p];
                 }
             }
+        };
+        symmetrise(&mut shape, s);
+        for f in frames.iter_mut() {
+            symmetrise(f, fl);
         }
-        diag
+        HessianBlocks { shape, frames }
     }
 
     pub(crate) fn frame_len(&self) -> usize {
@@ -312,11 +435,7 @@ impl<'a> Objective<'a> {
         let sc = self.scales();
         let states: Vec<toch_mano::LbsState> = (0..nt)
             .into_par_iter()
-            .map(|t| {
-                self.model
-                    .forward_state(&self.params(x, t))
-                    .expect("parameters have the model's sizes")
-            })
+            .map(|t| self.frame_state(x, t))
             .collect();
         // Joint accelerations and their residuals per frame.
         let mut joint_res: Vec<Vec<DVec3>> = vec![vec![DVec3::ZERO; nj]; nt];
@@ -336,27 +455,54 @@ impl<'a> Objective<'a> {
             }
         }
         // Correspondences: residuals, scattered onto the vertices, then Jᵀr per frame.
-        let per_frame: Vec<(f64, toch_mano::ParamGradient)> = (0..nt)
+        let per_frame: Vec<(f64, f64, toch_mano::ParamGradient)> = (0..nt)
             .into_par_iter()
             .map(|t| {
                 let verts = &states[t].output.vertices;
                 let mut vres = vec![DVec3::ZERO; nv];
                 let mut sq = 0.0;
-                for c in &self.correspondences[t] {
-                    let mut h = DVec3::ZERO;
-                    self.vertex_weights(c, |v, b| h += verts[v] * b);
+                for (c, pairs) in self.correspondences[t].iter().zip(self.stencils[t].iter()) {
+                    let h: DVec3 = pairs.iter().map(|&(v, b)| verts[v as usize] * b).sum();
                     let r = h - c.target.as_dvec3();
                     sq += r.length_squared();
                     let g = r * (2.0 * sc.corr);
-                    self.vertex_weights(c, |v, b| vres[v] += g * b);
+                    for &(v, b) in pairs {
+                        vres[v as usize] += g * b;
+                    }
                 }
-                (sq, states[t].jtr(self.model, &vres, Some(&joint_res[t])))
+                // Penetration: d² for vertices at depth d < 0, gradient 2d∇d.
+                let mut pen = 0.0;
+                if let Some((grid, mirrored)) = self.object
+                    && sc.penetration > 0.0
+                {
+                    let flip = if mirrored {
+                        DVec3::new(-1.0, 1.0, 1.0)
+                    } else {
+                        DVec3::ONE
+                    };
+                    for (v, p) in verts.iter().enumerate() {
+                        if let Some((d, n)) = grid.sample((*p * flip).as_vec3())
+                            && d < 0.0
+                        {
+                            let d = d as f64;
+                            pen += d * d;
+                            vres[v] += n.as_dvec3() * flip * (2.0 * sc.penetration * d);
+                        }
+                    }
+                }
+                (
+                    sq,
+                    pen,
+                    states[t].jtr(self.model, &vres, Some(&joint_res[t])),
+                )
             })
             .collect();
         let mut grad = vec![0.0; self.len()];
         let mut cost_corr_sq = 0.0;
-        for (t, (sq, g)) in per_frame.iter().enumerate() {
+        let mut cost_pen = 0.0;
+        for (t, (sq, pen, g)) in per_frame.iter().enumerate() {
             cost_corr_sq += sq;
+            cost_pen += pen;
             let o = s + t * fl;
             grad[o..o + 3].copy_from_slice(&g.global_orient.to_array());
             grad[o + 3..o + 6].copy_from_slice(&g.transl.to_array());
@@ -407,6 +553,7 @@ impl<'a> Objective<'a> {
             + sc.shape * cost_shape
             + sc.pose * cost_pose
             + sc.velocity * cost_vel
+            + sc.penetration * cost_pen
             + cost_input;
         Evaluation {
             cost,

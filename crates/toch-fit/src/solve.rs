@@ -12,15 +12,21 @@ use crate::objective::Objective;
 /// Which minimiser.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Solver {
-    /// L-BFGS (memory `m`) with a Moré–Thuente line search, at most `max_iters` per stage.
+    /// L-BFGS (memory `m`) with a Moré–Thuente line search, block-Jacobi preconditioned
+    /// (each frame's Gauss-Newton block), at most `max_iters` per stage.
     Lbfgs {
         /// Iteration cap per stage.
         max_iters: u64,
         /// History length.
         memory: usize,
+        /// Convergence, metres: the stage stops once the decrease still to come (as the
+        /// preconditioned gradient predicts it, ½‖∇_z E‖²) is below what a change of the
+        /// correspondences' RMS error by this much costs. 0 runs to the cap or to
+        /// machine precision.
+        tolerance_m: f64,
     },
     /// Adam with the official schedule: `iters` iterations, learning rate `lr`, halved
-    /// every `step` iterations.
+    /// every `step` iterations, in the parameters' own units (radians, metres).
     Adam {
         /// Iterations.
         iters: usize,
@@ -29,6 +35,18 @@ pub enum Solver {
         /// Halve the rate every this many iterations.
         step: usize,
     },
+}
+
+impl Solver {
+    /// L-BFGS with the defaults: memory 10, converged at a 3 µm change of the
+    /// correspondence RMS error (far below the field's own precision).
+    pub fn lbfgs(max_iters: u64) -> Solver {
+        Solver::Lbfgs {
+            max_iters,
+            memory: 10,
+            tolerance_m: 3e-6,
+        }
+    }
 }
 
 /// What one stage did.
@@ -47,24 +65,152 @@ pub struct StageReport {
 /// The last evaluation: (point, cost, gradient).
 type CachedEval = (Vec<f64>, f64, Vec<f64>);
 
-/// The objective restricted to the unmasked parameters (masked ones stay at `base`).
+/// A linear change of variables `x = base + P z` over the free parameters, with `P`
+/// block-diagonal: `L⁻ᵀ` per block, `L Lᵀ` the block's Gauss-Newton Hessian. In `z` the
+/// curvature within each frame is about the identity, which lets L-BFGS converge in
+/// about a hundred iterations on a problem whose raw conditioning (distal finger joints
+/// seen by few points next to a translation seen by all) needs many hundreds.
+struct Preconditioner {
+    /// Per block: the parameter indices (into `x`) and the lower Cholesky factor.
+    blocks: Vec<(Vec<usize>, faer::Mat<f64>)>,
+}
+
+impl Preconditioner {
+    /// The identity on `free` (the official Adam runs in the parameters' own units).
+    fn identity(free: &[usize]) -> Preconditioner {
+        Preconditioner {
+            blocks: free
+                .iter()
+                .map(|&i| (vec![i], faer::Mat::<f64>::identity(1, 1)))
+                .collect(),
+        }
+    }
+
+    /// From the Gauss-Newton blocks at `x`, restricted to `free`.
+    fn gauss_newton(objective: &Objective, x: &[f64], free: &[usize]) -> Preconditioner {
+        let hb = objective.hessian_blocks(x);
+        let (s, fl) = (objective.model.num_betas(), objective.frame_len());
+        // (indices into x, offset of the block in x, the block, its width)
+        let mut groups: Vec<(Vec<usize>, usize, &[f64], usize)> = Vec::new();
+        let shape: Vec<usize> = free.iter().copied().filter(|&i| i < s).collect();
+        if !shape.is_empty() {
+            groups.push((shape, 0, &hb.shape, s));
+        }
+        for (t, block) in hb.frames.iter().enumerate() {
+            let o = s + t * fl;
+            let idx: Vec<usize> = free
+                .iter()
+                .copied()
+                .filter(|&i| (o..o + fl).contains(&i))
+                .collect();
+            if !idx.is_empty() {
+                groups.push((idx, o, block, fl));
+            }
+        }
+        let blocks = groups
+            .into_iter()
+            .map(|(idx, o, h, n)| {
+                let m = idx.len();
+                let at = |p: usize, q: usize| h[(idx[p] - o) * n + (idx[q] - o)];
+                // Damping caps each block's condition number near 1e5: directions whose
+                // only curvature is a weak prior, or none (fingers nothing observes),
+                // would otherwise take Newton steps that fling them about — steps the
+                // cost does not see and the hand does.
+                let top = (0..m).map(|p| at(p, p)).fold(0.0, f64::max);
+                let damp = top * 1e-5 + f64::MIN_POSITIVE.sqrt();
+                let a = faer::Mat::<f64>::from_fn(m, m, |p, q| {
+                    at(p, q) + if p == q { damp } else { 0.0 }
+                });
+                let l = match a.llt(faer::Side::Lower) {
+                    Ok(llt) => llt.L().to_owned(),
+                    // Not positive definite (only with non-finite input): the diagonal.
+                    Err(_) => faer::Mat::<f64>::from_fn(m, m, |p, q| {
+                        if p == q {
+                            at(p, p).max(damp).sqrt()
+                        } else {
+                            0.0
+                        }
+                    }),
+                };
+                let finite = (0..m).all(|q| (0..m).all(|p| l[(p, q)].is_finite()));
+                if finite {
+                    (idx, l)
+                } else {
+                    (idx, faer::Mat::<f64>::identity(m, m))
+                }
+            })
+            .collect();
+        Preconditioner { blocks }
+    }
+
+    /// Number of free parameters.
+    fn len(&self) -> usize {
+        self.blocks.iter().map(|(i, _)| i.len()).sum()
+    }
+
+    /// `x = base + P z`.
+    fn to_x(&self, base: &[f64], z: &[f64]) -> Vec<f64> {
+        let mut x = base.to_vec();
+        let mut o = 0;
+        for (idx, l) in &self.blocks {
+            let m = idx.len();
+            let mut y = faer::Mat::<f64>::from_fn(m, 1, |p, _| z[o + p]);
+            faer::linalg::triangular_solve::solve_upper_triangular_in_place(
+                l.transpose(),
+                y.as_mut(),
+                faer::Par::Seq,
+            );
+            for (p, &i) in idx.iter().enumerate() {
+                x[i] += y[(p, 0)];
+            }
+            o += m;
+        }
+        x
+    }
+
+    /// `∂E/∂z = Pᵀ ∂E/∂x`.
+    fn gradient(&self, gx: &[f64]) -> Vec<f64> {
+        let mut g = Vec::with_capacity(self.len());
+        for (idx, l) in &self.blocks {
+            let mut y = faer::Mat::<f64>::from_fn(idx.len(), 1, |p, _| gx[idx[p]]);
+            faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+                l.as_ref(),
+                y.as_mut(),
+                faer::Par::Seq,
+            );
+            g.extend((0..idx.len()).map(|p| y[(p, 0)]));
+        }
+        g
+    }
+}
+
+/// The objective over the free parameters, in preconditioned coordinates `z` (the
+/// others stay at `base`).
 struct Masked<'a, 'b> {
     objective: &'a Objective<'b>,
     base: Vec<f64>,
-    free: Vec<usize>,
-    /// x_i = scale_i · z_i: a diagonal (Jacobi) preconditioner.
-    scale: Vec<f64>,
+    map: Preconditioner,
     cache: Mutex<Option<CachedEval>>,
     evaluations: Mutex<u64>,
 }
 
-impl Masked<'_, '_> {
-    fn full(&self, z: &[f64]) -> Vec<f64> {
-        let mut x = self.base.clone();
-        for (k, &i) in self.free.iter().enumerate() {
-            x[i] = z[k] * self.scale[k];
+impl<'a, 'b> Masked<'a, 'b> {
+    fn new(objective: &'a Objective<'b>, x: &[f64], map: Preconditioner) -> Masked<'a, 'b> {
+        Masked {
+            objective,
+            base: x.to_vec(),
+            map,
+            cache: Mutex::new(None),
+            evaluations: Mutex::new(0),
         }
-        x
+    }
+
+    fn evaluations(&self) -> u64 {
+        *self.evaluations.lock().expect("no panics while counting")
+    }
+
+    fn full(&self, z: &[f64]) -> Vec<f64> {
+        self.map.to_x(&self.base, z)
     }
 
     /// Cost and gradient from one evaluation, cached for argmin's separate calls.
@@ -80,12 +226,7 @@ impl Masked<'_, '_> {
         }
         let e = self.objective.evaluate(&self.full(z));
         *self.evaluations.lock().expect("no panics while counting") += 1;
-        let g: Vec<f64> = self
-            .free
-            .iter()
-            .zip(&self.scale)
-            .map(|(&i, s)| e.gradient[i] * s)
-            .collect();
+        let g = self.map.gradient(&e.gradient);
         // Non-finite values (degenerate input) become an infinite cost, so line searches
         // step back rather than walk into NaN.
         let cost = if e.cost.is_finite() && g.iter().all(|v| v.is_finite()) {
@@ -117,35 +258,15 @@ impl Gradient for Shared<'_, '_, '_> {
     }
 }
 
-/// Minimises `objective` over the parameters in `free`, starting at `x` (updated).
+/// Minimises `objective` over the parameters in `free` (sorted), starting at `x`
+/// (updated).
 pub(crate) fn minimise(
     objective: &Objective,
     x: &mut Vec<f64>,
     free: Vec<usize>,
     solver: Solver,
 ) -> StageReport {
-    // Jacobi preconditioning: each variable scaled by 1/√(Gauss-Newton diagonal).
-    let diag = objective.hessian_diagonal(x);
-    let floor = diag.iter().copied().fold(0.0, f64::max) * 1e-12 + f64::MIN_POSITIVE;
-    let scale: Vec<f64> = free
-        .iter()
-        .map(|&i| 1.0 / diag[i].max(floor).sqrt())
-        .collect();
-    let problem = Masked {
-        objective,
-        base: x.clone(),
-        free,
-        scale,
-        cache: Mutex::new(None),
-        evaluations: Mutex::new(0),
-    };
-    let z0: Vec<f64> = problem
-        .free
-        .iter()
-        .zip(&problem.scale)
-        .map(|(&i, s)| x[i] / s)
-        .collect();
-    if z0.is_empty() {
+    if free.is_empty() {
         return StageReport {
             iterations: 0,
             evaluations: 0,
@@ -153,18 +274,33 @@ pub(crate) fn minimise(
             stopped: "nothing to fit".into(),
         };
     }
+    let map = match solver {
+        Solver::Adam { .. } => Preconditioner::identity(&free),
+        Solver::Lbfgs { .. } => Preconditioner::gauss_newton(objective, x, &free),
+    };
+    let problem = Masked::new(objective, x, map);
+    let z0 = vec![0.0; problem.map.len()];
     let (z, iterations, cost, stopped) = match solver {
-        Solver::Lbfgs { max_iters, memory } => lbfgs(&problem, z0, max_iters, memory),
         Solver::Adam { iters, lr, step } => adam(&problem, z0, iters, lr, step),
+        Solver::Lbfgs {
+            max_iters,
+            memory,
+            tolerance_m,
+        } => {
+            // The correspondence term costs corr/3 per squared metre of RMS error.
+            let per_m2 = if objective.weights.corr > 0.0 {
+                objective.weights.corr / 3.0
+            } else {
+                1.0
+            };
+            let tol_grad = (2.0 * per_m2).sqrt() * tolerance_m;
+            lbfgs(&problem, z0, max_iters, memory, tol_grad)
+        }
     };
     *x = problem.full(&z);
-    let evaluations = *problem
-        .evaluations
-        .lock()
-        .expect("no panics while counting");
     StageReport {
         iterations,
-        evaluations,
+        evaluations: problem.evaluations(),
         cost,
         stopped,
     }
@@ -175,6 +311,7 @@ fn lbfgs(
     z0: Vec<f64>,
     max_iters: u64,
     memory: usize,
+    tol_grad: f64,
 ) -> (Vec<f64>, u64, f64, String) {
     let fallback = |why: String| {
         let (c, _) = problem.eval(&z0);
@@ -184,7 +321,7 @@ fn lbfgs(
         return fallback("line-search set-up failed".into());
     };
     let Ok(solver) = LBFGS::new(ls, memory)
-        .with_tolerance_grad(1e-12)
+        .with_tolerance_grad(tol_grad)
         .and_then(|s| s.with_tolerance_cost(1e-15))
     else {
         return fallback("solver set-up failed".into());

@@ -64,6 +64,101 @@ fn objective_gradient_matches_finite_differences() {
     }
 }
 
+/// The penetration term's gradient (through the sampled SDF's interpolant) against
+/// finite differences, on a hand pushed 8 mm into the apple, and a fit with the term that
+/// pulls the hand out while a fit without it leaves it inside.
+#[test]
+fn penetration_gradient_and_effect() {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let (apple, mut seq) = ground_truth(&model, 4);
+    let grid = toch_geom::SdfGrid::new(&apple, 0.002, 0.01).unwrap();
+    let pts = ObjectPoints::sample(&apple, 600, 0).unwrap();
+    let fc = FieldComputer::new(&apple, &pts, &model, FieldConfig::default()).unwrap();
+    let field = fc
+        .compute(&seq.hand_vertices_object_frame(&model).unwrap())
+        .unwrap();
+    let template = CanonicalTemplate::new(&model).unwrap();
+    let corrs = correspondences(&field, &template);
+    // Push the hand toward the apple's centre.
+    let centre = apple.vertices().iter().map(|v| v.as_dvec3()).sum::<DVec3>()
+        / apple.vertices().len() as f64;
+    let verts0 = seq.hand_vertices_world(&model).unwrap();
+    let hand_c = verts0[0].iter().sum::<DVec3>() / verts0[0].len() as f64;
+    let push = (centre - hand_c).normalize() * 0.008;
+    seq.hand_transl.iter_mut().for_each(|t| *t += push);
+    let depth = |s: &toch_field::Sequence| -> f64 {
+        let v = s.hand_vertices_world(&model).unwrap();
+        v.iter()
+            .flatten()
+            .filter_map(|p| grid.sample(p.as_vec3()).map(|(d, _)| (-d).max(0.0) as f64))
+            .fold(0.0, f64::max)
+    };
+    let before = depth(&seq);
+    assert!(before > 0.004, "the pushed hand penetrates ({before} m)");
+    let only = FitWeights {
+        corr: 0.0,
+        pose_velocity: 0.0,
+        joint_accel: 0.0,
+        shape: 0.0,
+        pose: 0.0,
+        penetration: 100.0,
+        ..FitWeights::default()
+    };
+    let obj = Objective::new(&model, &template.faces, &corrs, only, PoseParam::AxisAngle)
+        .with_object(&grid, false);
+    let mut x = vec![0.0; obj.len()];
+    let (s, fl) = (model.num_betas(), 6 + model.articulated_len());
+    for t in 0..seq.len() {
+        let o = s + t * fl;
+        x[o..o + 3].copy_from_slice(&seq.hand_global_orient[t].to_array());
+        x[o + 3..o + 6].copy_from_slice(&seq.hand_transl[t].to_array());
+        x[o + 6..o + fl].copy_from_slice(&seq.hand_pose[t]);
+    }
+    let e = obj.evaluate(&x);
+    assert!(e.cost > 0.0);
+    // The SDF is f32 and piecewise trilinear: coarser steps and a looser bound.
+    let h = 2e-5;
+    for k in [s, s + 1, s + 2, s + 3, s + 4, s + 5, s + 8, s + fl + 4] {
+        let f = |d: f64| {
+            let mut y = x.clone();
+            y[k] += d;
+            obj.evaluate(&y).cost
+        };
+        let fd = (f(h) - f(-h)) / (2.0 * h);
+        let g = e.gradient[k];
+        let err = (fd - g).abs() / fd.abs().max(g.abs()).max(1e-12);
+        assert!(err < 3e-2, "param {k}: analytic {g} vs FD {fd}");
+    }
+    // Fitting the pushed hand to the field with and without the term.
+    let plain = FitConfig::default();
+    let with = FitConfig {
+        weights: FitWeights {
+            penetration: 100.0,
+            ..FitWeights::default()
+        },
+        ..plain
+    };
+    assert!(
+        fit_sequence(&model, &field, &seq, &with).is_err(),
+        "needs the object"
+    );
+    let (a, _) =
+        toch_fit::fit_sequence_with_object(&model, &field, &seq, &plain, Some(&grid)).unwrap();
+    let (b, _) =
+        toch_fit::fit_sequence_with_object(&model, &field, &seq, &with, Some(&grid)).unwrap();
+    let (da, db) = (depth(&a), depth(&b));
+    eprintln!(
+        "deepest vertex: pushed {:.2} mm, fitted {:.2} mm, with the term {:.2} mm",
+        before * 1e3,
+        da * 1e3,
+        db * 1e3
+    );
+    assert!(
+        db < da,
+        "deepest vertex {db} m with the term, {da} m without"
+    );
+}
+
 /// Ground truth perturbed by the official noise (1 cm translation, 0.05 rad orientation,
 /// articulation noise equal in norm to σ = 0.3 on 24 PCA coefficients), fitted to its own
 /// field. What the field observes (the vertices of the triangles that carry
@@ -85,10 +180,7 @@ fn recovers_ground_truth_from_its_own_field() {
     let corrs = correspondences(&field, &template);
     let noisy = perturbed(&gt, 7);
     let cfg = FitConfig {
-        stage2: toch_fit::Solver::Lbfgs {
-            max_iters: 800,
-            memory: 20,
-        },
+        stage2: toch_fit::Solver::lbfgs(800),
         ..FitConfig::default()
     };
     let (fitted, report) = fit_sequence(&model, &field, &noisy, &cfg).unwrap();

@@ -9,7 +9,8 @@
 //! - [`MeshBvh`], first-hit ray casts, inside tests, closest points (TOCH's Proj_Y) and
 //!   signed distance on parry3d's BVH, refittable for deforming meshes;
 //! - [`winding_number`], the exact reference inside test for any mesh;
-//! - [`voxelize`], solid voxelisation for intersection volumes.
+//! - [`voxelize`], solid voxelisation for intersection volumes;
+//! - [`SdfGrid`], a sampled signed distance field for smooth penetration penalties.
 //!
 //! It knows nothing of hands, fields or networks, and does no printing or argument
 //! parsing: those belong to the crates above it.
@@ -37,6 +38,7 @@ pub mod io;
 mod mesh;
 mod query;
 mod sample;
+mod sdf;
 pub mod shapes;
 mod topology;
 mod voxel;
@@ -49,6 +51,7 @@ pub use io::{read_mesh, write_mesh};
 pub use mesh::{Aabb, Mesh};
 pub use query::{ClosestPoint, MeshBvh, RayHit, RayMesh, barycentric, from_barycentric};
 pub use sample::{SurfaceSamples, sample_surface};
+pub use sdf::SdfGrid;
 pub use topology::MeshReport;
 pub use voxel::{VoxelGrid, VoxelGridSpec, voxelize};
 pub use winding::winding_number;

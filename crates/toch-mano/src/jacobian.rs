@@ -105,21 +105,40 @@ impl LbsState {
         let mut h = vec![DVec3::ZERO; nj]; // Σ w q × r
         let mut m_vert = vec![DVec3::ZERO; nj]; // Σ w r (vertices)
         let mut m_all = vec![DVec3::ZERO; nj]; // Σ w r (vertices and joints)
-        let mut s_res = vec![DVec3::ZERO; nv]; // M_iᵀ r_i
+        let np = 9 * (nj - 1);
+        let mut b_pose = vec![0.0; if model.has_posedirs { np } else { 0 }]; // posedirsᵀ s
+        let mut g_beta = vec![0.0; s]; // shapedirsᵀ s
         let mut total = DVec3::ZERO;
+        // One pass over the vertices with a residual: s_i = M_iᵀ r_i is what the blend
+        // shapes see, M_i = Σ_j w_ij R_j^w the blended skinning rotation.
         for (i, r) in vertex_residuals.iter().enumerate() {
             if *r == DVec3::ZERO {
                 continue;
             }
             total += *r;
             let vp = self.v_posed[i];
+            let mut m = DMat3::ZERO;
             for &(k, w) in &model.skin[i] {
                 let k = k as usize;
                 let q = self.g_rot[k] * (vp - self.rest_joints[k]) + self.g_pos[k];
                 h[k] += q.cross(*r) * w;
                 m_vert[k] += *r * w;
+                m += self.g_rot[k] * w;
             }
-            s_res[i] = self.blend_rot[i].transpose() * *r;
+            let si = m.transpose() * *r;
+            if model.has_posedirs {
+                // The vertex's three rows at once: one pass over `b_pose`, not three.
+                let rows = &model.p.posedirs[i * 3 * np..(i + 1) * 3 * np];
+                let (r0, rest) = rows.split_at(np);
+                let (r1, r2) = rest.split_at(np);
+                for (((bp, a), b), c) in b_pose.iter_mut().zip(r0).zip(r1).zip(r2) {
+                    *bp += si.x * a + si.y * b + si.z * c;
+                }
+            }
+            let rows = &model.p.shapedirs[i * 3 * s..(i + 1) * 3 * s];
+            for (b, g) in g_beta.iter_mut().enumerate() {
+                *g += si.x * rows[b] + si.y * rows[s + b] + si.z * rows[2 * s + b];
+            }
         }
         m_all.copy_from_slice(&m_vert);
         if let Some(rj) = joint_residuals {
@@ -148,20 +167,7 @@ impl LbsState {
             .collect();
         // Pose blend shapes: B = posedirsᵀ s, then through ∂(R_k − I)/∂θ_k = [u_a]× R_k.
         if model.has_posedirs {
-            let np = 9 * (nj - 1);
-            let mut b = vec![0.0; np];
-            for (i, si) in s_res.iter().enumerate() {
-                if *si == DVec3::ZERO {
-                    continue;
-                }
-                for c in 0..3 {
-                    let row = &model.p.posedirs[(i * 3 + c) * np..(i * 3 + c + 1) * np];
-                    let sc = si[c];
-                    for (bp, d) in b.iter_mut().zip(row) {
-                        *bp += sc * d;
-                    }
-                }
-            }
+            let b = &b_pose;
             for (k, gk) in g_theta.iter_mut().enumerate().skip(1) {
                 let jl = left_jacobian(self.theta[k]);
                 for a in 0..3 {
@@ -171,19 +177,10 @@ impl LbsState {
                 }
             }
         }
-        // Betas.
+        // Betas: the blend-shape part is in g_beta already; the joints' part here.
         let dj = self.joint_beta_derivatives(model);
-        let mut g_beta = vec![0.0; s];
         for (bi, g) in g_beta.iter_mut().enumerate() {
             let mut acc = 0.0;
-            for (i, si) in s_res.iter().enumerate() {
-                if *si != DVec3::ZERO {
-                    let base = i * 3 * s + bi;
-                    acc += si.x * model.p.shapedirs[base]
-                        + si.y * model.p.shapedirs[base + s]
-                        + si.z * model.p.shapedirs[base + 2 * s];
-                }
-            }
             for j in 0..nj {
                 let base = j * 3 * s + bi;
                 let sj = DVec3::new(
@@ -196,7 +193,7 @@ impl LbsState {
                     acc += dj[j][bi].dot(rj[j]);
                 }
             }
-            *g = acc;
+            *g += acc;
         }
         let pose_aa: Vec<f64> = g_theta[1..].iter().flat_map(|g| g.to_array()).collect();
         ParamGradient {
@@ -244,6 +241,11 @@ impl LbsState {
             }
         }
         let np = 9 * (nj - 1);
+        // The blended skinning rotation M_i = Σ_j w_ij R_j^w.
+        let m_i: DMat3 = model.skin[i]
+            .iter()
+            .map(|&(j, w)| self.g_rot[j as usize] * w)
+            .fold(DMat3::ZERO, |a, b| a + b);
         let mut cols: Vec<DVec3> = Vec::with_capacity(3 * nj);
         for k in 0..nj {
             let arm = acc[k] - self.g_pos[k] * wsum[k];
@@ -258,7 +260,7 @@ impl LbsState {
                         let row = &model.p.posedirs[(i * 3 + c) * np..(i * 3 + c + 1) * np];
                         d[c] = (0..9).map(|e| row[9 * (k - 1) + e] * dr[e]).sum();
                     }
-                    col += self.blend_rot[i] * d;
+                    col += m_i * d;
                 }
                 cols.push(col);
             }
@@ -273,7 +275,7 @@ impl LbsState {
                     model.p.shapedirs[base + s],
                     model.p.shapedirs[base + 2 * s],
                 );
-                let mut col = self.blend_rot[i] * sd;
+                let mut col = m_i * sd;
                 for &(j, w) in &model.skin[i] {
                     let j = j as usize;
                     let jb = j * 3 * s + b;
@@ -287,8 +289,41 @@ impl LbsState {
                 col
             })
             .collect();
-        let aa: Vec<DVec3> = cols[3..].to_vec();
-        let pose = match self.pca_len {
+        PointJacobian {
+            global_orient: [cols[0], cols[1], cols[2]],
+            pose: self.pose_columns(model, cols[3..].to_vec()),
+            betas,
+        }
+    }
+
+    /// The full Jacobian of model joint `j` (before the fingertips; without the
+    /// translation, whose derivative is the identity): joint j turns with every strict
+    /// ancestor, `∂c_j/∂θ_k = [ω_k] × (c_j − c_k)`, and moves with the shape through the
+    /// joint regressor. Pose blend shapes do not move joints.
+    pub fn joint_jacobian(&self, model: &HandModel, j: usize) -> PointJacobian {
+        let nj = model.num_joints();
+        let mut cols = vec![DVec3::ZERO; 3 * nj];
+        let mut k = model.p.parents[j];
+        while k >= 0 {
+            let ku = k as usize;
+            let wr = self.parent_rot(model, ku) * left_jacobian(self.theta[ku]);
+            let arm = self.g_pos[j] - self.g_pos[ku];
+            for a in 0..3 {
+                cols[3 * ku + a] = wr.col(a).cross(arm);
+            }
+            k = model.p.parents[ku];
+        }
+        let betas = self.joint_beta_derivatives(model).swap_remove(j);
+        PointJacobian {
+            global_orient: [cols[0], cols[1], cols[2]],
+            pose: self.pose_columns(model, cols[3..].to_vec()),
+            betas,
+        }
+    }
+
+    /// Maps axis-angle articulation columns to the parameters as given (PCA: `Cᵀ`-combined).
+    fn pose_columns(&self, model: &HandModel, aa: Vec<DVec3>) -> Vec<DVec3> {
+        match self.pca_len {
             None => aa,
             Some(k) => {
                 let n = model.articulated_len();
@@ -299,11 +334,6 @@ impl LbsState {
                     })
                     .collect()
             }
-        };
-        PointJacobian {
-            global_orient: [cols[0], cols[1], cols[2]],
-            pose,
-            betas,
         }
     }
 }

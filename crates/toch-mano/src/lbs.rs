@@ -109,8 +109,6 @@ pub struct LbsState {
     pub(crate) g_rot: Vec<DMat3>,
     /// World position of each joint (without the final translation).
     pub(crate) g_pos: Vec<DVec3>,
-    /// Blended skinning rotation per vertex, Σ_j w_ij G_j.R.
-    pub(crate) blend_rot: Vec<DMat3>,
     /// Whether the articulation was given as PCA coefficients (and how many).
     pub(crate) pca_len: Option<usize>,
 }
@@ -220,6 +218,28 @@ impl HandModel {
 
     /// The forward pass, keeping the intermediate values the Jacobians need.
     pub fn forward_state(&self, params: &HandParams) -> Result<LbsState> {
+        self.forward_state_impl(params, None)
+    }
+
+    /// The forward pass for the vertices in `subset` only (the joints are complete).
+    ///
+    /// A fitter that observes a few hundred vertices skips the blend shapes and skinning
+    /// of the rest, which dominate the cost. Vertices outside `subset` are NaN in the
+    /// output, so any use of them is loud; [`LbsState::jtr`] with zero residuals there and
+    /// [`LbsState::vertex_jacobian`] of subset vertices are exact. The rest joints come
+    /// from the shape-blended joint regressor (`J·shapedirs`), equal to regressing the
+    /// shaped vertices up to rounding. Indices past the vertex count are an error.
+    pub fn forward_state_subset(&self, params: &HandParams, subset: &[u32]) -> Result<LbsState> {
+        if let Some(bad) = subset.iter().find(|&&i| i as usize >= self.num_vertices()) {
+            return Err(ManoError::InvalidParams(format!(
+                "vertex {bad} requested, the model has {}",
+                self.num_vertices()
+            )));
+        }
+        self.forward_state_impl(params, Some(subset))
+    }
+
+    fn forward_state_impl(&self, params: &HandParams, subset: Option<&[u32]>) -> Result<LbsState> {
         self.check(params)?;
         let nj = self.num_joints();
         let s = self.num_betas();
@@ -228,10 +248,31 @@ impl HandModel {
             .map(|k| params.betas.get(k).copied().unwrap_or(0.0))
             .collect();
 
+        // The vertices this pass poses (all of them unless a subset is asked for).
+        let all: Vec<u32>;
+        let posed: &[u32] = match subset {
+            Some(sub) => sub,
+            None => {
+                all = (0..v as u32).collect();
+                &all
+            }
+        };
+
         // 1. Shape blend shapes.
-        let mut v_shaped = self.p.v_template.clone();
+        let mut v_shaped = match subset {
+            None => self.p.v_template.clone(),
+            Some(sub) => {
+                let mut vs = vec![DVec3::NAN; v];
+                for &i in sub {
+                    vs[i as usize] = self.p.v_template[i as usize];
+                }
+                vs
+            }
+        };
         if betas.iter().any(|b| *b != 0.0) {
-            for (i, vs) in v_shaped.iter_mut().enumerate() {
+            for &i in posed {
+                let i = i as usize;
+                let vs = &mut v_shaped[i];
                 for c in 0..3 {
                     let row = &self.p.shapedirs[(i * 3 + c) * s..(i * 3 + c + 1) * s];
                     vs[c] += dot(row, &betas);
@@ -239,12 +280,28 @@ impl HandModel {
             }
         }
 
-        // 2. Joints regressed from the shaped rest vertices.
-        let rest_joints: Vec<DVec3> = self
-            .regressor_rows
-            .iter()
-            .map(|row| row.iter().map(|(k, w)| v_shaped[*k as usize] * *w).sum())
-            .collect();
+        // 2. Joints regressed from the shaped rest vertices (for a subset, through the
+        // regressor applied to the shape blend shapes once, at load).
+        let rest_joints: Vec<DVec3> = match subset {
+            None => self
+                .regressor_rows
+                .iter()
+                .map(|row| row.iter().map(|(k, w)| v_shaped[*k as usize] * *w).sum())
+                .collect(),
+            Some(_) => self
+                .joints_template
+                .iter()
+                .enumerate()
+                .map(|(j, t)| {
+                    let d = &self.shapedirs_joints[j * 3 * s..(j + 1) * 3 * s];
+                    *t + DVec3::new(
+                        dot(&d[..s], &betas),
+                        dot(&d[s..2 * s], &betas),
+                        dot(&d[2 * s..], &betas),
+                    )
+                })
+                .collect(),
+        };
 
         // 3. Rotations.
         let articulated = self.articulated_pose(params)?;
@@ -271,7 +328,9 @@ impl HandModel {
                     feature[9 * (k - 1) + e] = val - id;
                 }
             }
-            for (i, vp) in v_posed.iter_mut().enumerate() {
+            for &i in posed {
+                let i = i as usize;
+                let vp = &mut v_posed[i];
                 for c in 0..3 {
                     let row = &self.p.posedirs[(i * 3 + c) * np..(i * 3 + c + 1) * np];
                     vp[c] += dot(row, &feature);
@@ -297,9 +356,12 @@ impl HandModel {
         }
 
         // 7–8. Linear blend skinning with the rest pose removed; translation last.
-        let mut vertices = Vec::with_capacity(v);
-        let mut blend_rot = Vec::with_capacity(v);
-        for (i, vp) in v_posed.iter().enumerate() {
+        let mut vertices = match subset {
+            None => vec![DVec3::ZERO; v],
+            Some(_) => vec![DVec3::NAN; v],
+        };
+        for &i in posed {
+            let i = i as usize;
             let mut m = DMat3::ZERO;
             let mut t = DVec3::ZERO;
             for &(k, w) in &self.skin[i] {
@@ -307,8 +369,7 @@ impl HandModel {
                 m += g_rot[k] * w;
                 t += (g_pos[k] - g_rot[k] * rest_joints[k]) * w;
             }
-            vertices.push(m * *vp + t + params.transl);
-            blend_rot.push(m);
+            vertices[i] = m * v_posed[i] + t + params.transl;
         }
         let joints = g_pos.iter().map(|p| *p + params.transl).collect();
         Ok(LbsState {
@@ -319,7 +380,6 @@ impl HandModel {
             v_posed,
             g_rot,
             g_pos,
-            blend_rot,
             pca_len: match &params.articulation {
                 Articulation::Pca(c) => Some(c.len()),
                 Articulation::AxisAngle(_) => None,

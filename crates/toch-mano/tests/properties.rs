@@ -135,6 +135,56 @@ fn check_gradient(model: &HandModel, p: &HandParams, rng: &mut ChaCha8Rng, label
             );
         }
     }
+    // Joint Jacobian columns (translation excluded: the identity).
+    for j in 0..model.num_joints() {
+        let jac = state.joint_jacobian(model, j);
+        let mut cols: Vec<DVec3> = jac.global_orient.to_vec();
+        cols.extend([DVec3::X, DVec3::Y, DVec3::Z]);
+        cols.extend(&jac.pose);
+        cols.extend(&jac.betas);
+        for k in 0..x.len() {
+            let c = |d: f64| model.forward(&at(k, d)).unwrap().joints[j];
+            let fd = ((c(h) - c(-h)) * 8.0 - (c(2.0 * h) - c(-2.0 * h))) / (12.0 * h);
+            let err = (fd - cols[k]).length() / fd.length().max(cols[k].length()).max(1e-3);
+            assert!(
+                err < 1e-6,
+                "{label}: joint {j} param {k}: {:?} vs FD {fd:?}",
+                cols[k]
+            );
+        }
+    }
+    // A subset pass poses those vertices and the joints as the full pass does, and its
+    // Jᵀr over residuals on the subset is the full pass's.
+    let subset: Vec<u32> = (0..model.num_vertices() as u32).step_by(3).collect();
+    let part = model.forward_state_subset(p, &subset).unwrap();
+    for (a, b) in part.output.joints.iter().zip(&state.output.joints) {
+        assert!((*a - *b).length() < 1e-12, "{label}: subset joints");
+    }
+    let mut r_sub = vec![DVec3::ZERO; model.num_vertices()];
+    for &i in &subset {
+        let i = i as usize;
+        assert!((part.output.vertices[i] - state.output.vertices[i]).length() < 1e-12);
+        r_sub[i] = r[i];
+    }
+    assert!(
+        part.output.vertices[1].x.is_nan(),
+        "{label}: unposed vertices are NaN"
+    );
+    let (gs, gf) = (
+        part.jtr(model, &r_sub, Some(&rho)).to_vec(),
+        state.jtr(model, &r_sub, Some(&rho)).to_vec(),
+    );
+    for (a, b) in gs.iter().zip(&gf) {
+        assert!(
+            (a - b).abs() <= 1e-10 * b.abs().max(1.0),
+            "{label}: subset Jᵀr"
+        );
+    }
+    assert!(
+        model
+            .forward_state_subset(p, &[model.num_vertices() as u32])
+            .is_err()
+    );
 }
 
 #[test]

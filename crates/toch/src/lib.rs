@@ -15,7 +15,7 @@ use std::time::Instant;
 
 use candle_core::Device;
 use toch_field::{FieldComputer, FieldConfig, ObjectPoints, Sequence, TochField};
-use toch_fit::{FitConfig, FitReport, fit_sequence};
+use toch_fit::{FitConfig, FitReport, fit_sequence_with_object};
 use toch_geom::{Mesh, MeshReport};
 use toch_mano::HandModel;
 use toch_net::{Checkpoint, InferOptions};
@@ -229,7 +229,18 @@ fn pipeline(
     };
     let network_s = t1.elapsed().as_secs_f64();
     let t2 = Instant::now();
-    let (sequence, fit) = fit_sequence(model, &target_field, seq, &options.fit)?;
+    // The penetration term (off by default) needs the object the hand is fitted to.
+    let grid = if options.fit.weights.penetration > 0.0 {
+        Some(toch_geom::SdfGrid::new(
+            target.unwrap_or(source),
+            0.002,
+            0.01,
+        )?)
+    } else {
+        None
+    };
+    let (sequence, fit) =
+        fit_sequence_with_object(model, &target_field, seq, &options.fit, grid.as_ref())?;
     Ok(Refined {
         sequence,
         input_field,

@@ -18,8 +18,8 @@ use toch_data::grasp::GraspObject;
 use toch_data::motion::{MotionConfig, synthesize_sequence};
 use toch_data::perturb::{PerturbConfig, Protocol, perturb};
 use toch_field::{FieldComputer, FieldConfig, ObjectPoints};
-use toch_fit::{FitConfig, Solver, fit_sequence};
-use toch_geom::{Mesh, clean, read_mesh};
+use toch_fit::{FitConfig, Solver, fit_sequence_with_object};
+use toch_geom::{Mesh, SdfGrid, clean, read_mesh};
 use toch_mano::{HandModel, Side};
 
 fn mesh(name: &str) -> Mesh {
@@ -39,6 +39,23 @@ fn mean_error(a: &[DVec3], b: &[DVec3]) -> f64 {
 
 /// (MPVPE of the start, MPVPE of the fit) on every frame with ≥ 30 correspondences.
 fn contact_frame_errors(config: &FitConfig, objects: &[(&str, u64)]) -> Vec<(f64, f64)> {
+    contact_frames(config, objects)
+        .into_iter()
+        .map(|f| (f.start, f.fit))
+        .collect()
+}
+
+/// One contact frame's scores, metres.
+struct FrameScore {
+    start: f64,
+    fit: f64,
+    /// Depth of the fitted hand's deepest vertex inside the object (0 if none).
+    fit_depth: f64,
+    /// The same for the ground truth.
+    gt_depth: f64,
+}
+
+fn contact_frames(config: &FitConfig, objects: &[(&str, u64)]) -> Vec<FrameScore> {
     let model = HandModel::builtin(Side::Right).unwrap();
     let mut out = Vec::new();
     for &(name, seed) in objects {
@@ -58,16 +75,29 @@ fn contact_frame_errors(config: &FitConfig, objects: &[(&str, u64)]) -> Vec<(f64
             .compute(&gt.hand_vertices_object_frame(&model).unwrap())
             .unwrap();
         let start = perturb(&gt, &model, &PerturbConfig::protocol(Protocol::B, None), 9).unwrap();
-        let (fitted, _) = fit_sequence(&model, &field, &start, config).unwrap();
+        let grid = SdfGrid::new(&object, 0.002, 0.01).unwrap();
+        let (fitted, _) =
+            fit_sequence_with_object(&model, &field, &start, config, Some(&grid)).unwrap();
         let gt_v = gt.hand_vertices_world(&model).unwrap();
         let in_v = start.hand_vertices_world(&model).unwrap();
-        let fit_v = fitted.hand_verts.unwrap();
+        let fit_v = fitted.hand_verts.clone().unwrap();
+        // Object frame = world here only if the object does not move: measure depth in
+        // the object's frame through the sequences' own transforms.
+        let gt_o = gt.hand_vertices_object_frame(&model).unwrap();
+        let fit_o = fitted.hand_vertices_object_frame(&model).unwrap();
+        let depth = |v: &[DVec3]| {
+            v.iter()
+                .filter_map(|p| grid.sample(p.as_vec3()).map(|(d, _)| (-d).max(0.0) as f64))
+                .fold(0.0, f64::max)
+        };
         for t in 0..gt.len() {
             if field.c[t].iter().filter(|c| **c).count() >= 30 {
-                out.push((
-                    mean_error(&in_v[t], &gt_v[t]),
-                    mean_error(&fit_v[t], &gt_v[t]),
-                ));
+                out.push(FrameScore {
+                    start: mean_error(&in_v[t], &gt_v[t]),
+                    fit: mean_error(&fit_v[t], &gt_v[t]),
+                    fit_depth: depth(&fit_o[t]),
+                    gt_depth: depth(&gt_o[t]),
+                });
             }
         }
     }
@@ -96,6 +126,10 @@ fn official_weights_improve_the_contact_frames() {
         errors.len()
     );
     let m = median(errors.iter().map(|e| e.1).collect());
+    eprintln!(
+        "official weights: median contact-frame MPVPE {:.2} mm",
+        m * 1e3
+    );
     assert!(m < 3.5e-3, "median MPVPE {m:e} m");
 }
 
@@ -103,10 +137,7 @@ fn official_weights_improve_the_contact_frames() {
 fn correspondences_alone_recover_the_hand_to_a_millimetre() {
     let defaults = FitConfig::default();
     let config = FitConfig {
-        stage2: Solver::Lbfgs {
-            max_iters: 1000,
-            memory: 20,
-        },
+        stage2: Solver::lbfgs(1000),
         weights: toch_fit::FitWeights {
             shape: 0.0,
             pose: 0.0,
@@ -118,6 +149,10 @@ fn correspondences_alone_recover_the_hand_to_a_millimetre() {
     };
     let errors = contact_frame_errors(&config, BOTH);
     let m = median(errors.iter().map(|e| e.1).collect());
+    eprintln!(
+        "correspondences only: median contact-frame MPVPE {:.2} mm",
+        m * 1e3
+    );
     assert!(m <= 1e-3, "median MPVPE {m:e} m");
 }
 
@@ -134,14 +169,8 @@ fn random_starts_basin() {
     for seed in 0..8 {
         let config = FitConfig {
             init: toch_fit::Init::Random { seed },
-            stage1: Solver::Lbfgs {
-                max_iters: 300,
-                memory: 10,
-            },
-            stage2: Solver::Lbfgs {
-                max_iters: 1500,
-                memory: 20,
-            },
+            stage1: Solver::lbfgs(300),
+            stage2: Solver::lbfgs(1500),
             ..FitConfig::default()
         };
         let errors = contact_frame_errors(&config, &BOTH[..1]);
@@ -155,4 +184,33 @@ fn random_starts_basin() {
             .map(|m| (m * 1e4).round() / 10.0)
             .collect::<Vec<_>>()
     );
+}
+
+/// The optional penetration term on the same contact frames, at weights 0, 10, 100 and
+/// 1,000 (official weights otherwise): median MPVPE and the median depth of the deepest
+/// vertex inside the object. A measurement (figures in docs/BENCHMARKS.md), so ignored:
+/// `cargo test -p toch --test fit_grasps -- --ignored --nocapture penetration`.
+#[test]
+#[ignore = "a measurement"]
+fn penetration_term_sweep() {
+    for w in [0.0, 10.0, 100.0, 1000.0] {
+        let defaults = FitConfig::default();
+        let config = FitConfig {
+            weights: toch_fit::FitWeights {
+                penetration: w,
+                ..defaults.weights
+            },
+            ..defaults
+        };
+        let f = contact_frames(&config, BOTH);
+        let gt_depth = median(f.iter().map(|s| s.gt_depth).collect());
+        eprintln!(
+            "penetration weight {w}: median MPVPE {:.2} mm, median deepest vertex {:.2} mm \
+             (ground truth {:.2} mm), {} frames",
+            median(f.iter().map(|s| s.fit).collect()) * 1e3,
+            median(f.iter().map(|s| s.fit_depth).collect()) * 1e3,
+            gt_depth * 1e3,
+            f.len()
+        );
+    }
 }
