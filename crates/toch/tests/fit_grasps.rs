@@ -3,13 +3,14 @@
 //! 2,000 points, and a start perturbed by the official noise (protocol B: 1 cm, 0.05 rad,
 //! σ = 0.3 articulation), scored on frames with ≥ 30 correspondences.
 //!
-//! Measured (can + brick, 112 such frames; 2026-12-15): with the official weights the
-//! median MPVPE is 2.7 mm (worst 16 mm, an approach frame that sees only fingertips; one
-//! such frame ends worse than it started, 12.7 → 15.1 mm) —
-//! the shape and pose priors pull the solution off the ground truth, and more iterations
-//! do not help (1,000: 2.9 mm). With the priors and temporal terms off the correspondences
-//! alone bring the median to 0.76 mm, which meets the ≤ 1 mm target; frames that see only
-//! a few fingers stay worse (the unobserved fingers are free).
+//! Measured (can + brick, 112 such frames; 2026-12-15, block-preconditioned L-BFGS): with
+//! the official weights the median MPVPE is 2.87 mm (worst 15.6 mm, an approach frame that
+//! sees only fingertips) — the shape and pose priors pull the solution off the ground
+//! truth (1.29 mm without them). With the priors and temporal terms off, the
+//! correspondences alone bring the median to 0.34 mm, which meets the ≤ 1 mm target;
+//! frames that see only a few fingers stay worse (the unobserved fingers are free).
+//! Figures of every variant: the ignored `objective_ablation`, `random_starts_basin` and
+//! `penetration_term_sweep` (docs/BENCHMARKS.md).
 
 use std::path::Path;
 
@@ -157,13 +158,14 @@ fn correspondences_alone_recover_the_hand_to_a_millimetre() {
 }
 
 /// The official random start (every parameter ~ N(0, 1), the hand about a metre away)
-/// with 300 + 1,500 L-BFGS iterations. Measured over seeds 0–7 on the can (2026-12-15):
-/// median contact-frame MPVPE 18.3, 15.0, 8.3, 12.9, 13.4, 5.5, 24.3, 7.0 mm — every start
-/// reaches the object, none reaches the basin the tracker's start gives (2.7 mm), 3 of 8
-/// come within 10 mm. Two minutes on two cores, so not part of `cargo xtask ci`: run with
-/// `cargo test -p toch --test fit_grasps -- --ignored --nocapture`.
+/// with 300 + 1,500 L-BFGS iterations. Measured over seeds 0–7 on the can (2026-12-15,
+/// block-preconditioned L-BFGS): median contact-frame MPVPE 2.4, 4.4, 3.4, 3.7, 3.5, 2.4,
+/// 4.4, 4.0 mm — every start reaches the basin the tracker's start gives (2.9 mm on both
+/// objects). (With the earlier Jacobi preconditioning: 5.5–24.3 mm, 3 of 8 within 10 mm.)
+/// A minute on two cores, so not part of `cargo xtask ci`: run with
+/// `cargo test -p toch --test fit_grasps -- --ignored --nocapture random`.
 #[test]
-#[ignore = "a two-minute measurement"]
+#[ignore = "a one-minute measurement"]
 fn random_starts_basin() {
     let mut medians = Vec::new();
     for seed in 0..8 {
@@ -176,7 +178,7 @@ fn random_starts_basin() {
         let errors = contact_frame_errors(&config, &BOTH[..1]);
         medians.push(median(errors.iter().map(|e| e.1).collect()));
     }
-    assert!(medians.iter().all(|m| *m < 0.03), "{medians:?}");
+    assert!(medians.iter().all(|m| *m < 0.006), "{medians:?}");
     eprintln!(
         "random-start medians (mm): {:?}",
         medians
@@ -211,6 +213,46 @@ fn penetration_term_sweep() {
             median(f.iter().map(|s| s.fit_depth).collect()) * 1e3,
             gt_depth * 1e3,
             f.len()
+        );
+    }
+}
+
+/// The objective's terms switched off one group at a time (default solver settings):
+/// median and worst contact-frame MPVPE. A measurement (figures in docs/BENCHMARKS.md):
+/// `cargo test -p toch --test fit_grasps -- --ignored --nocapture ablation`.
+#[test]
+#[ignore = "a measurement"]
+fn objective_ablation() {
+    let d = FitConfig::default();
+    let w = d.weights;
+    let no_priors = toch_fit::FitWeights {
+        shape: 0.0,
+        pose: 0.0,
+        ..w
+    };
+    let no_temporal = toch_fit::FitWeights {
+        pose_velocity: 0.0,
+        joint_accel: 0.0,
+        ..w
+    };
+    let corr_only = toch_fit::FitWeights {
+        pose_velocity: 0.0,
+        joint_accel: 0.0,
+        ..no_priors
+    };
+    for (label, weights) in [
+        ("official weights", w),
+        ("no shape/pose priors", no_priors),
+        ("no temporal terms", no_temporal),
+        ("correspondences only", corr_only),
+    ] {
+        let f = contact_frames(&FitConfig { weights, ..d }, BOTH);
+        let fit: Vec<f64> = f.iter().map(|s| s.fit).collect();
+        eprintln!(
+            "{label}: median MPVPE {:.2} mm, worst {:.1} mm, {} frames",
+            median(fit.clone()) * 1e3,
+            fit.iter().copied().fold(0.0, f64::max) * 1e3,
+            fit.len()
         );
     }
 }
