@@ -6,6 +6,7 @@ use anyhow::Result;
 use candle_core::Device;
 use toch::{RefineOptions, Refined, TochError};
 use toch_field::Sequence;
+use toch_fit::FitWeights;
 use toch_mano::{HandModel, LoadOptions};
 use toch_net::Checkpoint;
 
@@ -36,13 +37,14 @@ pub struct Args {
     #[arg(long)]
     pub no_denoise: bool,
     /// Weight of the data term to the input translation (0: off, as in the official code).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = FitWeights::default().input_transl)]
     pub input_transl_weight: f64,
-    /// Weight of the data term to the input orientation and pose (0: off).
-    #[arg(long, default_value_t = 0.0)]
+    /// Weight of the data term to the input orientation and pose (0: off, as in the
+    /// official code).
+    #[arg(long, default_value_t = FitWeights::default().input_pose)]
     pub input_pose_weight: f64,
     /// Weight of the penetration penalty against the object (0: off, as in the official
-    /// code; ~1000 halves the deepest vertex's depth on synthetic grasps).
+    /// code; ~1000 removes about 60 % of the deepest vertex's depth on synthetic grasps).
     #[arg(long, default_value_t = 0.0)]
     pub penetration_weight: f64,
     /// σ(logit) above which a denoised point is a correspondence (default 6/7, a

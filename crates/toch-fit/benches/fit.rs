@@ -1,10 +1,11 @@
 //! Fitting speed: `cargo bench -p toch-fit`. The setting: a 30-frame window, the
 //! built-in hand on 013_apple (2,000 object points, ~420 correspondences per frame),
 //! started from the ground truth perturbed by the official noise, **single-threaded**
-//! (a one-thread rayon pool). The default (block-preconditioned L-BFGS, 30 + 300
-//! iterations, stopping at convergence) against the official Adam schedule (100 + 2,000
-//! iterations) on the same analytic gradients; each one's final objective, correspondence
-//! RMSE, MPVPE and iteration counts are printed once.
+//! (a one-thread rayon pool). Block-preconditioned L-BFGS (30 + 300 iterations, stopping
+//! at convergence) against the official Adam schedule (100 + 2,000 iterations) on the
+//! official objective and the same analytic gradients, then the default (L-BFGS with the
+//! weak data terms to the input); each one's final objective, correspondence RMSE, MPVPE
+//! and iteration counts are printed once.
 
 mod common;
 
@@ -13,7 +14,7 @@ use std::hint::black_box;
 use common::{ground_truth, perturbed};
 use criterion::{Criterion, criterion_group, criterion_main};
 use toch_field::{FieldComputer, FieldConfig, ObjectPoints};
-use toch_fit::{FitConfig, fit_sequence};
+use toch_fit::{FitConfig, FitWeights, fit_sequence};
 use toch_mano::{HandModel, Side};
 
 const FRAMES: usize = 30;
@@ -34,9 +35,14 @@ fn bench(c: &mut Criterion) {
         .unwrap();
     let mut g = c.benchmark_group("fit_30frames_apple_1thread");
     g.sample_size(10);
+    let official = FitConfig {
+        weights: FitWeights::official(),
+        ..FitConfig::default()
+    };
     for (label, cfg) in [
-        ("lbfgs_default", FitConfig::default()),
+        ("lbfgs_official_objective", official),
         ("official_adam_100_2000", FitConfig::official_adam()),
+        ("lbfgs_default", FitConfig::default()),
     ] {
         g.bench_function(label, |b| {
             b.iter(|| {

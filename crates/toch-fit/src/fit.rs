@@ -54,9 +54,11 @@ impl Default for FitConfig {
 }
 
 impl FitConfig {
-    /// The official schedule: Adam, 100 + 2,000 iterations at lr 0.1 (halved after 1,000).
+    /// The official schedule on the official objective: Adam, 100 + 2,000 iterations at
+    /// lr 0.1 (halved after 1,000), [`FitWeights::official`].
     pub fn official_adam() -> FitConfig {
         FitConfig {
+            weights: FitWeights::official(),
             stage1: Solver::Adam {
                 iters: 100,
                 lr: 0.1,
@@ -171,7 +173,10 @@ fn fit_window_impl(
             }
         }
     }
-    if config.weights.input_transl > 0.0 || config.weights.input_pose > 0.0 {
+    // The data terms pull toward the input; from a random start there is none.
+    if config.init == Init::Input
+        && (config.weights.input_transl > 0.0 || config.weights.input_pose > 0.0)
+    {
         objective = objective.with_anchor(input_vector(model, init, config.pose, s, fl)?);
     }
     let n_corr = corrs.iter().map(Vec::len).sum();

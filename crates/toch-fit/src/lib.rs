@@ -1,17 +1,22 @@
 //! Hand motion reconstruction from TOCH fields (paper §3.3).
 //!
-//! The objective ([`Objective`]) is the official one, term for term and weight for weight
-//! (mean-normalised correspondence, pose-velocity, joint-acceleration, shape and pose
-//! terms), over shared shape and per-frame orientation, translation and articulation.
+//! The objective ([`Objective`]) contains the official one, term for term and weight for
+//! weight (mean-normalised correspondence, pose-velocity, joint-acceleration, shape and
+//! pose terms; [`FitWeights::official`]), over shared shape and per-frame orientation,
+//! translation and articulation, plus optional terms the official code lacks: data terms
+//! to the input (weakly on by default) and a penetration penalty against the object (off).
 //! It is minimised with argmin's L-BFGS over `toch-mano`'s analytic Jᵀr (no autodiff, no
-//! finite differences), in two stages as in the paper: orientation and translation, then
-//! everything. The official Adam schedule is available for comparison
-//! ([`FitConfig::official_adam`]). Frames are evaluated in parallel; results do not depend
-//! on the thread count.
+//! finite differences), preconditioned by each frame's Gauss-Newton block, in two stages
+//! as in the paper: orientation and translation, then everything. The official Adam
+//! schedule is available for comparison ([`FitConfig::official_adam`]). Frames are
+//! evaluated in parallel; results do not depend on the thread count.
 //!
-//! Frames without correspondences are carried by the temporal terms and the priors; a
-//! sequence with no contact at all keeps its input shape and motion up to the priors'
-//! pull towards the flat hand (which the weights keep small).
+//! Frames without correspondences are carried by the temporal terms, the priors and the
+//! data terms to the input. A sequence with no contact at all therefore comes out as a
+//! temporally smoothed copy of its input; with the official weights alone (no data terms)
+//! such frames keep only a smoothed translation and their articulation converges toward
+//! the flat hand, which is why the
+//! default keeps the data terms on.
 
 mod error;
 mod fit;

@@ -5,11 +5,21 @@ use rayon::prelude::*;
 use toch_geom::SdfGrid;
 use toch_mano::{Articulation, HandModel, HandParams, PoseMean};
 
-/// Term weights. The defaults are the official code's (`reconstruct_grab_seq.py`), applied
-/// to the same **mean**-normalised terms, so they mean the same thing:
+/// Term weights. [`FitWeights::official`] are the official code's
+/// (`reconstruct_grab_seq.py`), applied to the same **mean**-normalised terms, so they
+/// mean the same thing:
 /// `E = corr·mean‖h−t‖² + pose_velocity·mean(θ_{t+1}−θ_t)² + joint_accel·mean‖J̈‖² +
 /// shape·mean(β²) + pose·mean(θ²)`, each mean over its own elements (correspondences × xyz,
 /// (T−1) × pose parameters, (T−2) × joints, S, T × pose parameters).
+///
+/// The default adds weak data terms to the input (`input_transl` 0.05, `input_pose`
+/// 0.005; used only when the fit starts from the input). The official objective has
+/// nothing that holds a frame without correspondences except the priors, whose optimum
+/// there is the flat hand: a solver that converges (ours does; the official Adam did not)
+/// then pulls such frames toward it. Measured on synthetic validation/training
+/// sequences (gelatin box, can, banana; protocols T, R, B) with the shipped checkpoint:
+/// mean MPJPE 26.9 mm with the official weights, 5.6 mm with these; fitting the noisy
+/// fields without the network, 13.1 → 11.0 mm (docs/BENCHMARKS.md).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FitWeights {
     /// Correspondence term (official 20).
@@ -23,10 +33,10 @@ pub struct FitWeights {
     /// Pose prior (official 0.0001).
     pub pose: f64,
     /// Data term to the input translation (mean of squared metres; not in the official
-    /// code; 0 = off).
+    /// code; 0 = off; default 0.05).
     pub input_transl: f64,
     /// Data term to the input root orientation and articulation (mean of squared radians;
-    /// not in the official code; 0 = off).
+    /// not in the official code; 0 = off; default 0.005).
     pub input_pose: f64,
     /// Penetration of the object: mean over frames × hand vertices of the squared depth
     /// (m²) of vertices inside it, from the object's sampled signed distance (not in the
@@ -37,6 +47,17 @@ pub struct FitWeights {
 
 impl Default for FitWeights {
     fn default() -> Self {
+        FitWeights {
+            input_transl: 0.05,
+            input_pose: 0.005,
+            ..FitWeights::official()
+        }
+    }
+}
+
+impl FitWeights {
+    /// The official objective alone: no data terms to the input, no penetration term.
+    pub fn official() -> FitWeights {
         FitWeights {
             corr: 20.0,
             pose_velocity: 0.05,

@@ -113,7 +113,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 #[test]
-fn official_weights_improve_the_contact_frames() {
+fn default_weights_improve_the_contact_frames() {
     let errors = contact_frame_errors(&FitConfig::default(), BOTH);
     assert!(errors.len() >= 100, "{} contact frames", errors.len());
     // An approach frame or two, seen through a few fingertips only, may get worse.
@@ -128,10 +128,10 @@ fn official_weights_improve_the_contact_frames() {
     );
     let m = median(errors.iter().map(|e| e.1).collect());
     eprintln!(
-        "official weights: median contact-frame MPVPE {:.2} mm",
+        "default weights: median contact-frame MPVPE {:.2} mm",
         m * 1e3
     );
-    assert!(m < 3.5e-3, "median MPVPE {m:e} m");
+    assert!(m < 2.5e-3, "median MPVPE {m:e} m");
 }
 
 #[test]
@@ -144,7 +144,7 @@ fn correspondences_alone_recover_the_hand_to_a_millimetre() {
             pose: 0.0,
             pose_velocity: 0.0,
             joint_accel: 0.0,
-            ..defaults.weights
+            ..toch_fit::FitWeights::official()
         },
         ..defaults
     };
@@ -224,7 +224,7 @@ fn penetration_term_sweep() {
 #[ignore = "a measurement"]
 fn objective_ablation() {
     let d = FitConfig::default();
-    let w = d.weights;
+    let w = toch_fit::FitWeights::official();
     let no_priors = toch_fit::FitWeights {
         shape: 0.0,
         pose: 0.0,
@@ -241,6 +241,7 @@ fn objective_ablation() {
         ..no_priors
     };
     for (label, weights) in [
+        ("default weights (official + weak input terms)", d.weights),
         ("official weights", w),
         ("no shape/pose priors", no_priors),
         ("no temporal terms", no_temporal),
