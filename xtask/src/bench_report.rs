@@ -104,27 +104,17 @@ pub fn run(per_object: usize) -> Result<()> {
                     &PerturbConfig::protocol(*p, *level),
                     seed ^ pi as u64,
                 )?;
-                let smoothed = toch::smooth_parameters(&noisy, 2);
-                let plain = toch::refine(
-                    &noisy,
-                    &mesh,
-                    &model,
-                    &ck,
-                    &RefineOptions {
-                        denoise: false,
-                        ..RefineOptions::default()
-                    },
-                    &device,
-                )?;
-                let refined = toch::refine(
+                let c = toch::compare_with_baselines(
                     &noisy,
                     &mesh,
                     &model,
                     &ck,
                     &RefineOptions::default(),
                     &device,
+                    true,
                 )?;
-                for (mi, seq) in [&noisy, &smoothed, &plain.sequence, &refined.sequence]
+                let plain = c.fitted_noisy.expect("asked for").sequence;
+                for (mi, seq) in [&noisy, &c.smoothed, &plain, &c.refined.sequence]
                     .into_iter()
                     .enumerate()
                 {

@@ -67,15 +67,17 @@ pub fn run(args: &Args) -> Result<()> {
     );
     let device = Device::Cpu;
     let ck = toch::default_checkpoint(&device)?;
-    let refined = toch::refine(
+    let toch::Comparison {
+        smoothed, refined, ..
+    } = toch::compare_with_baselines(
         &noisy,
         &mesh,
         &model,
         &ck,
         &RefineOptions::default(),
         &device,
+        false,
     )?;
-    let smoothed = toch::smooth_parameters(&noisy, 2);
     eprintln!("4/4 evaluating…");
     let ecfg = EvalConfig::default();
     let eobj = EvalObject::new(&mesh, &ecfg)?;

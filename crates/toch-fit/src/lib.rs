@@ -15,8 +15,7 @@
 //! data terms to the input. A sequence with no contact at all therefore comes out as a
 //! temporally smoothed copy of its input; with the official weights alone (no data terms)
 //! such frames keep only a smoothed translation and their articulation converges toward
-//! the flat hand, which is why the
-//! default keeps the data terms on.
+//! the flat hand, which is why the default keeps the data terms on.
 
 mod error;
 mod fit;

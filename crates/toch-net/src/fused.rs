@@ -18,6 +18,14 @@ fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
 
 const EPS: f32 = 1e-5;
 
+/// A row's mean and `1 / sqrt(var_unbiased + ε)`: what the norm and its gradient share.
+fn row_stats(row: &[f32]) -> (f32, f32) {
+    let c = row.len();
+    let mean = row.iter().sum::<f32>() / c as f32;
+    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / (c.max(2) - 1) as f32;
+    (mean, 1.0 / (var + EPS).sqrt())
+}
+
 /// `(x − mean) / sqrt(var_unbiased + 1e−5)` over the last dimension.
 struct ChannelNorm;
 
@@ -34,10 +42,7 @@ impl CustomOp1 for ChannelNorm {
             .zip(x.par_chunks(c * 64))
             .for_each(|(o, xi)| {
                 for (orow, xrow) in o.chunks_mut(c).zip(xi.chunks(c)) {
-                    let mean = xrow.iter().sum::<f32>() / c as f32;
-                    let var = xrow.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>()
-                        / (c.max(2) - 1) as f32;
-                    let inv = 1.0 / (var + EPS).sqrt();
+                    let (mean, inv) = row_stats(xrow);
                     for (ov, xv) in orow.iter_mut().zip(xrow) {
                         *ov = (xv - mean) * inv;
                     }
@@ -76,10 +81,7 @@ impl CustomOp2 for ChannelNormGrad {
             .zip(x.par_chunks(c * 64).zip(g.par_chunks(c * 64)))
             .for_each(|(o, (xi, gi))| {
                 for ((orow, xrow), grow) in o.chunks_mut(c).zip(xi.chunks(c)).zip(gi.chunks(c)) {
-                    let mean = xrow.iter().sum::<f32>() / c as f32;
-                    let var = xrow.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>()
-                        / (c.max(2) - 1) as f32;
-                    let inv = 1.0 / (var + EPS).sqrt();
+                    let (mean, inv) = row_stats(xrow);
                     let gmean = grow.iter().sum::<f32>() / c as f32;
                     let gy = xrow
                         .iter()

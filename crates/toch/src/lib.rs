@@ -255,6 +255,45 @@ fn pipeline(
     })
 }
 
+/// One noisy sequence through refinement and its baselines, as the demo and the
+/// benchmark report compare them (the input itself is the first baseline).
+#[derive(Debug, Clone)]
+pub struct Comparison {
+    /// The smoothing baseline: [`smooth_parameters`] over ±2 frames.
+    pub smoothed: Sequence,
+    /// The fit to the input's own (noisy) fields, no network, when asked for.
+    pub fitted_noisy: Option<Refined>,
+    /// The full refinement with `options`.
+    pub refined: Refined,
+}
+
+/// Runs [`refine`] on `noisy`, the smoothing baseline, and (with `fit_without_network`)
+/// the same refinement with the auto-encoder skipped.
+pub fn compare_with_baselines(
+    noisy: &Sequence,
+    object: &Mesh,
+    model: &HandModel,
+    checkpoint: &Checkpoint,
+    options: &RefineOptions,
+    device: &Device,
+    fit_without_network: bool,
+) -> Result<Comparison> {
+    let fitted_noisy = if fit_without_network {
+        let plain = RefineOptions {
+            denoise: false,
+            ..options.clone()
+        };
+        Some(refine(noisy, object, model, checkpoint, &plain, device)?)
+    } else {
+        None
+    };
+    Ok(Comparison {
+        smoothed: smooth_parameters(noisy, 2),
+        fitted_noisy,
+        refined: refine(noisy, object, model, checkpoint, options, device)?,
+    })
+}
+
 /// The temporal-smoothing baseline: a centred moving average of the hand parameters
 /// over `radius` frames on each side (axis-angles averaged component-wise, which is
 /// accurate for the small frame-to-frame changes of a tracked hand).
