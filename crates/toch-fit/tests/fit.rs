@@ -179,8 +179,11 @@ fn recovers_ground_truth_from_its_own_field() {
     let template = CanonicalTemplate::new(&model).unwrap();
     let corrs = correspondences(&field, &template);
     let noisy = perturbed(&gt, 7);
+    // The official objective: the default's weak pull toward the (noisy) input is
+    // measured elsewhere (docs/BENCHMARKS.md); this is recovery from the field alone.
     let cfg = FitConfig {
         stage2: toch_fit::Solver::lbfgs(800),
+        weights: FitWeights::official(),
         ..FitConfig::default()
     };
     let (fitted, report) = fit_sequence(&model, &field, &noisy, &cfg).unwrap();
