@@ -231,3 +231,118 @@ fn recovers_ground_truth_from_its_own_field() {
         assert!(after * 10.0 <= before, "frame {f}: {before:e} -> {after:e}");
     }
 }
+
+/// Mirror equivariance, penetration term included: a left hand on the x-mirrored apple,
+/// started from the mirror of the right hand's start, fits to the mirror of the right
+/// hand's fit (left hands are fitted in the field's mirrored frame and the object's SDF
+/// is then queried mirrored).
+#[test]
+fn left_hands_fit_as_the_mirror_of_right_hands() {
+    use toch_mano::mirror::mirror_params;
+    let right = HandModel::builtin(Side::Right).unwrap();
+    let left = HandModel::builtin(Side::Left).unwrap();
+    // Moved 5 cm along x, so that the mirrored apple is nowhere near the apple.
+    let (apple, mut gt) = ground_truth(&right, 4);
+    let shift = DVec3::new(0.05, 0.0, 0.0);
+    let apple = toch_geom::Mesh::new(
+        apple
+            .vertices()
+            .iter()
+            .map(|v| *v + shift.as_vec3())
+            .collect(),
+        apple.faces().to_vec(),
+    )
+    .unwrap();
+    gt.hand_transl.iter_mut().for_each(|t| *t += shift);
+    let mirror_mesh = toch_geom::Mesh::new(
+        apple
+            .vertices()
+            .iter()
+            .map(|v| glam::Vec3::new(-v.x, v.y, v.z))
+            .collect(),
+        apple.faces().iter().map(|[a, b, c]| [*a, *c, *b]).collect(),
+    )
+    .unwrap();
+    let pts = ObjectPoints::sample(&apple, 600, 0).unwrap();
+    let mirror_seq = |s: &toch_field::Sequence| {
+        let mut m = s.clone();
+        m.side = Side::Left;
+        for f in 0..s.len() {
+            let p = mirror_params(&s.hand_params(f));
+            m.hand_global_orient[f] = p.global_orient;
+            m.hand_transl[f] = p.transl;
+            if let toch_mano::Articulation::AxisAngle(a) = p.articulation {
+                m.hand_pose[f] = a;
+            }
+        }
+        m
+    };
+    // A start pushed 8 mm into the apple, so the penetration term matters.
+    let mut start_r = perturbed(&gt, 3);
+    let centre = apple.vertices().iter().map(|v| v.as_dvec3()).sum::<DVec3>()
+        / apple.vertices().len() as f64;
+    let v0 = gt.hand_vertices_world(&right).unwrap();
+    let push = (centre - v0[0].iter().sum::<DVec3>() / v0[0].len() as f64).normalize() * 0.008;
+    start_r.hand_transl.iter_mut().for_each(|t| *t += push);
+    let (gt_l, start_l) = (mirror_seq(&gt), mirror_seq(&start_r));
+    let field_r = FieldComputer::new(&apple, &pts, &right, FieldConfig::default())
+        .unwrap()
+        .compute(&gt.hand_vertices_object_frame(&right).unwrap())
+        .unwrap();
+    let field_l = FieldComputer::new(&mirror_mesh, &pts.mirrored(), &left, FieldConfig::default())
+        .unwrap()
+        .compute(&gt_l.hand_vertices_object_frame(&left).unwrap())
+        .unwrap();
+    assert!(field_l.mirrored && !field_r.mirrored);
+    let cfg = FitConfig {
+        weights: FitWeights {
+            penetration: 1000.0,
+            ..FitWeights::default()
+        },
+        ..FitConfig::default()
+    };
+    // A margin that makes the x-span of the grid a whole number of cells, so the two
+    // grids' nodes are mirror images of each other (otherwise their interpolations differ
+    // by up to the interpolation error, ~0.1 mm in the fit).
+    let (pitch, lo, hi) = apple.vertices().iter().fold(
+        (0.002f32, f32::INFINITY, f32::NEG_INFINITY),
+        |(p, lo, hi), v| (p, lo.min(v.x), hi.max(v.x)),
+    );
+    let extent = hi - lo;
+    let margin = (((extent / pitch).ceil() + 10.0) * pitch - extent) / 2.0;
+    let grid_r = toch_geom::SdfGrid::new(&apple, pitch, margin).unwrap();
+    let grid_l = toch_geom::SdfGrid::new(&mirror_mesh, pitch, margin).unwrap();
+    let (fit_r, _) =
+        toch_fit::fit_sequence_with_object(&right, &field_r, &start_r, &cfg, Some(&grid_r))
+            .unwrap();
+    let (fit_l, _) =
+        toch_fit::fit_sequence_with_object(&left, &field_l, &start_l, &cfg, Some(&grid_l)).unwrap();
+    // The term acts here: without it the right fit differs.
+    let plain = FitConfig::default();
+    let (fit_0, _) = fit_sequence(&right, &field_r, &start_r, &plain).unwrap();
+    let effect = fit_0
+        .hand_verts
+        .unwrap()
+        .iter()
+        .flatten()
+        .zip(fit_r.hand_verts.as_ref().unwrap().iter().flatten())
+        .map(|(a, b)| (*a - *b).length())
+        .fold(0.0, f64::max);
+    assert!(
+        effect > 1e-4,
+        "the penetration term moved the fit by {effect:e} m"
+    );
+    let (vr, vl) = (fit_r.hand_verts.unwrap(), fit_l.hand_verts.unwrap());
+    let mut worst = 0.0f64;
+    for (fr, fl) in vr.iter().zip(&vl) {
+        for (a, b) in fr.iter().zip(fl) {
+            worst = worst.max((DVec3::new(-a.x, a.y, a.z) - *b).length());
+        }
+    }
+    // What remains is the f32 rounding of mirrored grid nodes.
+    eprintln!("left fit vs mirrored right fit: {worst:.2e} m (term's effect {effect:.2e} m)");
+    assert!(
+        worst < 1e-5,
+        "left fit is {worst:e} m from the mirrored right fit"
+    );
+}
