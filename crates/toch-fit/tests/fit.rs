@@ -346,3 +346,49 @@ fn left_hands_fit_as_the_mirror_of_right_hands() {
         "left fit is {worst:e} m from the mirrored right fit"
     );
 }
+
+/// Degenerate input: a window with no correspondences at all, and one whose
+/// correspondences are all the same template point pulled to one target. Both fits
+/// finish with finite parameters and a report; without correspondences the hand stays
+/// near its start (the data terms to the input hold it).
+#[test]
+fn degenerate_correspondences_give_finite_fits() {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let template = CanonicalTemplate::new(&model).unwrap();
+    let (_, gt) = ground_truth(&model, 5);
+    let start = perturbed(&gt, 11);
+    let init: Vec<toch_mano::HandParams> = (0..start.len()).map(|f| start.hand_params(f)).collect();
+    let one = toch_fit::Correspondence {
+        triangle: 100,
+        barycentric: [1.0 / 3.0; 3],
+        target: glam::Vec3::new(0.01, 0.02, 0.03),
+    };
+    for (label, corrs) in [
+        ("no correspondences", vec![Vec::new(); 5]),
+        ("one point, one target", vec![vec![one; 200]; 5]),
+    ] {
+        let (fitted, report) =
+            toch_fit::fit_window(&model, &template, &corrs, &init, &FitConfig::default()).unwrap();
+        assert_eq!(fitted.len(), 5, "{label}");
+        for (p, q) in fitted.iter().zip(&init) {
+            let toch_mano::Articulation::AxisAngle(a) = &p.articulation else {
+                panic!("{label}: axis-angle out")
+            };
+            assert!(
+                p.global_orient.is_finite()
+                    && p.transl.is_finite()
+                    && a.iter().all(|v| v.is_finite())
+                    && p.betas.iter().all(|v| v.is_finite()),
+                "{label}: non-finite parameters"
+            );
+            if corrs[0].is_empty() {
+                assert!(
+                    (p.transl - q.transl).length() < 0.02,
+                    "{label}: the hand left its start"
+                );
+            }
+        }
+        assert!(report.corr_rmse_m.is_finite(), "{label}: {report:?}");
+        assert!(report.stage2.cost.is_finite(), "{label}: {report:?}");
+    }
+}
