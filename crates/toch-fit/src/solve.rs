@@ -71,18 +71,16 @@ type CachedEval = (Vec<f64>, f64, Vec<f64>);
 /// about a hundred iterations on a problem whose raw conditioning (distal finger joints
 /// seen by few points next to a translation seen by all) needs many hundreds.
 struct Preconditioner {
-    /// Per block: the parameter indices (into `x`) and the lower Cholesky factor.
-    blocks: Vec<(Vec<usize>, faer::Mat<f64>)>,
+    /// Per block: the parameter indices (into `x`) and the lower Cholesky factor; `None`
+    /// is the identity.
+    blocks: Vec<(Vec<usize>, Option<faer::Mat<f64>>)>,
 }
 
 impl Preconditioner {
     /// The identity on `free` (the official Adam runs in the parameters' own units).
     fn identity(free: &[usize]) -> Preconditioner {
         Preconditioner {
-            blocks: free
-                .iter()
-                .map(|&i| (vec![i], faer::Mat::<f64>::identity(1, 1)))
-                .collect(),
+            blocks: vec![(free.to_vec(), None)],
         }
     }
 
@@ -133,11 +131,7 @@ impl Preconditioner {
                     }),
                 };
                 let finite = (0..m).all(|q| (0..m).all(|p| l[(p, q)].is_finite()));
-                if finite {
-                    (idx, l)
-                } else {
-                    (idx, faer::Mat::<f64>::identity(m, m))
-                }
+                (idx, finite.then_some(l))
             })
             .collect();
         Preconditioner { blocks }
@@ -154,14 +148,24 @@ impl Preconditioner {
         let mut o = 0;
         for (idx, l) in &self.blocks {
             let m = idx.len();
-            let mut y = faer::Mat::<f64>::from_fn(m, 1, |p, _| z[o + p]);
-            faer::linalg::triangular_solve::solve_upper_triangular_in_place(
-                l.transpose(),
-                y.as_mut(),
-                faer::Par::Seq,
-            );
-            for (p, &i) in idx.iter().enumerate() {
-                x[i] += y[(p, 0)];
+            let zb = &z[o..o + m];
+            match l {
+                None => {
+                    for (&i, v) in idx.iter().zip(zb) {
+                        x[i] += v;
+                    }
+                }
+                Some(l) => {
+                    let mut y = faer::Mat::<f64>::from_fn(m, 1, |p, _| zb[p]);
+                    faer::linalg::triangular_solve::solve_upper_triangular_in_place(
+                        l.transpose(),
+                        y.as_mut(),
+                        faer::Par::Seq,
+                    );
+                    for (p, &i) in idx.iter().enumerate() {
+                        x[i] += y[(p, 0)];
+                    }
+                }
             }
             o += m;
         }
@@ -172,13 +176,18 @@ impl Preconditioner {
     fn gradient(&self, gx: &[f64]) -> Vec<f64> {
         let mut g = Vec::with_capacity(self.len());
         for (idx, l) in &self.blocks {
-            let mut y = faer::Mat::<f64>::from_fn(idx.len(), 1, |p, _| gx[idx[p]]);
-            faer::linalg::triangular_solve::solve_lower_triangular_in_place(
-                l.as_ref(),
-                y.as_mut(),
-                faer::Par::Seq,
-            );
-            g.extend((0..idx.len()).map(|p| y[(p, 0)]));
+            match l {
+                None => g.extend(idx.iter().map(|&i| gx[i])),
+                Some(l) => {
+                    let mut y = faer::Mat::<f64>::from_fn(idx.len(), 1, |p, _| gx[idx[p]]);
+                    faer::linalg::triangular_solve::solve_lower_triangular_in_place(
+                        l.as_ref(),
+                        y.as_mut(),
+                        faer::Par::Seq,
+                    );
+                    g.extend((0..idx.len()).map(|p| y[(p, 0)]));
+                }
+            }
         }
         g
     }
