@@ -154,6 +154,18 @@ struct TermScales {
     penetration: f64,
 }
 
+impl TermScales {
+    /// The input data term's factor for parameter `k` of a frame (`[orient | transl |
+    /// pose]`): translation or rotation.
+    fn input(&self, k: usize) -> f64 {
+        if (3..6).contains(&k) {
+            self.input_transl
+        } else {
+            self.input_pose
+        }
+    }
+}
+
 /// Cost and gradient at a point.
 #[derive(Debug, Clone)]
 pub struct Evaluation {
@@ -333,17 +345,17 @@ impl<'a> Objective<'a> {
                 let stride = corrs.len().div_ceil(PRECONDITIONER_POINTS).max(1);
                 let used = corrs.len().div_ceil(stride);
                 let g = 2.0 * sc.corr * corrs.len() as f64 / used.max(1) as f64;
-                let mut cache: std::collections::HashMap<usize, toch_mano::PointJacobian> =
-                    std::collections::HashMap::new();
+                // Vertex Jacobians, each computed once per frame.
+                let mut jacobians: Vec<Option<toch_mano::PointJacobian>> =
+                    vec![None; self.model.num_vertices()];
                 // Columns ∂h/∂[orient | transl | pose | β] of one point.
                 let mut cols = vec![DVec3::ZERO; fl + s];
-                for c in corrs.iter().step_by(stride) {
+                for pairs in self.stencils[t].iter().step_by(stride) {
                     cols.iter_mut().for_each(|col| *col = DVec3::ZERO);
                     cols[3..6].copy_from_slice(&[DVec3::X, DVec3::Y, DVec3::Z]);
-                    self.vertex_weights(c, |v, b| {
-                        let j = cache
-                            .entry(v)
-                            .or_insert_with(|| state.vertex_jacobian(self.model, v));
+                    for &(v, b) in pairs {
+                        let j = jacobians[v as usize]
+                            .get_or_insert_with(|| state.vertex_jacobian(self.model, v as usize));
                         for (col, g) in cols.iter_mut().zip(&j.global_orient) {
                             *col += *g * b;
                         }
@@ -353,7 +365,7 @@ impl<'a> Objective<'a> {
                         for (k, col) in j.betas.iter().enumerate() {
                             cols[fl + k] += *col * b;
                         }
-                    });
+                    }
                     add_outer(&mut frame, fl, &cols, g);
                     add_outer(&mut shape, s, &cols[fl..], g);
                 }
@@ -374,12 +386,7 @@ impl<'a> Objective<'a> {
                 }
                 if self.anchor.is_some() {
                     for k in 0..fl {
-                        let w = if (3..6).contains(&k) {
-                            sc.input_transl
-                        } else {
-                            sc.input_pose
-                        };
-                        frame[k * fl + k] += 2.0 * w;
+                        frame[k * fl + k] += 2.0 * sc.input(k);
                     }
                 }
                 (frame, shape)
@@ -558,11 +565,7 @@ impl<'a> Objective<'a> {
             for t in 0..nt {
                 let o = s + t * fl;
                 for k in 0..fl {
-                    let w = if (3..6).contains(&k) {
-                        sc.input_transl
-                    } else {
-                        sc.input_pose
-                    };
+                    let w = sc.input(k);
                     let r = x[o + k] - x0[o + k];
                     cost_input += w * r * r;
                     grad[o + k] += 2.0 * w * r;
