@@ -102,10 +102,7 @@ pub fn run(args: &Args) -> Result<()> {
     // The object matters to the fit only through the penetration term.
     let grid = if args.penetration_weight > 0.0 {
         let (_, mesh) = crate::common::load_object(&args.object)?;
-        Some(
-            toch_geom::SdfGrid::new(&mesh, 0.002, 0.01)
-                .with_context(|| args.object.display().to_string())?,
-        )
+        Some(toch_fit::penetration_grid(&mesh).with_context(|| args.object.display().to_string())?)
     } else {
         None
     };

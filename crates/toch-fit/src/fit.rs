@@ -275,9 +275,15 @@ pub fn fit_sequence(
     fit_sequence_with_object(model, field, init, config, None)
 }
 
+/// The object's signed distance as the penetration term uses it: nodes every 2 mm (the
+/// term penalises depths of a few millimetres) over its bounding box plus 1 cm.
+pub fn penetration_grid(object: &toch_geom::Mesh) -> toch_geom::Result<SdfGrid> {
+    SdfGrid::new(object, 0.002, 0.01)
+}
+
 /// [`fit_sequence`] with the object, for the penetration term
 /// ([`FitWeights::penetration`]): `object` is its signed distance in the object's own
-/// frame (the field's, before any mirroring), e.g. `SdfGrid::new(&mesh, 0.002, 0.01)`.
+/// frame (the field's, before any mirroring), e.g. [`penetration_grid`] of its mesh.
 /// Without the term's weight the object is not used.
 pub fn fit_sequence_with_object(
     model: &HandModel,

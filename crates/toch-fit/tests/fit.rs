@@ -71,7 +71,7 @@ fn objective_gradient_matches_finite_differences() {
 fn penetration_gradient_and_effect() {
     let model = HandModel::builtin(Side::Right).unwrap();
     let (apple, mut seq) = ground_truth(&model, 4);
-    let grid = toch_geom::SdfGrid::new(&apple, 0.002, 0.01).unwrap();
+    let grid = toch_fit::penetration_grid(&apple).unwrap();
     let pts = ObjectPoints::sample(&apple, 600, 0).unwrap();
     let fc = FieldComputer::new(&apple, &pts, &model, FieldConfig::default()).unwrap();
     let field = fc

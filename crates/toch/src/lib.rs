@@ -231,11 +231,7 @@ fn pipeline(
     let t2 = Instant::now();
     // The penetration term (off by default) needs the object the hand is fitted to.
     let grid = if options.fit.weights.penetration > 0.0 {
-        Some(toch_geom::SdfGrid::new(
-            target.unwrap_or(source),
-            0.002,
-            0.01,
-        )?)
+        Some(toch_fit::penetration_grid(target.unwrap_or(source))?)
     } else {
         None
     };

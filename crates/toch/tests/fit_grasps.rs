@@ -20,7 +20,7 @@ use toch_data::motion::{MotionConfig, synthesize_sequence};
 use toch_data::perturb::{PerturbConfig, Protocol, perturb};
 use toch_field::{FieldComputer, FieldConfig, ObjectPoints};
 use toch_fit::{FitConfig, Solver, fit_sequence_with_object};
-use toch_geom::{Mesh, SdfGrid, clean, read_mesh};
+use toch_geom::{Mesh, clean, read_mesh};
 use toch_mano::{HandModel, Side};
 
 fn mesh(name: &str) -> Mesh {
@@ -76,7 +76,7 @@ fn contact_frames(config: &FitConfig, objects: &[(&str, u64)]) -> Vec<FrameScore
             .compute(&gt.hand_vertices_object_frame(&model).unwrap())
             .unwrap();
         let start = perturb(&gt, &model, &PerturbConfig::protocol(Protocol::B, None), 9).unwrap();
-        let grid = SdfGrid::new(&object, 0.002, 0.01).unwrap();
+        let grid = toch_fit::penetration_grid(&object).unwrap();
         let (fitted, _) =
             fit_sequence_with_object(&model, &field, &start, config, Some(&grid)).unwrap();
         let gt_v = gt.hand_vertices_world(&model).unwrap();
