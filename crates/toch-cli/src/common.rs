@@ -1,4 +1,4 @@
-//! Helpers shared by subcommands: object loading and progress bars.
+//! Helpers shared by subcommands: object loading, progress bars, argument checks.
 
 use std::path::{Path, PathBuf};
 
@@ -93,4 +93,15 @@ pub fn npz_files(dir: &Path) -> Result<Vec<PathBuf>> {
     }
     v.sort();
     Ok(v)
+}
+
+/// Fails, naming the flag, unless each `(flag, value)` is a finite number ≥ 0 (weights
+/// and tolerances: a negative weight would reward what its term penalises).
+pub fn require_non_negative(values: &[(&str, f64)]) -> Result<()> {
+    for (flag, v) in values {
+        if !(*v >= 0.0 && v.is_finite()) {
+            bail!("{flag} must be a finite number ≥ 0");
+        }
+    }
+    Ok(())
 }

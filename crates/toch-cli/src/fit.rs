@@ -46,12 +46,10 @@ pub fn run(args: &Args) -> Result<()> {
     if !args.object.exists() {
         bail!("{}: no such object mesh", args.object.display());
     }
-    if !(args.tolerance_mm >= 0.0 && args.tolerance_mm.is_finite()) {
-        bail!("--tolerance-mm must be a finite number ≥ 0");
-    }
-    if !(args.penetration_weight >= 0.0 && args.penetration_weight.is_finite()) {
-        bail!("--penetration-weight must be a finite number ≥ 0");
-    }
+    crate::common::require_non_negative(&[
+        ("--tolerance-mm", args.tolerance_mm),
+        ("--penetration-weight", args.penetration_weight),
+    ])?;
     let field = TochField::read(&args.field)?;
     let side = if field.mirrored {
         Side::Left

@@ -145,15 +145,11 @@ fn blame(e: TochError, object: String, seq: &Path) -> anyhow::Error {
 }
 
 pub fn run(args: &Args) -> Result<()> {
-    for (flag, w) in [
+    crate::common::require_non_negative(&[
         ("--input-transl-weight", args.input_transl_weight),
         ("--input-pose-weight", args.input_pose_weight),
         ("--penetration-weight", args.penetration_weight),
-    ] {
-        if !(w >= 0.0 && w.is_finite()) {
-            anyhow::bail!("{flag} must be a finite number ≥ 0");
-        }
-    }
+    ])?;
     let seq = Sequence::read(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
     let (_, object) = load_object(&args.object)?;
