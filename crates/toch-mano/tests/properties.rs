@@ -117,41 +117,39 @@ fn check_gradient(model: &HandModel, p: &HandParams, rng: &mut ChaCha8Rng, label
             g[k]
         );
     }
-    // Per-vertex Jacobian columns against the same finite differences.
-    for i in [0, model.num_vertices() / 2, model.num_vertices() - 1] {
-        let jac = state.vertex_jacobian(model, i);
+    // Per-point Jacobian columns (translation: the identity) against the same finite
+    // differences of the point `pick` takes from the forward pass.
+    let check_point = |what: &str,
+                       jac: toch_mano::PointJacobian,
+                       pick: &dyn Fn(&toch_mano::HandOutput) -> DVec3| {
         let mut cols: Vec<DVec3> = jac.global_orient.to_vec();
         cols.extend([DVec3::X, DVec3::Y, DVec3::Z]);
         cols.extend(&jac.pose);
         cols.extend(&jac.betas);
         for k in 0..x.len() {
-            let v = |d: f64| model.forward(&at(k, d)).unwrap().vertices[i];
+            let v = |d: f64| pick(&model.forward(&at(k, d)).unwrap());
             let fd = ((v(h) - v(-h)) * 8.0 - (v(2.0 * h) - v(-2.0 * h))) / (12.0 * h);
             let err = (fd - cols[k]).length() / fd.length().max(cols[k].length()).max(1e-3);
             assert!(
                 err < 1e-6,
-                "{label}: vertex {i} param {k}: {:?} vs FD {fd:?}",
+                "{label}: {what} param {k}: {:?} vs FD {fd:?}",
                 cols[k]
             );
         }
+    };
+    for i in [0, model.num_vertices() / 2, model.num_vertices() - 1] {
+        check_point(
+            &format!("vertex {i}"),
+            state.vertex_jacobian(model, i),
+            &|o| o.vertices[i],
+        );
     }
-    // Joint Jacobian columns (translation excluded: the identity).
     for j in 0..model.num_joints() {
-        let jac = state.joint_jacobian(model, j);
-        let mut cols: Vec<DVec3> = jac.global_orient.to_vec();
-        cols.extend([DVec3::X, DVec3::Y, DVec3::Z]);
-        cols.extend(&jac.pose);
-        cols.extend(&jac.betas);
-        for k in 0..x.len() {
-            let c = |d: f64| model.forward(&at(k, d)).unwrap().joints[j];
-            let fd = ((c(h) - c(-h)) * 8.0 - (c(2.0 * h) - c(-2.0 * h))) / (12.0 * h);
-            let err = (fd - cols[k]).length() / fd.length().max(cols[k].length()).max(1e-3);
-            assert!(
-                err < 1e-6,
-                "{label}: joint {j} param {k}: {:?} vs FD {fd:?}",
-                cols[k]
-            );
-        }
+        check_point(
+            &format!("joint {j}"),
+            state.joint_jacobian(model, j),
+            &|o| o.joints[j],
+        );
     }
     // A subset pass poses those vertices and the joints as the full pass does, and its
     // Jᵀr over residuals on the subset is the full pass's.
