@@ -11,9 +11,8 @@ mod common;
 
 use std::hint::black_box;
 
-use common::{ground_truth, perturbed};
+use common::{field_of, ground_truth, perturbed};
 use criterion::{Criterion, criterion_group, criterion_main};
-use toch_field::{FieldComputer, FieldConfig, ObjectPoints};
 use toch_fit::{FitConfig, FitWeights, fit_sequence};
 use toch_mano::{HandModel, Side};
 
@@ -22,11 +21,7 @@ const FRAMES: usize = 30;
 fn bench(c: &mut Criterion) {
     let model = HandModel::builtin(Side::Right).unwrap();
     let (apple, gt) = ground_truth(&model, FRAMES);
-    let pts = ObjectPoints::sample(&apple, 2000, 0).unwrap();
-    let field = FieldComputer::new(&apple, &pts, &model, FieldConfig::default())
-        .unwrap()
-        .compute(&gt.hand_vertices_object_frame(&model).unwrap())
-        .unwrap();
+    let field = field_of(&apple, &gt, &model, 2000);
     let noisy = perturbed(&gt, 7);
     let gt_v = gt.hand_vertices_world(&model).unwrap();
     let one = rayon::ThreadPoolBuilder::new()

@@ -4,7 +4,7 @@
 #[path = "../benches/common/mod.rs"]
 mod common;
 
-use common::{ground_truth, perturbed};
+use common::{field_of, ground_truth, perturbed, push_toward};
 use glam::DVec3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -16,11 +16,7 @@ use toch_mano::{HandModel, Side};
 fn objective_gradient_matches_finite_differences() {
     let model = HandModel::builtin(Side::Right).unwrap();
     let (apple, seq) = ground_truth(&model, 4);
-    let pts = ObjectPoints::sample(&apple, 600, 0).unwrap();
-    let fc = FieldComputer::new(&apple, &pts, &model, FieldConfig::default()).unwrap();
-    let field = fc
-        .compute(&seq.hand_vertices_object_frame(&model).unwrap())
-        .unwrap();
+    let field = field_of(&apple, &seq, &model, 600);
     let template = CanonicalTemplate::new(&model).unwrap();
     let corrs = correspondences(&field, &template);
     assert!(corrs.iter().all(|c| c.len() > 30));
@@ -72,19 +68,11 @@ fn penetration_gradient_and_effect() {
     let model = HandModel::builtin(Side::Right).unwrap();
     let (apple, mut seq) = ground_truth(&model, 4);
     let grid = toch_fit::penetration_grid(&apple).unwrap();
-    let pts = ObjectPoints::sample(&apple, 600, 0).unwrap();
-    let fc = FieldComputer::new(&apple, &pts, &model, FieldConfig::default()).unwrap();
-    let field = fc
-        .compute(&seq.hand_vertices_object_frame(&model).unwrap())
-        .unwrap();
+    let field = field_of(&apple, &seq, &model, 600);
     let template = CanonicalTemplate::new(&model).unwrap();
     let corrs = correspondences(&field, &template);
     // Push the hand toward the apple's centre.
-    let centre = apple.vertices().iter().map(|v| v.as_dvec3()).sum::<DVec3>()
-        / apple.vertices().len() as f64;
-    let verts0 = seq.hand_vertices_world(&model).unwrap();
-    let hand_c = verts0[0].iter().sum::<DVec3>() / verts0[0].len() as f64;
-    let push = (centre - hand_c).normalize() * 0.008;
+    let push = push_toward(&apple, &seq, &model, 0.008);
     seq.hand_transl.iter_mut().for_each(|t| *t += push);
     let depth = |s: &toch_field::Sequence| -> f64 {
         let v = s.hand_vertices_world(&model).unwrap();
@@ -171,11 +159,7 @@ fn recovers_ground_truth_from_its_own_field() {
     let model = HandModel::builtin(Side::Right).unwrap();
     let t = 8;
     let (apple, gt) = ground_truth(&model, t);
-    let pts = ObjectPoints::sample(&apple, 2000, 0).unwrap();
-    let fc = FieldComputer::new(&apple, &pts, &model, FieldConfig::default()).unwrap();
-    let field = fc
-        .compute(&gt.hand_vertices_object_frame(&model).unwrap())
-        .unwrap();
+    let field = field_of(&apple, &gt, &model, 2000);
     let template = CanonicalTemplate::new(&model).unwrap();
     let corrs = correspondences(&field, &template);
     let noisy = perturbed(&gt, 7);
@@ -279,16 +263,10 @@ fn left_hands_fit_as_the_mirror_of_right_hands() {
     };
     // A start pushed 8 mm into the apple, so the penetration term matters.
     let mut start_r = perturbed(&gt, 3);
-    let centre = apple.vertices().iter().map(|v| v.as_dvec3()).sum::<DVec3>()
-        / apple.vertices().len() as f64;
-    let v0 = gt.hand_vertices_world(&right).unwrap();
-    let push = (centre - v0[0].iter().sum::<DVec3>() / v0[0].len() as f64).normalize() * 0.008;
+    let push = push_toward(&apple, &gt, &right, 0.008);
     start_r.hand_transl.iter_mut().for_each(|t| *t += push);
     let (gt_l, start_l) = (mirror_seq(&gt), mirror_seq(&start_r));
-    let field_r = FieldComputer::new(&apple, &pts, &right, FieldConfig::default())
-        .unwrap()
-        .compute(&gt.hand_vertices_object_frame(&right).unwrap())
-        .unwrap();
+    let field_r = field_of(&apple, &gt, &right, 600);
     let field_l = FieldComputer::new(&mirror_mesh, &pts.mirrored(), &left, FieldConfig::default())
         .unwrap()
         .compute(&gt_l.hand_vertices_object_frame(&left).unwrap())

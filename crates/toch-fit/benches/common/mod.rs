@@ -1,5 +1,5 @@
 //! Shared by the fitting tests and benchmark: a ground-truth interaction on a fixture
-//! and its noisy start.
+//! and its noisy start, its field, and a push into the object.
 
 use std::path::Path;
 
@@ -103,4 +103,30 @@ pub fn perturbed(gt: &Sequence, seed: u64) -> Sequence {
         }
     }
     noisy
+}
+
+/// The ground-truth TOCH field of `seq` on `points` object points of `mesh` (seed 0).
+pub fn field_of(
+    mesh: &Mesh,
+    seq: &Sequence,
+    model: &HandModel,
+    points: usize,
+) -> toch_field::TochField {
+    let pts = toch_field::ObjectPoints::sample(mesh, points, 0).unwrap();
+    toch_field::FieldComputer::new(mesh, &pts, model, toch_field::FieldConfig::default())
+        .unwrap()
+        .compute(&seq.hand_vertices_object_frame(model).unwrap())
+        .unwrap()
+}
+
+/// A translation of `depth` metres from the hand of `seq`'s first frame (its vertex
+/// centroid) toward the centroid of `mesh`'s vertices: added to the hand's translation,
+/// it pushes the hand into the object.
+#[allow(dead_code)] // the tests use it, the benchmark does not
+pub fn push_toward(mesh: &Mesh, seq: &Sequence, model: &HandModel, depth: f64) -> DVec3 {
+    let centre =
+        mesh.vertices().iter().map(|v| v.as_dvec3()).sum::<DVec3>() / mesh.vertices().len() as f64;
+    let v0 = seq.hand_vertices_world(model).unwrap();
+    let hand = v0[0].iter().sum::<DVec3>() / v0[0].len() as f64;
+    (centre - hand).normalize() * depth
 }
