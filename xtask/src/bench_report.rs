@@ -13,7 +13,8 @@ use toch_data::grasp::GraspObject;
 use toch_data::motion::{MotionConfig, sequence_seed, synthesize_sequence};
 use toch_data::perturb::{PerturbConfig, Protocol, perturb};
 use toch_eval::{EvalConfig, EvalObject, PreparedTruth, Summary};
-use toch_geom::{clean, read_mesh};
+use toch_field::Sequence;
+use toch_geom::{Mesh, clean, read_mesh};
 use toch_mano::{HandModel, Side};
 
 const BEGIN: &str = "<!-- bench-report:begin -->";
@@ -52,6 +53,60 @@ impl Acc {
     }
 }
 
+/// An object of a split, cleaned, ready for grasp synthesis.
+pub struct SplitObject {
+    /// Its name in `fixtures/objects/`.
+    pub name: String,
+    /// The cleaned mesh.
+    pub mesh: Mesh,
+    index: usize,
+    grasp: GraspObject,
+}
+
+/// The objects `names` of `fixtures/objects/`, in order.
+pub fn split_objects(names: &[String]) -> Result<Vec<SplitObject>> {
+    names
+        .iter()
+        .enumerate()
+        .map(|(index, name)| {
+            let path = Path::new("fixtures/objects").join(format!("{name}.ply"));
+            let (mesh, _) =
+                clean(&read_mesh(&path)?).with_context(|| format!("{}", path.display()))?;
+            let grasp = GraspObject::new(name, mesh.clone(), 0)?;
+            Ok(SplitObject {
+                name: name.clone(),
+                mesh,
+                index,
+                grasp,
+            })
+        })
+        .collect()
+}
+
+impl SplitObject {
+    /// Up to `per_object` synthetic ground-truth sequences of 90–150 frames, seeded by the
+    /// object's place in its split and the sequence number `k`: `(k, seed, sequence)`.
+    pub fn sequences(
+        &self,
+        model: &HandModel,
+        per_object: usize,
+    ) -> Result<Vec<(usize, u64, Sequence)>> {
+        let mut out = Vec::new();
+        for k in 0..per_object {
+            let seed = sequence_seed(20221023, self.index, k);
+            let config = MotionConfig {
+                frames: (90, 150),
+                ..MotionConfig::default()
+            };
+            match synthesize_sequence(&self.grasp, model, &config, seed)? {
+                Some(s) => out.push((k, seed, s.sequence)),
+                None => eprintln!("{}: no grasp for seed {seed}; skipped", self.name),
+            }
+        }
+        Ok(out)
+    }
+}
+
 pub fn run(per_object: usize) -> Result<()> {
     if per_object == 0 {
         bail!("--sequences must be at least 1");
@@ -77,22 +132,10 @@ pub fn run(per_object: usize) -> Result<()> {
     let mut table = vec![vec![Acc::default(); methods.len()]; protocols.len()];
     let mut gt_acc = Acc::default();
     let mut frames = 0usize;
-    for (oi, name) in split.test.iter().enumerate() {
-        let path = Path::new("fixtures/objects").join(format!("{name}.ply"));
-        let (mesh, _) = clean(&read_mesh(&path)?).with_context(|| format!("{}", path.display()))?;
-        let gobj = GraspObject::new(name, mesh.clone(), 0)?;
-        let eobj = EvalObject::new(&mesh, &ecfg)?;
-        for k in 0..per_object {
-            let seed = sequence_seed(20221023, oi, k);
-            let config = MotionConfig {
-                frames: (90, 150),
-                ..MotionConfig::default()
-            };
-            let Some(s) = synthesize_sequence(&gobj, &model, &config, seed)? else {
-                eprintln!("{name}: no grasp for seed {seed}; skipped");
-                continue;
-            };
-            let gt = s.sequence;
+    for object in split_objects(&split.test)? {
+        let SplitObject { name, mesh, .. } = &object;
+        let eobj = EvalObject::new(mesh, &ecfg)?;
+        for (k, seed, gt) in object.sequences(&model, per_object)? {
             frames += gt.len();
             let truth = PreparedTruth::new(&eobj, &gt, &model, &ecfg)?;
             gt_acc.add(&truth.score(&gt)?.all);
@@ -106,7 +149,7 @@ pub fn run(per_object: usize) -> Result<()> {
                 )?;
                 let c = toch::compare_with_baselines(
                     &noisy,
-                    &mesh,
+                    mesh,
                     &model,
                     &ck,
                     &RefineOptions::default(),

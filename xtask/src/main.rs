@@ -5,6 +5,7 @@
 //! - `check-layers`: fails on any dependency edge between workspace crates that
 //!   `docs/ARCHITECTURE.md`'s graph does not allow.
 //! - `bench-report`: the Table 1 protocol on the synthetic test split → docs/BENCHMARKS.md.
+//! - `net-eval`: how well a checkpoint denoises fields (stitching rules, thresholds).
 //! - `preprocess-grab`: the GRAB importer (TOCH preprocessing) for users who have GRAB.
 //! - `golden`: runs only the golden tests (tests against values computed by independent
 //!   implementations, committed under `fixtures/golden/`).
@@ -16,6 +17,7 @@ mod fuzz;
 mod grab;
 mod hand;
 mod layers;
+mod net_eval;
 mod ycb;
 
 use std::path::{Path, PathBuf};
@@ -74,6 +76,20 @@ enum Cmd {
         #[arg(long, default_value_t = 1)]
         sequences: usize,
     },
+    /// Score a checkpoint's denoised fields against ground-truth fields on synthetic
+    /// sequences of the validation (or test) objects, for each stitching rule and
+    /// threshold, next to the noisy input's own field.
+    NetEval {
+        /// Checkpoint (without extension; default: the shipped one).
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// `val` or `test`.
+        #[arg(long, default_value = "val")]
+        split: String,
+        /// Sequences per object.
+        #[arg(long, default_value_t = 4)]
+        sequences: usize,
+    },
     /// Write seed corpora from the fixtures and run the cargo-fuzz targets in `fuzz/`
     /// (needs a nightly toolchain and `cargo install cargo-fuzz`; docs/FUZZING.md).
     Fuzz {
@@ -126,6 +142,11 @@ fn main() -> Result<()> {
         Cmd::ImportHand { from, out } => hand::import(&from, &out),
         Cmd::PreprocessGrab { .. } => unreachable!("handled above"),
         Cmd::BenchReport { sequences } => bench_report::run(sequences),
+        Cmd::NetEval {
+            checkpoint,
+            split,
+            sequences,
+        } => net_eval::run(checkpoint.as_deref(), &split, sequences),
         Cmd::Fuzz {
             targets,
             seconds,

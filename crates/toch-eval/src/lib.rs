@@ -8,7 +8,14 @@
 //! contact frames and approach frames (ground-truth hand near the object but not touching
 //! it: TOCH's claim is that it does not snap those onto the object).
 //!
+//! [`FieldAgreement`] scores a denoised TOCH field against the ground-truth field
+//! (correspondence precision, recall and IoU; distance and template-point errors).
+//!
 //! What it is not: no refinement, no I/O beyond what callers pass in.
+
+mod field;
+
+pub use field::FieldAgreement;
 
 use glam::{DMat3, DVec3, Vec3};
 use rayon::prelude::*;

@@ -26,8 +26,12 @@ fn row_stats(row: &[f32]) -> (f32, f32) {
     (mean, 1.0 / (var + EPS).sqrt())
 }
 
-/// `(x − mean) / sqrt(var_unbiased + 1e−5)` over the last dimension.
-struct ChannelNorm;
+/// `(x − mean) / sqrt(var_unbiased + 1e−5)` over the last dimension, followed by a ReLU
+/// when `relu` (every PointNet block of the model is followed by one; fusing it saves
+/// the four tensor passes of a composed ReLU backward).
+struct ChannelNorm {
+    relu: bool,
+}
 
 impl CustomOp1 for ChannelNorm {
     fn name(&self) -> &'static str {
@@ -46,15 +50,66 @@ impl CustomOp1 for ChannelNorm {
                     for (ov, xv) in orow.iter_mut().zip(xrow) {
                         *ov = (xv - mean) * inv;
                     }
+                    if self.relu {
+                        relu_in_place(orow);
+                    }
                 }
             });
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(
-            arg.apply_op2_no_bwd(&grad.contiguous()?, &ChannelNormGrad)?,
-        ))
+    fn bwd(&self, arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let g = relu_masked(self.relu, res, grad)?;
+        Ok(Some(arg.apply_op2_no_bwd(&g, &ChannelNormGrad)?))
+    }
+}
+
+fn relu_in_place(x: &mut [f32]) {
+    for v in x {
+        *v = v.max(0.0);
+    }
+}
+
+/// The gradient through a ReLU whose output is `res`: `grad` where `res > 0`, else 0
+/// (PyTorch's convention at 0). Without `relu`, `grad` itself.
+fn relu_masked(relu: bool, res: &Tensor, grad: &Tensor) -> Result<Tensor> {
+    let grad = grad.contiguous()?;
+    if relu {
+        res.contiguous()?.apply_op2_no_bwd(&grad, &ReluMask)
+    } else {
+        Ok(grad)
+    }
+}
+
+/// `g · [y > 0]` for a ReLU output `y` and its output gradient `g`, in one pass.
+struct ReluMask;
+
+impl CustomOp2 for ReluMask {
+    fn name(&self) -> &'static str {
+        "toch-relu-mask"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let y = f32_slice(s1, l1)?;
+        let g = f32_slice(s2, l2)?;
+        if y.len() != g.len() {
+            bail!("relu mask: {} outputs, {} gradients", y.len(), g.len());
+        }
+        let mut out = vec![0f32; y.len()];
+        out.par_chunks_mut(1 << 14)
+            .zip(y.par_chunks(1 << 14).zip(g.par_chunks(1 << 14)))
+            .for_each(|(o, (yc, gc))| {
+                for ((ov, yv), gv) in o.iter_mut().zip(yc).zip(gc) {
+                    *ov = if *yv > 0.0 { *gv } else { 0.0 };
+                }
+            });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 }
 
@@ -169,8 +224,11 @@ impl CustomOp2 for MaxOverPointsGrad {
     }
 }
 
-/// `x + v` with `x` `(F, N, C)` and `v` `(F, C)` broadcast over N (a bias when F = 1).
-struct AddOverPoints;
+/// `x + v` with `x` `(F, N, C)` and `v` `(F, C)` broadcast over N (a bias when F = 1),
+/// followed by a ReLU when `relu`.
+struct AddOverPoints {
+    relu: bool,
+}
 
 impl CustomOp2 for AddOverPoints {
     fn name(&self) -> &'static str {
@@ -201,6 +259,9 @@ impl CustomOp2 for AddOverPoints {
                 for (a, b) in row.iter_mut().zip(&v[fi * c..fi * c + c]) {
                     *a += b;
                 }
+                if self.relu {
+                    relu_in_place(row);
+                }
             }
         });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
@@ -210,10 +271,10 @@ impl CustomOp2 for AddOverPoints {
         &self,
         _x: &Tensor,
         v: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let g = grad.contiguous()?;
+        let g = relu_masked(self.relu, res, grad)?;
         let gv = g.apply_op1_no_bwd(&SumOverPoints)?.reshape(v.shape())?;
         Ok((Some(g), Some(gv)))
     }
@@ -262,31 +323,44 @@ impl CustomOp1 for SumOverPoints {
 
 /// `x + v` broadcast over the points: `x` `(F, N, C)`, `v` `(F, C)`.
 pub fn add_over_points(x: &Tensor, v: &Tensor) -> Result<Tensor> {
+    add_over_points_with(x, v, false)
+}
+
+/// `ReLU(x + v)`, broadcast as in [`add_over_points`].
+pub fn add_over_points_relu(x: &Tensor, v: &Tensor) -> Result<Tensor> {
+    add_over_points_with(x, v, true)
+}
+
+fn add_over_points_with(x: &Tensor, v: &Tensor, relu: bool) -> Result<Tensor> {
     if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
-        x.contiguous()?.apply_op2(&v.contiguous()?, AddOverPoints)
+        x.contiguous()?
+            .apply_op2(&v.contiguous()?, AddOverPoints { relu })
     } else {
-        x.broadcast_add(&v.unsqueeze(1)?)
+        let y = x.broadcast_add(&v.unsqueeze(1)?)?;
+        if relu { y.relu() } else { Ok(y) }
     }
 }
 
-/// `x + bias` over the last dimension of any tensor.
-pub fn add_bias(x: &Tensor, bias: &Tensor) -> Result<Tensor> {
+/// `x + bias` over the last dimension of any tensor, followed by a ReLU when `relu`.
+pub fn add_bias(x: &Tensor, bias: &Tensor, relu: bool) -> Result<Tensor> {
     let dims = x.dims().to_vec();
     let c = *dims.last().unwrap_or(&1);
     let rows = x.elem_count() / c.max(1);
-    add_over_points(&x.reshape((1, rows, c))?, &bias.reshape((1, c))?)?.reshape(dims)
+    add_over_points_with(&x.reshape((1, rows, c))?, &bias.reshape((1, c))?, relu)?.reshape(dims)
 }
 
-/// TOCH's LayerNorm over the last dimension (fused on the CPU; composed ops elsewhere).
-pub fn channel_norm(x: &Tensor) -> Result<Tensor> {
+/// TOCH's LayerNorm over the last dimension, followed by a ReLU when `relu` (fused on the
+/// CPU; composed ops elsewhere).
+pub fn channel_norm(x: &Tensor, relu: bool) -> Result<Tensor> {
     if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
-        x.contiguous()?.apply_op1(ChannelNorm)
+        x.contiguous()?.apply_op1(ChannelNorm { relu })
     } else {
         let c = x.dim(candle_core::D::Minus1)?;
         let mean = x.mean_keepdim(candle_core::D::Minus1)?;
         let centred = x.broadcast_sub(&mean)?;
         let var = (centred.sqr()?.sum_keepdim(candle_core::D::Minus1)? / (c.max(2) - 1) as f64)?;
-        centred.broadcast_div(&(var + 1e-5)?.sqrt()?)
+        let y = centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
+        if relu { y.relu() } else { Ok(y) }
     }
 }
 
@@ -304,13 +378,52 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
-    /// Fused kernels equal the composed tensor ops, values and gradients.
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    /// The gradients of `Σ w ⊙ f(inputs)` for the fused and the composed `f` agree.
+    fn assert_same_gradients(
+        fused: &Tensor,
+        composed: &Tensor,
+        w: &Tensor,
+        wrt: &[&Var],
+        tol: f32,
+    ) {
+        let ga = (fused * w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gb = (composed * w)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for v in wrt {
+            let d = max_abs_diff(
+                ga.get(v.as_tensor()).unwrap(),
+                gb.get(v.as_tensor()).unwrap(),
+            );
+            assert!(d < tol, "gradient differs by {d}");
+        }
+    }
+
+    /// Fused kernels equal the composed tensor ops, values and gradients, with and
+    /// without the fused ReLU.
     #[test]
     fn fused_ops_match_composed_ops() {
         let dev = Device::Cpu;
         let x = Var::from_tensor(&Tensor::randn(0f32, 1f32, (3, 7, 5), &dev).unwrap()).unwrap();
         let w = Tensor::randn(0f32, 1f32, (3, 7, 5), &dev).unwrap();
-        let composed = |x: &Tensor| {
+        let v = Var::from_tensor(&Tensor::randn(0f32, 1f32, (3, 5), &dev).unwrap()).unwrap();
+        let norm = |x: &Tensor| {
             let c = 5.0;
             let mean = x.mean_keepdim(2).unwrap();
             let cen = x.broadcast_sub(&mean).unwrap();
@@ -318,62 +431,29 @@ mod tests {
             cen.broadcast_div(&(var + 1e-5).unwrap().sqrt().unwrap())
                 .unwrap()
         };
-        let a = channel_norm(x.as_tensor()).unwrap();
-        let b = composed(x.as_tensor());
-        let diff = (a.clone() - b.clone())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(diff < 1e-5, "{diff}");
-        let ga = (a * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        let gb = (b * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        let d = (ga.get(x.as_tensor()).unwrap() - gb.get(x.as_tensor()).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(d < 1e-4, "{d}");
+        for relu in [false, true] {
+            let act = |t: Tensor| if relu { t.relu().unwrap() } else { t };
+            let a = channel_norm(x.as_tensor(), relu).unwrap();
+            let b = act(norm(x.as_tensor()));
+            assert!(max_abs_diff(&a, &b) < 1e-5);
+            assert_same_gradients(&a, &b, &w, &[&x], 1e-4);
+
+            let a = add_over_points_with(x.as_tensor(), v.as_tensor(), relu).unwrap();
+            let b = act(x
+                .as_tensor()
+                .broadcast_add(&v.as_tensor().unsqueeze(1).unwrap())
+                .unwrap());
+            assert_eq!(a.to_vec3::<f32>().unwrap(), b.to_vec3::<f32>().unwrap());
+            assert_same_gradients(&a, &b, &w, &[&x, &v], 1e-5);
+        }
+        // The ReLU really is applied (a test of the ReLU path that cannot pass vacuously).
+        let r = channel_norm(x.as_tensor(), true).unwrap();
+        assert!(r.min_all().unwrap().to_scalar::<f32>().unwrap() == 0.0);
+
         let m = max_over_points(x.as_tensor()).unwrap();
         let m2 = x.as_tensor().max(1).unwrap();
         assert_eq!(m.to_vec2::<f32>().unwrap(), m2.to_vec2::<f32>().unwrap());
         let w2 = Tensor::randn(0f32, 1f32, (3, 5), &dev).unwrap();
-        let ga = (m * &w2).unwrap().sum_all().unwrap().backward().unwrap();
-        let gb = (m2 * &w2).unwrap().sum_all().unwrap().backward().unwrap();
-        let d = (ga.get(x.as_tensor()).unwrap() - gb.get(x.as_tensor()).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(d < 1e-6, "{d}");
-        let v = Var::from_tensor(&Tensor::randn(0f32, 1f32, (3, 5), &dev).unwrap()).unwrap();
-        let a = add_over_points(x.as_tensor(), v.as_tensor()).unwrap();
-        let b = x
-            .as_tensor()
-            .broadcast_add(&v.as_tensor().unsqueeze(1).unwrap())
-            .unwrap();
-        assert_eq!(a.to_vec3::<f32>().unwrap(), b.to_vec3::<f32>().unwrap());
-        let ga = (a * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        let gb = (b * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        for t in [x.as_tensor(), v.as_tensor()] {
-            let d = (ga.get(t).unwrap() - gb.get(t).unwrap())
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
-            assert!(d < 1e-5, "{d}");
-        }
+        assert_same_gradients(&m, &m2, &w2, &[&x], 1e-6);
     }
 }

@@ -24,36 +24,56 @@ impl PointLinear {
 
     /// Applies the map to the last dimension of any tensor.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_with(x, Some(false))
+    }
+
+    /// `ReLU(W x + b)`, the ReLU fused with the bias.
+    pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_with(x, Some(true))
+    }
+
+    /// `W x` alone when `bias` is `None`; else `W x + b`, with a ReLU when `Some(true)`.
+    fn forward_with(&self, x: &Tensor, bias: Option<bool>) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let c = dims[dims.len() - 1];
         let rows = x.elem_count() / c.max(1);
         let w = self.inner.weight();
         let mut y = x.reshape((rows, c))?.matmul(&w.t()?)?;
-        if let Some(b) = self.inner.bias() {
-            y = crate::fused::add_bias(&y, b)?;
+        match (self.inner.bias(), bias) {
+            (Some(b), Some(relu)) => y = crate::fused::add_bias(&y, b, relu)?,
+            (None, Some(true)) => y = y.relu()?,
+            _ => {}
         }
         let mut out = dims;
         let last = out.len() - 1;
         out[last] = y.dim(1)?;
         y.reshape(out)
     }
+
+    fn bias(&self) -> Option<&Tensor> {
+        self.inner.bias()
+    }
 }
 
 /// TOCH's LayerNorm: per element, across channels (the last dimension),
 /// `(x − mean) / sqrt(var + 1e−5)` with the *unbiased* variance and no affine parameters.
 pub fn channel_layer_norm(x: &Tensor) -> Result<Tensor> {
-    crate::fused::channel_norm(x)
+    crate::fused::channel_norm(x, false)
 }
 
 /// `STPointNetBlock(in, [a, a, a], global)`: a per-frame PointNet.
 ///
 /// `l = ReLU(W0 x)`, `m = ReLU(W1 l)`, `g = max_N(W2 m)`. Global blocks return `LN(g)`
 /// (one vector per frame); the others return `LN(h + W3 h)` with `h = [g broadcast, l]`.
+/// The official model follows every block with a ReLU; here it is part of the block
+/// (fused with the LayerNorm), so `forward` returns `ReLU(LN(…))`.
 ///
 /// Concatenations along channels are never materialised (they dominate the time on a
 /// CPU): `W3 h + h = l (W3_l + E_l)ᵀ + broadcast(g (W3_g + E_g)ᵀ) + b3`, with `E` the
 /// identity embeddings of the two halves, and inputs given in parts (per-frame features
 /// broadcast over the points, per-point features) go through column blocks of `W0`.
+/// `W2`'s bias is added after the max (`max_N(W2 m + b) = max_N(W2 m) + b`), on one
+/// vector per frame instead of every point.
 #[derive(Debug, Clone)]
 pub struct PointNetBlock {
     w0: PointLinear,
@@ -79,7 +99,7 @@ impl PointNetBlock {
         })
     }
 
-    /// `(F, N, in)` → `(F, N, 2a)`, or `(F, a)` for a global block.
+    /// `ReLU(block(x))`: `(F, N, in)` → `(F, N, 2a)`, or `(F, a)` for a global block.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.forward_parts(None, &[x])
     }
@@ -108,7 +128,7 @@ impl PointNetBlock {
                 Some(a) => (a + part)?,
             });
         }
-        let mut y = acc.ok_or_else(|| candle_core::Error::Msg("no point features".into()))?;
+        let y = acc.ok_or_else(|| candle_core::Error::Msg("no point features".into()))?;
         let mut frame_bias = frame_term;
         if let Some(b) = self.w0.inner.bias() {
             frame_bias = Some(match frame_bias {
@@ -119,14 +139,17 @@ impl PointNetBlock {
                     .contiguous()?,
             });
         }
-        if let Some(fb) = frame_bias {
-            y = crate::fused::add_over_points(&y, &fb)?;
+        let l = match frame_bias {
+            Some(fb) => crate::fused::add_over_points_relu(&y, &fb)?,
+            None => y.relu()?,
+        };
+        let m = self.w1.forward_relu(&l)?;
+        let mut g = crate::fused::max_over_points(&self.w2.forward_with(&m, None)?)?;
+        if let Some(b2) = self.w2.bias() {
+            g = g.broadcast_add(b2)?;
         }
-        let l = y.relu()?;
-        let m = self.w1.forward(&l)?.relu()?;
-        let g = crate::fused::max_over_points(&self.w2.forward(&m)?)?;
         match &self.w3 {
-            None => channel_layer_norm(&g),
+            None => crate::fused::channel_norm(&g, true),
             Some(w3) => {
                 let a = self.width;
                 let (f, n, _) = l.dims3()?;
@@ -143,11 +166,11 @@ impl PointNetBlock {
                     .matmul(&wl.t()?)?
                     .reshape((f, n, 2 * a))?;
                 let mut gt = g.matmul(&wg.t()?)?;
-                if let Some(b) = w3.inner.bias() {
+                if let Some(b) = w3.bias() {
                     gt = gt.broadcast_add(b)?;
                 }
                 z = crate::fused::add_over_points(&z, &gt)?;
-                channel_layer_norm(&z)
+                crate::fused::channel_norm(&z, true)
             }
         }
     }

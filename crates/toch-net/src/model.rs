@@ -79,10 +79,11 @@ impl TemporalPointAE {
     pub fn encode(&self, input: &Tensor) -> Result<Tensor> {
         let (b, t, n, c) = input.dims4()?;
         let mut h = input.reshape((b * t, n, c))?;
+        // Every block ends in its ReLU (see `PointNetBlock`).
         for block in &self.enc[..3] {
-            h = block.forward(&h)?.relu()?;
+            h = block.forward(&h)?;
         }
-        let g = self.enc[3].forward(&h)?.relu()?; // (B·T, a3)
+        let g = self.enc[3].forward(&h)?; // (B·T, a3)
         let g = g.reshape((b, t, ()))?;
         self.fc_latent.forward(&self.enc_rnn.forward(&g)?)
     }
@@ -95,16 +96,14 @@ impl TemporalPointAE {
         let hd = r.dim(2)?;
         // [GRU state broadcast to every point | query position and normal]
         let q = query.reshape((b * t, n, 6))?;
-        let mut h = self.dec[0]
-            .forward_parts(Some(&r.reshape((b * t, hd))?), &[&q])?
-            .relu()?;
+        let mut h = self.dec[0].forward_parts(Some(&r.reshape((b * t, hd))?), &[&q])?;
         for block in &self.dec[1..] {
-            h = block.forward(&h)?.relu()?;
+            h = block.forward(&h)?;
         }
         let c_logit = self.dec_mask.forward(&h)?; // (B·T, N, 1)
         // The y and d heads see the contact probability: [h | σ(c)].
         let p = candle_nn::ops::sigmoid(&c_logit)?;
-        let h = self.dec_block3.forward_parts(None, &[&h, &p])?.relu()?;
+        let h = self.dec_block3.forward_parts(None, &[&h, &p])?;
         Ok(Prediction {
             c_logit: c_logit.reshape((b, t, n))?,
             y: self.dec_corr.forward(&h)?.reshape((b, t, n, 3))?,
