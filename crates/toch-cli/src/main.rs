@@ -64,8 +64,6 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    // Before anything else (glibc reads its malloc tunables only at start-up).
-    toch_net::alloc::reexec_with_malloc_tunables();
     let cli = Cli::parse();
     common::set_verbose(cli.verbose);
     let result = match cli.command {

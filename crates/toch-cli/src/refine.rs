@@ -51,6 +51,10 @@ pub struct Args {
     /// calibrated 0.5 for the official positive weight 6; the official code used 0.5).
     #[arg(long)]
     pub threshold: Option<f32>,
+    /// How overlapping windows are combined: `blend` (triangular weights) or `owner`
+    /// (each frame from the window whose centre is nearest, as the official script).
+    #[arg(long, default_value = "blend", value_parser = ["blend", "owner"])]
+    pub stitch: String,
     /// Print the timings and fit report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -166,6 +170,10 @@ pub fn run(args: &Args) -> Result<()> {
     if let Some(t) = args.threshold {
         options.infer.threshold = t;
     }
+    options.infer.stitch = match args.stitch.as_str() {
+        "owner" => toch_net::Stitch::Owner,
+        _ => toch_net::Stitch::Blend,
+    };
     let r = toch::refine(&seq, &object, &model, &ck, &options, &device)
         .map_err(|e| blame(e, args.object.display().to_string(), &args.seq))?;
     r.sequence.write(&args.out)?;

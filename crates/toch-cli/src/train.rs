@@ -20,6 +20,10 @@ pub struct Args {
     /// Model configuration: paper, small or tiny.
     #[arg(long, default_value = "small")]
     pub config: String,
+    /// Encoder points and query points per training window (default: the
+    /// configuration's; stored with the checkpoint). Fewer points make cheaper steps.
+    #[arg(long)]
+    pub points: Option<usize>,
     /// Epochs.
     #[arg(long, default_value_t = 20)]
     pub epochs: usize,
@@ -48,12 +52,19 @@ pub struct Args {
 }
 
 pub fn run(args: &Args) -> Result<()> {
-    let Some(config) = NetConfig::by_name(&args.config) else {
+    let Some(mut config) = NetConfig::by_name(&args.config) else {
         bail!(
             "--config must be paper, small or tiny, not `{}`",
             args.config
         );
     };
+    if let Some(n) = args.points {
+        if n == 0 {
+            bail!("--points must be at least 1");
+        }
+        config.input_points = n;
+        config.query_points = n;
+    }
     let device = if args.cuda {
         Device::new_cuda(0).context("no CUDA device (build with --features cuda)")?
     } else {

@@ -2,7 +2,7 @@
 //! and `small`), and a training step (forward + backward + Adam) of `small`.
 
 use candle_core::{DType, Device, Tensor};
-use criterion::{Criterion, criterion_group};
+use criterion::{Criterion, criterion_group, criterion_main};
 use toch_net::train::{Adam, BatchTensors, TrainConfig, loss};
 use toch_net::{CHECKPOINT_FORMAT, Checkpoint, CheckpointMeta, NetConfig};
 
@@ -80,10 +80,4 @@ fn training(c: &mut Criterion) {
 }
 
 criterion_group!(benches, inference, training);
-
-// `criterion_main!` with the allocator settings `toch-cli` runs under.
-fn main() {
-    toch_net::alloc::reexec_with_malloc_tunables();
-    benches();
-    Criterion::default().configure_from_args().final_summary();
-}
+criterion_main!(benches);

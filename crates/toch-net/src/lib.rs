@@ -10,14 +10,9 @@
 //! - checkpoints (safetensors + JSON, [`Checkpoint`]) and sliding-window inference and
 //!   grasp transfer on fields of any length ([`infer`]).
 //!
-//! - [`alloc::reexec_with_malloc_tunables`], for binaries: glibc settings under which
-//!   candle's per-op buffers are reused instead of re-zeroed by the kernel (about a third
-//!   of a CPU training step otherwise).
-//!
 //! What it is not: it does not compute fields (`toch-field`) or fit hands (`toch-fit`).
 //! CPU by default; the `cuda` feature turns on candle's CUDA backend.
 
-pub mod alloc;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
