@@ -193,11 +193,16 @@ impl Adam {
             let Some(g) = grads.get(var.as_tensor()) else {
                 continue;
             };
-            let g = (g + (var.as_tensor() * self.weight_decay)?)?;
-            self.m[k] = ((&self.m[k] * B1)? + (&g * (1.0 - B1))?)?;
-            self.v[k] = ((&self.v[k] * B2)? + (g.sqr()? * (1.0 - B2))?)?;
+            // Detached: an expression of a variable records its operation, so moments
+            // computed from `var` would each hold the previous step's moments, and the
+            // chain would grow by a few parameter-sized tensors per step (it did: a
+            // training process grew by ~1 GB per epoch).
+            let w = var.as_tensor().detach();
+            let g = (g.detach() + (&w * self.weight_decay)?)?;
+            self.m[k] = ((&self.m[k] * B1)? + (&g * (1.0 - B1))?)?.detach();
+            self.v[k] = ((&self.v[k] * B2)? + (g.sqr()? * (1.0 - B2))?)?.detach();
             let update = ((&self.m[k] / bc1)? / ((&self.v[k] / bc2)?.sqrt()? + EPS)?)?;
-            var.set(&(var.as_tensor() - (update * lr)?)?)?;
+            var.set(&(w - (update * lr)?)?)?;
         }
         Ok(())
     }
@@ -543,4 +548,34 @@ pub fn train(
             .map_err(|e| NetError::Invalid(e.to_string()))?;
     }
     Ok(log)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Var;
+
+    /// The moments hold values, not the expressions that made them: a moment that
+    /// recorded its operation would keep every earlier step's moments alive (a leak of a
+    /// few parameter-sized tensors per step, which is what training had).
+    #[test]
+    fn adam_moments_do_not_record_their_history() {
+        let dev = Device::Cpu;
+        let w = Var::from_tensor(&Tensor::new(&[1.0f32, -2.0, 3.0], &dev).unwrap()).unwrap();
+        let mut opt = Adam::new(vec![("w".into(), w.clone())], 1e-6).unwrap();
+        for _ in 0..3 {
+            let loss = w.as_tensor().sqr().unwrap().sum_all().unwrap();
+            opt.backward_step(&loss, 0.1).unwrap();
+        }
+        let (step, state) = opt.state();
+        assert_eq!(step, 3);
+        for (_, m, v) in state {
+            assert!(!m.track_op() && !v.track_op());
+        }
+        // Three steps of 0.1 toward the minimum at 0.
+        let after = w.as_tensor().to_vec1::<f32>().unwrap();
+        for (a, b) in after.iter().zip([1.0f32, -2.0, 3.0]) {
+            assert!((a.abs() - (b.abs() - 0.3)).abs() < 0.01, "{a} from {b}");
+        }
+    }
 }
