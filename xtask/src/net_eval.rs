@@ -41,6 +41,9 @@ pub fn run(checkpoint: Option<&Path>, split_name: &str, per_object: usize) -> Re
     let mut sequences = 0;
     for object in split_objects(names)? {
         let SplitObject { name, mesh, .. } = &object;
+        // The points and the field computer depend on the object alone.
+        let points = ObjectPoints::sample(mesh, 2000, 0)?;
+        let fc = FieldComputer::new(mesh, &points, &model, FieldConfig::default())?;
         for (k, seed, gt) in object.sequences(&model, per_object)? {
             eprintln!("{name} #{k}");
             let noisy = perturb(
@@ -49,8 +52,6 @@ pub fn run(checkpoint: Option<&Path>, split_name: &str, per_object: usize) -> Re
                 &PerturbConfig::protocol(Protocol::B, None),
                 seed ^ 4,
             )?;
-            let points = ObjectPoints::sample(mesh, 2000, 0)?;
-            let fc = FieldComputer::new(mesh, &points, &model, FieldConfig::default())?;
             let truth = fc.compute(&gt.hand_vertices_object_frame(&model)?)?;
             let noisy_field = fc.compute(&noisy.hand_vertices_object_frame(&model)?)?;
             input.add(&noisy_field, &truth)?;
