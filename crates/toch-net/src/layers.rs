@@ -8,6 +8,8 @@
 use candle_core::{Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
 
+use crate::block_kernel::BlockShape;
+
 /// A shared per-point affine map (a 1×1 convolution).
 #[derive(Debug, Clone)]
 pub struct PointLinear {
@@ -107,6 +109,58 @@ impl PointNetBlock {
     /// The block on the channel concatenation `[frame broadcast over N, points…]`:
     /// `frame` is `(F, c_f)`, each of `points` `(F, N, c_i)`.
     pub fn forward_parts(&self, frame: Option<&Tensor>, points: &[&Tensor]) -> Result<Tensor> {
+        let first = points
+            .first()
+            .ok_or_else(|| candle_core::Error::Msg("no point features".into()))?;
+        if first.device().is_cpu()
+            && first.dtype() == candle_core::DType::F32
+            && let Some(params) = self.packed_params()?
+        {
+            let x = if points.len() == 1 {
+                (*first).clone()
+            } else {
+                Tensor::cat(points, 2)?
+            };
+            let shape = BlockShape {
+                frame_dim: frame.map_or(Ok(0), |f| f.dim(1))?,
+                point_dim: x.dim(2)?,
+                width: self.width,
+                global: self.w3.is_none(),
+            };
+            return crate::block_kernel::pointnet_block(shape, frame, &x, &params);
+        }
+        self.forward_parts_composed(frame, points)
+    }
+
+    /// The parameters in [`BlockShape::param_count`]'s order, or `None` when a layer
+    /// has no bias (the fused kernel assumes all of them).
+    fn packed_params(&self) -> Result<Option<Tensor>> {
+        let mut parts = Vec::with_capacity(8);
+        for layer in [
+            Some(&self.w0),
+            Some(&self.w1),
+            Some(&self.w2),
+            self.w3.as_ref(),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            let Some(b) = layer.bias() else {
+                return Ok(None);
+            };
+            parts.push(layer.inner.weight().flatten_all()?);
+            parts.push(b.clone());
+        }
+        Ok(Some(Tensor::cat(&parts, 0)?))
+    }
+
+    /// [`PointNetBlock::forward_parts`] composed from tensor operations: the reference
+    /// for the fused CPU kernel, and the path on other devices.
+    pub(crate) fn forward_parts_composed(
+        &self,
+        frame: Option<&Tensor>,
+        points: &[&Tensor],
+    ) -> Result<Tensor> {
         let w = self.w0.inner.weight();
         let mut col = 0;
         let mut frame_term = None;

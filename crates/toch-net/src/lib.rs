@@ -13,6 +13,7 @@
 //! What it is not: it does not compute fields (`toch-field`) or fit hands (`toch-fit`).
 //! CPU by default; the `cuda` feature turns on candle's CUDA backend.
 
+mod block_kernel;
 pub mod checkpoint;
 pub mod config;
 pub mod data;
