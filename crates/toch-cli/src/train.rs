@@ -46,6 +46,11 @@ pub struct Args {
     /// configuration); starts from the beginning when no epoch has completed.
     #[arg(long)]
     pub resume: bool,
+    /// Start from this checkpoint's weights (fine-tuning; a fresh optimiser and
+    /// schedule): same layer widths and canonical hand space as the run. Ignored when
+    /// --resume finds a completed epoch.
+    #[arg(long, value_name = "CKPT")]
+    pub init: Option<PathBuf>,
     /// Run on the first CUDA device (needs a build with `--features cuda`).
     #[arg(long)]
     pub cuda: bool,
@@ -70,6 +75,12 @@ pub fn run(args: &Args) -> Result<()> {
     } else {
         Device::Cpu
     };
+    // A broken --init checkpoint fails before the (slow) dataset is read.
+    let init = args
+        .init
+        .as_ref()
+        .map(|path| Checkpoint::load(path, &device))
+        .transpose()?;
     let loading = std::time::Instant::now();
     let train_set = FieldDataset::open(&args.data, "train")?;
     let val_set = FieldDataset::open(&args.data, "val").ok();
@@ -104,10 +115,15 @@ pub fn run(args: &Args) -> Result<()> {
             "dataset_seed": m.seed,
             "run": run,
             "command": std::env::args().collect::<Vec<_>>().join(" "),
+            "init": args.init.as_ref().map(|p| p.display().to_string()),
         }),
         metrics: serde_json::Value::Null,
     };
     let mut ck = Checkpoint::init(&config, meta, args.seed, &device)?;
+    if let (Some(path), Some(src)) = (&args.init, &init) {
+        ck.copy_weights_from(src)
+            .with_context(|| format!("--init {}", path.display()))?;
+    }
     eprintln!(
         "training `{}` ({} parameters) on {} windows ({} frames){}",
         config.name,

@@ -462,6 +462,18 @@ fn every_command_refuses_broken_input_cleanly() {
             args(&["train", "--data", &p("not_a_dataset"), "--out", "OUT"]),
             vec!["not_a_dataset", "manifest.json"],
         ),
+        (
+            args(&[
+                "train",
+                "--data",
+                &p("not_a_dataset"),
+                "--init",
+                &p("other_config.json"),
+                "--out",
+                "OUT",
+            ]),
+            vec!["other_config", "configuration"],
+        ),
     ];
     let mut failures = Vec::new();
     for (i, (argv, needles)) in cases.iter().enumerate() {

@@ -133,6 +133,56 @@ impl Checkpoint {
         Ok(named)
     }
 
+    /// Copies `src`'s weights into this model (a warm start for fine-tuning): both must
+    /// have the same layer widths (the points per training window may differ) and the
+    /// same canonical hand space, else a clear error and nothing is changed.
+    pub fn copy_weights_from(&mut self, src: &Checkpoint) -> Result<()> {
+        let (a, b) = (&self.meta.config, &src.meta.config);
+        let same_layers = a.input_dim == b.input_dim
+            && a.encoder_widths == b.encoder_widths
+            && a.encoder_gru == b.encoder_gru
+            && a.latent_dim == b.latent_dim
+            && a.decoder_gru == b.decoder_gru
+            && a.decoder_widths == b.decoder_widths
+            && a.head_width == b.head_width
+            && a.window == b.window;
+        if !same_layers {
+            return Err(NetError::Invalid(format!(
+                "the checkpoint is the `{}` configuration, this model is `{}`: their layers differ",
+                b.name, a.name
+            )));
+        }
+        let (m, n) = (&self.meta, &src.meta);
+        let same_space = (m.canonical_scale - n.canonical_scale).abs()
+            <= 1e-6 * m.canonical_scale.abs()
+            && m.canonical_centre
+                .iter()
+                .zip(&n.canonical_centre)
+                .all(|(x, y)| (x - y).abs() < 1e-9);
+        if !same_space {
+            return Err(NetError::Invalid(format!(
+                "the checkpoint's canonical hand space (trained on {}) is not this model's ({})",
+                n.hand_models.join(", "),
+                m.hand_models.join(", ")
+            )));
+        }
+        let from = src.named_vars()?;
+        let to = self.named_vars()?;
+        for ((ka, va), (kb, vb)) in to.iter().zip(&from) {
+            if ka != kb || va.dims() != vb.dims() {
+                return Err(NetError::Invalid(format!(
+                    "the checkpoint's `{kb}` {:?} does not match `{ka}` {:?}",
+                    vb.dims(),
+                    va.dims()
+                )));
+            }
+        }
+        for ((_, va), (_, vb)) in to.iter().zip(&from) {
+            va.set(&vb.as_tensor().to_device(va.device())?)?;
+        }
+        Ok(())
+    }
+
     /// Number of trainable parameters.
     pub fn num_parameters(&self) -> usize {
         self.vars.all_vars().iter().map(|v| v.elem_count()).sum()

@@ -236,6 +236,46 @@ fn checkpoints_for_another_model_or_hand_are_refused() {
     assert!(e.contains("canonical space"), "{e}");
 }
 
+/// `copy_weights_from` (`train --init`) gives a model with the source's outputs, with
+/// other points per window allowed; other widths or another hand space are refused and
+/// leave the model as it was.
+#[test]
+fn warm_start_copies_weights_and_refuses_other_models() {
+    let config = NetConfig::tiny();
+    let src = Checkpoint::init(&config, common::meta(&config), 1, &cpu()).unwrap();
+    let mut fewer_points = config.clone();
+    fewer_points.input_points = 16;
+    fewer_points.query_points = 16;
+    let mut dst = Checkpoint::init(&fewer_points, common::meta(&fewer_points), 2, &cpu()).unwrap();
+    let x = Tensor::rand(0f32, 1f32, (1, 30, 40, 11), &cpu()).unwrap();
+    let q = Tensor::rand(0f32, 1f32, (1, 30, 40, 6), &cpu()).unwrap();
+    let out = |ck: &Checkpoint| {
+        ck.model
+            .forward(&x, &q)
+            .unwrap()
+            .y
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    let before = out(&dst);
+    assert_ne!(before, out(&src));
+    dst.copy_weights_from(&src).unwrap();
+    assert_eq!(out(&dst), out(&src));
+
+    let small = NetConfig::small();
+    let other = Checkpoint::init(&small, common::meta(&small), 0, &cpu()).unwrap();
+    let mut fresh = Checkpoint::init(&config, common::meta(&config), 2, &cpu()).unwrap();
+    let e = fresh.copy_weights_from(&other).unwrap_err().to_string();
+    assert!(e.contains("small") && e.contains("layers differ"), "{e}");
+    let mut far = Checkpoint::init(&config, common::meta(&config), 1, &cpu()).unwrap();
+    far.meta.canonical_scale *= 2.0;
+    let e = fresh.copy_weights_from(&far).unwrap_err().to_string();
+    assert!(e.contains("canonical hand space"), "{e}");
+    assert_eq!(out(&fresh), before);
+}
+
 #[test]
 fn inference_on_short_and_long_sequences() {
     let config = NetConfig::tiny();
