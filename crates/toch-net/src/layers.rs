@@ -76,6 +76,10 @@ pub fn channel_layer_norm(x: &Tensor) -> Result<Tensor> {
 /// broadcast over the points, per-point features) go through column blocks of `W0`.
 /// `W2`'s bias is added after the max (`max_N(W2 m + b) = max_N(W2 m) + b`), on one
 /// vector per frame instead of every point.
+///
+/// On the CPU (f32) `forward` runs the whole block as one fused operation with a
+/// hand-derived backward (`block_kernel.rs`); the composition above is the reference it
+/// is tested against and the path on other devices.
 #[derive(Debug, Clone)]
 pub struct PointNetBlock {
     w0: PointLinear,

@@ -11,7 +11,9 @@
 //!   grasp transfer on fields of any length ([`infer`]).
 //!
 //! What it is not: it does not compute fields (`toch-field`) or fit hands (`toch-fit`).
-//! CPU by default; the `cuda` feature turns on candle's CUDA backend.
+//! CPU by default; the `cuda` feature turns on candle's CUDA backend. On the CPU each
+//! PointNet block runs as one fused operation with a hand-derived backward; elsewhere the
+//! same block is composed from candle's ops.
 
 mod block_kernel;
 pub mod checkpoint;
