@@ -22,11 +22,11 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
+use crate::fused::{EPS, f32_slice, relu_in_place};
+
 /// Frames per task in the backward pass: each task sums its frames' weight gradients
 /// into one partial, and the partials are added in order.
 const FRAMES_PER_TASK: usize = 4;
-
-const EPS: f32 = 1e-5;
 
 /// The sizes of a block: `frame_dim` per-frame input channels broadcast over the points
 /// (0 when none), `point_dim` per-point input channels, width `a`.
@@ -149,12 +149,6 @@ fn view_mut(s: &mut [f32], rows: usize, cols: usize) -> MatMut<'_, f32> {
 /// `dst (+)= lhs · rhs`, single-threaded (parallelism is over frames).
 fn mm(dst: MatMut<'_, f32>, accum: Accum, lhs: MatRef<'_, f32>, rhs: MatRef<'_, f32>) {
     matmul(dst, accum, lhs, rhs, 1.0, Par::Seq);
-}
-
-fn relu_in_place(x: &mut [f32]) {
-    for v in x {
-        *v = v.max(0.0);
-    }
 }
 
 /// `Σ x` over eight interleaved accumulators (vectorisable; the order is fixed, so the
@@ -513,16 +507,6 @@ struct BlockOp {
     saved: Mutex<Option<Saved>>,
 }
 
-fn cpu_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    match s {
-        CpuStorage::F32(v) => match l.contiguous_offsets() {
-            Some((a, b)) => Ok(&v[a..b]),
-            None => bail!("pointnet block: {what} must be contiguous"),
-        },
-        _ => bail!("pointnet block: {what} must be f32"),
-    }
-}
-
 impl BlockOp {
     /// Checks the argument shapes; returns (F, N).
     fn check(
@@ -669,14 +653,14 @@ impl BlockOp {
         let (Storage::Cpu(xs), Storage::Cpu(ps), Storage::Cpu(gs)) = (&*xs, &*ps, &*gs) else {
             bail!("pointnet block: the fused kernel runs on the CPU only")
         };
-        let x = cpu_f32(xs, xl, "points")?;
-        let params_v = cpu_f32(ps, pl, "parameters")?;
-        let gout = cpu_f32(gs, gl, "output gradient")?;
+        let x = f32_slice(xs, xl, "pointnet block points")?;
+        let params_v = f32_slice(ps, pl, "pointnet block parameters")?;
+        let gout = f32_slice(gs, gl, "pointnet block output gradient")?;
         let frame_guard = frame.map(|t| t.storage_and_layout());
         let fr: &[f32] = match &frame_guard {
             None => &[],
             Some((st, l)) => match &**st {
-                Storage::Cpu(cs) => cpu_f32(cs, l, "frame features")?,
+                Storage::Cpu(cs) => f32_slice(cs, l, "pointnet block frame features")?,
                 _ => bail!("pointnet block: the fused kernel runs on the CPU only"),
             },
         };
@@ -783,8 +767,8 @@ impl CustomOp2 for BlockOp {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (f, n) = self.check(l1, None, l2)?;
-        let x = cpu_f32(s1, l1, "points")?;
-        let params = cpu_f32(s2, l2, "parameters")?;
+        let x = f32_slice(s1, l1, "pointnet block points")?;
+        let params = f32_slice(s2, l2, "pointnet block parameters")?;
         let (out, shape) = self.forward(f, n, x, &[], params);
         Ok((CpuStorage::F32(out), shape))
     }
@@ -816,9 +800,9 @@ impl CustomOp3 for BlockOp {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (f, n) = self.check(l1, Some(l2), l3)?;
-        let x = cpu_f32(s1, l1, "points")?;
-        let fr = cpu_f32(s2, l2, "frame features")?;
-        let params = cpu_f32(s3, l3, "parameters")?;
+        let x = f32_slice(s1, l1, "pointnet block points")?;
+        let fr = f32_slice(s2, l2, "pointnet block frame features")?;
+        let params = f32_slice(s3, l3, "pointnet block parameters")?;
         let (out, shape) = self.forward(f, n, x, fr, params);
         Ok((CpuStorage::F32(out), shape))
     }
@@ -865,20 +849,8 @@ mod tests {
     use candle_core::{DType, Device, Tensor, Var};
     use candle_nn::{VarBuilder, VarMap};
 
+    use crate::fused::tests::max_abs_diff;
     use crate::layers::PointNetBlock;
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
 
     fn random_var(shape: &[usize]) -> Var {
         Var::from_tensor(&Tensor::randn(0f32, 1f32, shape, &Device::Cpu).unwrap()).unwrap()

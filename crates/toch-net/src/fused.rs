@@ -6,17 +6,19 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, bail};
 use rayon::prelude::*;
 
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
+/// The contiguous f32 data of a CPU storage; `what` names it in errors.
+pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     match s {
         CpuStorage::F32(v) => match l.contiguous_offsets() {
             Some((a, b)) => Ok(&v[a..b]),
-            None => bail!("fused op: input must be contiguous"),
+            None => bail!("{what} must be contiguous"),
         },
-        _ => bail!("fused op: only f32 is supported"),
+        _ => bail!("{what}: only f32 is supported"),
     }
 }
 
-const EPS: f32 = 1e-5;
+/// The LayerNorm's ε.
+pub(crate) const EPS: f32 = 1e-5;
 
 /// A row's mean and `1 / sqrt(var_unbiased + ε)`: what the norm and its gradient share.
 fn row_stats(row: &[f32]) -> (f32, f32) {
@@ -39,7 +41,7 @@ impl CustomOp1 for ChannelNorm {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(s, l)?;
+        let x = f32_slice(s, l, "fused op input")?;
         let c = *l.dims().last().unwrap_or(&1);
         let mut out = vec![0f32; x.len()];
         out.par_chunks_mut(c * 64)
@@ -64,7 +66,7 @@ impl CustomOp1 for ChannelNorm {
     }
 }
 
-fn relu_in_place(x: &mut [f32]) {
+pub(crate) fn relu_in_place(x: &mut [f32]) {
     for v in x {
         *v = v.max(0.0);
     }
@@ -96,8 +98,8 @@ impl CustomOp2 for ReluMask {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let y = f32_slice(s1, l1)?;
-        let g = f32_slice(s2, l2)?;
+        let y = f32_slice(s1, l1, "fused op input")?;
+        let g = f32_slice(s2, l2, "fused op input")?;
         if y.len() != g.len() {
             bail!("relu mask: {} outputs, {} gradients", y.len(), g.len());
         }
@@ -128,8 +130,8 @@ impl CustomOp2 for ChannelNormGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(s1, l1)?;
-        let g = f32_slice(s2, l2)?;
+        let x = f32_slice(s1, l1, "fused op input")?;
+        let g = f32_slice(s2, l2, "fused op input")?;
         let c = *l1.dims().last().unwrap_or(&1);
         let mut out = vec![0f32; x.len()];
         out.par_chunks_mut(c * 64)
@@ -162,7 +164,7 @@ impl CustomOp1 for MaxOverPoints {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(s, l)?;
+        let x = f32_slice(s, l, "fused op input")?;
         let &[f, n, c] = l.dims() else {
             bail!("max over points: expected (F, N, C), got {:?}", l.dims())
         };
@@ -202,8 +204,8 @@ impl CustomOp2 for MaxOverPointsGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(s1, l1)?;
-        let g = f32_slice(s2, l2)?;
+        let x = f32_slice(s1, l1, "fused op input")?;
+        let g = f32_slice(s2, l2, "fused op input")?;
         let &[_, n, c] = l1.dims() else {
             bail!("max over points: expected (F, N, C)")
         };
@@ -242,8 +244,8 @@ impl CustomOp2 for AddOverPoints {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(s1, l1)?;
-        let v = f32_slice(s2, l2)?;
+        let x = f32_slice(s1, l1, "fused op input")?;
+        let v = f32_slice(s2, l2, "fused op input")?;
         let &[_, n, c] = l1.dims() else {
             bail!("add over points: expected (F, N, C)")
         };
@@ -291,7 +293,7 @@ impl CustomOp1 for SumOverPoints {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         const BLOCK: usize = 1024;
-        let x = f32_slice(s, l)?;
+        let x = f32_slice(s, l, "fused op input")?;
         let &[f, n, c] = l.dims() else {
             bail!("sum over points: expected (F, N, C)")
         };
@@ -374,11 +376,11 @@ pub fn max_over_points(x: &Tensor) -> Result<Tensor> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         (a - b)
             .unwrap()
             .abs()

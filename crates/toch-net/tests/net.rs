@@ -11,6 +11,18 @@ fn cpu() -> Device {
     Device::Cpu
 }
 
+/// The model's y prediction on `x`, `q`, flattened.
+fn predicted_y(ck: &Checkpoint, x: &Tensor, q: &Tensor) -> Vec<f32> {
+    ck.model
+        .forward(x, q)
+        .unwrap()
+        .y
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+}
+
 #[test]
 fn parameter_counts_and_output_shapes() {
     let paper = Checkpoint::init(
@@ -59,16 +71,7 @@ fn initialisation_is_deterministic_in_the_seed() {
     let d = Checkpoint::init(&c, common::meta(&c), 6, &cpu()).unwrap();
     let x = Tensor::ones((1, 30, 20, 11), candle_core::DType::F32, &cpu()).unwrap();
     let q = Tensor::ones((1, 30, 20, 6), candle_core::DType::F32, &cpu()).unwrap();
-    let out = |k: &Checkpoint| {
-        k.model
-            .forward(&x, &q)
-            .unwrap()
-            .y
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap()
-    };
+    let out = |k: &Checkpoint| predicted_y(k, &x, &q);
     assert!(out(&a) == out(&b), "same seed differs");
     assert!(out(&a) != out(&d), "seed ignored");
 }
@@ -249,16 +252,7 @@ fn warm_start_copies_weights_and_refuses_other_models() {
     let mut dst = Checkpoint::init(&fewer_points, common::meta(&fewer_points), 2, &cpu()).unwrap();
     let x = Tensor::rand(0f32, 1f32, (1, 30, 40, 11), &cpu()).unwrap();
     let q = Tensor::rand(0f32, 1f32, (1, 30, 40, 6), &cpu()).unwrap();
-    let out = |ck: &Checkpoint| {
-        ck.model
-            .forward(&x, &q)
-            .unwrap()
-            .y
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap()
-    };
+    let out = |ck: &Checkpoint| predicted_y(ck, &x, &q);
     let before = out(&dst);
     assert_ne!(before, out(&src));
     dst.copy_weights_from(&src).unwrap();
