@@ -72,6 +72,17 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> NetError + '_ {
     }
 }
 
+impl CheckpointMeta {
+    /// Whether a canonical space (scale, centre) is this checkpoint's, to float rounding.
+    pub fn has_canonical_space(&self, scale: f64, centre: [f64; 3]) -> bool {
+        (scale - self.canonical_scale).abs() <= 1e-6 * self.canonical_scale.abs()
+            && centre
+                .iter()
+                .zip(&self.canonical_centre)
+                .all(|(a, b)| (a - b).abs() < 1e-9)
+    }
+}
+
 impl Checkpoint {
     /// A freshly initialised model, deterministic in `seed` (PyTorch's default init:
     /// U(±1/√fan_in) for linear layers, U(±1/√H) for GRUs, from one ChaCha8 stream over
@@ -153,13 +164,7 @@ impl Checkpoint {
             )));
         }
         let (m, n) = (&self.meta, &src.meta);
-        let same_space = (m.canonical_scale - n.canonical_scale).abs()
-            <= 1e-6 * m.canonical_scale.abs()
-            && m.canonical_centre
-                .iter()
-                .zip(&n.canonical_centre)
-                .all(|(x, y)| (x - y).abs() < 1e-9);
-        if !same_space {
+        if !m.has_canonical_space(n.canonical_scale, n.canonical_centre) {
             return Err(NetError::Invalid(format!(
                 "the checkpoint's canonical hand space (trained on {}) is not this model's ({})",
                 n.hand_models.join(", "),

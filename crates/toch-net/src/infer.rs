@@ -59,16 +59,7 @@ pub fn inference_windows(frames: usize, window: usize, stride: usize) -> Vec<usi
 /// Checks that a field was computed like the checkpoint's training fields.
 pub fn check_compatible(ck: &Checkpoint, field: &TochField) -> Result<()> {
     let m = &ck.meta;
-    let same_space = (field.space.scale - m.canonical_scale).abs()
-        <= 1e-6 * m.canonical_scale.abs()
-        && (field
-            .space
-            .centre
-            .to_array()
-            .iter()
-            .zip(&m.canonical_centre))
-        .all(|(a, b)| (a - b).abs() < 1e-9);
-    if !same_space {
+    if !m.has_canonical_space(field.space.scale, field.space.centre.to_array()) {
         return Err(NetError::Invalid(format!(
             "the field's canonical space (hand model `{}`) is not the checkpoint's (trained on {}): use the hand model the checkpoint was trained with",
             field.model,
