@@ -303,7 +303,6 @@ impl Checkpoint {
                 ),
             ));
         }
-        let _ = &mut ck;
         Ok(ck)
     }
 }

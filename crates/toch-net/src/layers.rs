@@ -10,6 +10,17 @@ use candle_nn::{Linear, VarBuilder, linear};
 
 use crate::block_kernel::BlockShape;
 
+/// What [`PointLinear`] adds after `W x`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Epilogue {
+    /// `W x` alone (the bias is added later by the caller, e.g. after a max).
+    None,
+    /// `W x + b`.
+    Bias,
+    /// `ReLU(W x + b)`, the ReLU fused with the bias.
+    BiasRelu,
+}
+
 /// A shared per-point affine map (a 1×1 convolution).
 #[derive(Debug, Clone)]
 pub struct PointLinear {
@@ -26,25 +37,26 @@ impl PointLinear {
 
     /// Applies the map to the last dimension of any tensor.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_with(x, Some(false))
+        self.forward_with(x, Epilogue::Bias)
     }
 
     /// `ReLU(W x + b)`, the ReLU fused with the bias.
     pub fn forward_relu(&self, x: &Tensor) -> Result<Tensor> {
-        self.forward_with(x, Some(true))
+        self.forward_with(x, Epilogue::BiasRelu)
     }
 
-    /// `W x` alone when `bias` is `None`; else `W x + b`, with a ReLU when `Some(true)`.
-    fn forward_with(&self, x: &Tensor, bias: Option<bool>) -> Result<Tensor> {
+    fn forward_with(&self, x: &Tensor, epilogue: Epilogue) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let c = dims[dims.len() - 1];
         let rows = x.elem_count() / c.max(1);
         let w = self.inner.weight();
         let mut y = x.reshape((rows, c))?.matmul(&w.t()?)?;
-        match (self.inner.bias(), bias) {
-            (Some(b), Some(relu)) => y = crate::fused::add_bias(&y, b, relu)?,
-            (None, Some(true)) => y = y.relu()?,
-            _ => {}
+        match (self.inner.bias(), epilogue) {
+            (_, Epilogue::None) => {}
+            (Some(b), Epilogue::Bias) => y = crate::fused::add_bias(&y, b, false)?,
+            (Some(b), Epilogue::BiasRelu) => y = crate::fused::add_bias(&y, b, true)?,
+            (None, Epilogue::Bias) => {}
+            (None, Epilogue::BiasRelu) => y = y.relu()?,
         }
         let mut out = dims;
         let last = out.len() - 1;
@@ -202,7 +214,7 @@ impl PointNetBlock {
             None => y.relu()?,
         };
         let m = self.w1.forward_relu(&l)?;
-        let mut g = crate::fused::max_over_points(&self.w2.forward_with(&m, None)?)?;
+        let mut g = crate::fused::max_over_points(&self.w2.forward_with(&m, Epilogue::None)?)?;
         if let Some(b2) = self.w2.bias() {
             g = g.broadcast_add(b2)?;
         }
