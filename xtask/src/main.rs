@@ -72,9 +72,16 @@ enum Cmd {
     /// Run the paper's Table 1 protocol on the synthetic test split (with baselines) and
     /// write the tables into docs/BENCHMARKS.md.
     BenchReport {
-        /// Sequences per test object.
+        /// Sequences per object.
         #[arg(long, default_value_t = 1)]
         sequences: usize,
+        /// `test` (written into docs/BENCHMARKS.md) or `val` (printed only).
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// Checkpoint to refine with (without extension; default: the shipped one). The
+        /// tables are then printed, not written into the document.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
     },
     /// Score a checkpoint's denoised fields against ground-truth fields on synthetic
     /// sequences of the validation (or test) objects, for each stitching rule and
@@ -141,7 +148,11 @@ fn main() -> Result<()> {
         Cmd::ImportYcb { from, out } => ycb::import(&from, &out),
         Cmd::ImportHand { from, out } => hand::import(&from, &out),
         Cmd::PreprocessGrab { .. } => unreachable!("handled above"),
-        Cmd::BenchReport { sequences } => bench_report::run(sequences),
+        Cmd::BenchReport {
+            sequences,
+            split,
+            checkpoint,
+        } => bench_report::run(sequences, &split, checkpoint.as_deref()),
         Cmd::NetEval {
             checkpoint,
             split,

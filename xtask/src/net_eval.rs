@@ -14,7 +14,7 @@ use toch_field::{FieldComputer, FieldConfig, ObjectPoints};
 use toch_mano::{HandModel, Side};
 use toch_net::{Checkpoint, InferOptions, Stitch};
 
-use crate::bench_report::{SplitObject, split_objects};
+use crate::bench_report::{SplitObject, split_names, split_objects};
 use toch_data::dataset::SplitSpec;
 use toch_data::perturb::{PerturbConfig, Protocol, perturb};
 
@@ -28,11 +28,7 @@ pub fn run(checkpoint: Option<&Path>, split_name: &str, per_object: usize) -> Re
         None => toch::default_checkpoint(&device)?,
     };
     let split = SplitSpec::default();
-    let names = match split_name {
-        "val" => &split.val,
-        "test" => &split.test,
-        other => bail!("--split must be `val` or `test`, not `{other}`"),
-    };
+    let names = split_names(&split, split_name)?;
     let model = HandModel::builtin(Side::Right)?;
     let thresholds = [0.5f32, toch::calibrated_threshold(6.0)];
     let stitches = [Stitch::Blend, Stitch::Owner];
