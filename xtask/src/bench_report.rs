@@ -18,7 +18,6 @@ use toch_eval::{EvalConfig, EvalObject, PreparedTruth, Summary};
 use toch_field::Sequence;
 use toch_geom::{Mesh, clean, read_mesh};
 use toch_mano::{HandModel, Side};
-use toch_net::Checkpoint;
 
 const BEGIN: &str = "<!-- bench-report:begin -->";
 const END: &str = "<!-- bench-report:end -->";
@@ -125,10 +124,7 @@ pub fn run(per_object: usize, split_name: &str, checkpoint: Option<&Path>) -> Re
     }
     let model = HandModel::builtin(Side::Right)?;
     let device = Device::Cpu;
-    let ck = match checkpoint {
-        Some(p) => Checkpoint::load(p, &device)?,
-        None => toch::default_checkpoint(&device)?,
-    };
+    let ck = toch::load_checkpoint(checkpoint, &device)?;
     let split = SplitSpec::default();
     let names = split_names(&split, split_name)?;
     let write_doc = split_name == "test" && checkpoint.is_none();

@@ -12,7 +12,7 @@ use candle_core::Device;
 use toch_eval::FieldAgreement;
 use toch_field::{FieldComputer, FieldConfig, ObjectPoints};
 use toch_mano::{HandModel, Side};
-use toch_net::{Checkpoint, InferOptions, Stitch};
+use toch_net::{InferOptions, Stitch};
 
 use crate::bench_report::{SplitObject, split_names, split_objects};
 use toch_data::dataset::SplitSpec;
@@ -23,10 +23,7 @@ pub fn run(checkpoint: Option<&Path>, split_name: &str, per_object: usize) -> Re
         bail!("--sequences must be at least 1");
     }
     let device = Device::Cpu;
-    let ck = match checkpoint {
-        Some(p) => Checkpoint::load(p, &device)?,
-        None => toch::default_checkpoint(&device)?,
-    };
+    let ck = toch::load_checkpoint(checkpoint, &device)?;
     let split = SplitSpec::default();
     let names = split_names(&split, split_name)?;
     let model = HandModel::builtin(Side::Right)?;

@@ -8,7 +8,6 @@ use toch::{RefineOptions, Refined, TochError};
 use toch_field::Sequence;
 use toch_fit::FitWeights;
 use toch_mano::{HandModel, LoadOptions};
-use toch_net::Checkpoint;
 
 use crate::common::load_object;
 
@@ -83,14 +82,6 @@ pub struct TransferArgs {
     pub hand_model: String,
 }
 
-/// The checkpoint named, or the shipped one.
-pub fn checkpoint(path: Option<&Path>, device: &Device) -> Result<Checkpoint> {
-    Ok(match path {
-        Some(p) => Checkpoint::load(p, device)?,
-        None => toch::default_checkpoint(device)?,
-    })
-}
-
 fn summary(r: &Refined, json: bool) -> Result<()> {
     crate::common::log(|| format!("fit stage 1: {:?}", r.fit.stage1));
     crate::common::log(|| format!("fit stage 2: {:?}", r.fit.stage2));
@@ -158,7 +149,7 @@ pub fn run(args: &Args) -> Result<()> {
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
     let (_, object) = load_object(&args.object)?;
     let device = Device::Cpu;
-    let ck = checkpoint(args.checkpoint.as_deref(), &device)?;
+    let ck = toch::load_checkpoint(args.checkpoint.as_deref(), &device)?;
     let mut options = RefineOptions {
         num_points: args.points,
         denoise: !args.no_denoise,
@@ -186,7 +177,7 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
     let (_, source) = load_object(&args.source_object)?;
     let (_, target) = load_object(&args.target_object)?;
     let device = Device::Cpu;
-    let ck = checkpoint(args.checkpoint.as_deref(), &device)?;
+    let ck = toch::load_checkpoint(args.checkpoint.as_deref(), &device)?;
     let r = toch::transfer(
         &seq,
         &source,

@@ -134,6 +134,14 @@ pub fn default_checkpoint(device: &Device) -> Result<Checkpoint> {
     )?)
 }
 
+/// The checkpoint at `path` (without extension), or the shipped one when `None`.
+pub fn load_checkpoint(path: Option<&std::path::Path>, device: &Device) -> Result<Checkpoint> {
+    match path {
+        Some(p) => Ok(Checkpoint::load(p, device)?),
+        None => default_checkpoint(device),
+    }
+}
+
 fn check_object(object: &Mesh) -> Result<()> {
     match MeshReport::of(object).open_reason() {
         Some(reason) => Err(TochError::OpenObject(reason)),
