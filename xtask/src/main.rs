@@ -82,6 +82,10 @@ enum Cmd {
         /// tables are then printed, not written into the document.
         #[arg(long)]
         checkpoint: Option<PathBuf>,
+        /// Agreement gate of the fits (mm; see `toch_fit::FitConfig::gate_m`); default:
+        /// refine's. With a value other than the default the tables are printed only.
+        #[arg(long)]
+        gate_mm: Option<f64>,
     },
     /// Score a checkpoint's denoised fields against ground-truth fields on synthetic
     /// sequences of the validation (or test) objects, for each stitching rule and
@@ -152,7 +156,8 @@ fn main() -> Result<()> {
             sequences,
             split,
             checkpoint,
-        } => bench_report::run(sequences, &split, checkpoint.as_deref()),
+            gate_mm,
+        } => bench_report::run(sequences, &split, checkpoint.as_deref(), gate_mm),
         Cmd::NetEval {
             checkpoint,
             split,

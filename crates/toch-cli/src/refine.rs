@@ -46,6 +46,11 @@ pub struct Args {
     /// code; ~1000 removes about 60 % of the deepest vertex's depth on synthetic grasps).
     #[arg(long, default_value_t = 0.0)]
     pub penetration_weight: f64,
+    /// Drop correspondences whose target the input hand misses by more than this many
+    /// millimetres before fitting (off by default, as in the official code): a guard
+    /// against template points y a network got wrong (see docs/BENCHMARKS.md).
+    #[arg(long)]
+    pub gate_mm: Option<f64>,
     /// σ(logit) above which a denoised point is a correspondence (default 6/7, a
     /// calibrated 0.5 for the official positive weight 6; the official code used 0.5).
     #[arg(long)]
@@ -107,6 +112,7 @@ fn summary(r: &Refined, json: bool) -> Result<()> {
             "stage2": format!("{:?}", r.fit.stage2),
             "corr_rmse_mm": r.fit.corr_rmse_m * 1000.0,
             "correspondences": r.fit.correspondences,
+            "gated": r.fit.gated,
         },
         "frames": r.sequence.len(),
     });
@@ -144,6 +150,7 @@ pub fn run(args: &Args) -> Result<()> {
         ("--input-transl-weight", args.input_transl_weight),
         ("--input-pose-weight", args.input_pose_weight),
         ("--penetration-weight", args.penetration_weight),
+        ("--gate-mm", args.gate_mm.unwrap_or(0.0)),
     ])?;
     let seq = Sequence::read(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
@@ -158,6 +165,7 @@ pub fn run(args: &Args) -> Result<()> {
     options.fit.weights.input_transl = args.input_transl_weight;
     options.fit.weights.input_pose = args.input_pose_weight;
     options.fit.weights.penetration = args.penetration_weight;
+    options.fit.gate_m = args.gate_mm.map(|g| g * 1e-3);
     if let Some(t) = args.threshold {
         options.infer.threshold = t;
     }

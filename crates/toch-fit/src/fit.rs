@@ -39,6 +39,12 @@ pub struct FitConfig {
     pub stage2: Solver,
     /// Starting point.
     pub init: Init,
+    /// Agreement gate (metres; `None`: keep every correspondence, as the official code):
+    /// with [`Init::Input`], a correspondence whose target the starting hand misses by
+    /// more than this is dropped before fitting. The tracker's error bounds how far a
+    /// correct target can be from the tracked hand; one much farther usually comes from
+    /// a wrong template point y, and a single one pulls a whole finger to the wrong place.
+    pub gate_m: Option<f64>,
 }
 
 impl Default for FitConfig {
@@ -49,6 +55,7 @@ impl Default for FitConfig {
             stage1: Solver::lbfgs(30),
             stage2: Solver::lbfgs(300),
             init: Init::Input,
+            gate_m: None,
         }
     }
 }
@@ -85,6 +92,8 @@ pub struct FitReport {
     pub corr_rmse_m: f64,
     /// Number of correspondences used over all frames.
     pub correspondences: usize,
+    /// Number dropped by the agreement gate ([`FitConfig::gate_m`]).
+    pub gated: usize,
 }
 
 /// The fitting targets of a field: per frame, Proj_Y of every stored `y` (computed once)
@@ -148,6 +157,13 @@ fn fit_window_impl(
             corrs.len()
         )));
     }
+    let (corrs, gated) = match (config.gate_m, config.init) {
+        (Some(gate), Init::Input) => {
+            gate_correspondences(model, template, corrs, init, config, gate)?
+        }
+        _ => (corrs.to_vec(), 0),
+    };
+    let corrs = &corrs[..];
     let mut objective = Objective::new(model, &template.faces, corrs, config.weights, config.pose);
     if let Some((grid, mirrored)) = object
         && config.weights.penetration > 0.0
@@ -209,8 +225,45 @@ fn fit_window_impl(
             stage2,
             corr_rmse_m: e.corr_mse.sqrt(),
             correspondences: n_corr,
+            gated,
         },
     ))
+}
+
+/// The correspondences whose target the starting hand `init` misses by at most `gate`
+/// metres, and how many were dropped.
+fn gate_correspondences(
+    model: &HandModel,
+    template: &CanonicalTemplate,
+    corrs: &[Vec<Correspondence>],
+    init: &[HandParams],
+    config: &FitConfig,
+    gate: f64,
+) -> Result<(Vec<Vec<Correspondence>>, usize)> {
+    if gate.is_nan() || gate < 0.0 {
+        return Err(FitError::Mismatch(format!(
+            "the agreement gate must be a distance ≥ 0, not {gate}"
+        )));
+    }
+    let objective = Objective::new(model, &template.faces, corrs, config.weights, config.pose);
+    let (s, fl) = (model.num_betas(), objective.frame_len());
+    let x0 = input_vector(model, init, config.pose, s, fl)?;
+    let distances = objective.correspondence_distances(&x0);
+    let kept: Vec<Vec<Correspondence>> = corrs
+        .iter()
+        .zip(&distances)
+        .map(|(frame, dist)| {
+            frame
+                .iter()
+                .zip(dist)
+                .filter(|&(_, &d)| d <= gate)
+                .map(|(c, _)| *c)
+                .collect()
+        })
+        .collect();
+    let dropped =
+        corrs.iter().map(Vec::len).sum::<usize>() - kept.iter().map(Vec::len).sum::<usize>();
+    Ok((kept, dropped))
 }
 
 /// Projects an axis-angle articulation onto the first k PCA components (least squares for

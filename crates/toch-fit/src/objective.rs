@@ -307,6 +307,24 @@ impl<'a> Objective<'a> {
             .expect("parameters have the model's sizes and observed vertices exist")
     }
 
+    /// Each correspondence's distance from its target (metres) at `x`, frame by frame.
+    pub fn correspondence_distances(&self, x: &[f64]) -> Vec<Vec<f64>> {
+        (0..self.frames())
+            .into_par_iter()
+            .map(|t| {
+                let verts = self.frame_state(x, t).output.vertices;
+                self.correspondences[t]
+                    .iter()
+                    .zip(self.stencils[t].iter())
+                    .map(|(c, pairs)| {
+                        let h: DVec3 = pairs.iter().map(|&(v, b)| verts[v as usize] * b).sum();
+                        (h - c.target.as_dvec3()).length()
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
     /// The Gauss-Newton blocks of the Hessian at `x` (data terms through the closed-form
     /// vertex and joint Jacobians, priors exactly), for block-Jacobi preconditioning.
     pub(crate) fn hessian_blocks(&self, x: &[f64]) -> HessianBlocks {

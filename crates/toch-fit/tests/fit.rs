@@ -370,3 +370,86 @@ fn degenerate_correspondences_give_finite_fits() {
         assert!(report.stage2.cost.is_finite(), "{label}: {report:?}");
     }
 }
+
+/// The agreement gate: a field whose correspondences are a fifth wrong (template points
+/// swapped for the frame's farthest one, ≥ 5 cm away on the hand, as a network's bad y is) pulls the fit off;
+/// gated at 30 mm against the start (ground truth + the official noise), nearly all the
+/// wrong ones and few of the right ones are dropped, and the fit is better for it.
+#[test]
+fn agreement_gate_drops_wrong_template_points() {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let t = 6;
+    let (apple, gt) = ground_truth(&model, t);
+    let mut field = field_of(&apple, &gt, &model, 2000);
+    let mut wrong = 0usize;
+    for f in 0..t {
+        let idx: Vec<usize> = (0..field.c[f].len()).filter(|&i| field.c[f][i]).collect();
+        let ys: Vec<glam::Vec3> = idx.iter().map(|&j| field.y[f][j]).collect();
+        for &i in idx.iter().step_by(5) {
+            // The frame's template point farthest from this one.
+            let far = ys
+                .iter()
+                .copied()
+                .max_by(|a, b| {
+                    let (da, db) = ((*a - field.y[f][i]).length(), (*b - field.y[f][i]).length());
+                    da.total_cmp(&db)
+                })
+                .filter(|y| (*y - field.y[f][i]).length() >= 0.05);
+            if let Some(y) = far {
+                field.y[f][i] = y;
+                wrong += 1;
+            }
+        }
+    }
+    let total: usize = field.c.iter().flatten().filter(|&&c| c).count();
+    assert!(wrong * 6 > total, "{wrong} of {total} corrupted");
+    let start = perturbed(&gt, 7);
+    let plain = FitConfig::default();
+    let gated = FitConfig {
+        gate_m: Some(0.03),
+        ..plain
+    };
+    let (a, ra) = fit_sequence(&model, &field, &start, &plain).unwrap();
+    let (b, rb) = fit_sequence(&model, &field, &start, &gated).unwrap();
+    assert_eq!(ra.gated, 0);
+    assert_eq!(rb.gated + rb.correspondences, ra.correspondences);
+    eprintln!("{wrong} of {total} wrong; gate dropped {}", rb.gated);
+    assert!(
+        rb.gated * 10 >= wrong * 9,
+        "dropped {} of {wrong} wrong",
+        rb.gated
+    );
+    assert!(
+        rb.gated <= wrong + (total - wrong) / 20,
+        "dropped {} for {wrong} wrong",
+        rb.gated
+    );
+    let gt_v = gt.hand_vertices_world(&model).unwrap();
+    let mpvpe = |s: &toch_field::Sequence| {
+        let v = s.hand_vertices_world(&model).unwrap();
+        v.iter()
+            .flatten()
+            .zip(gt_v.iter().flatten())
+            .map(|(p, q)| (*p - *q).length())
+            .sum::<f64>()
+            / (t * model.num_vertices()) as f64
+    };
+    let (e0, ea, eb) = (mpvpe(&start), mpvpe(&a), mpvpe(&b));
+    eprintln!(
+        "MPVPE: start {:.2} mm, fit {:.2} mm, gated fit {:.2} mm",
+        e0 * 1e3,
+        ea * 1e3,
+        eb * 1e3
+    );
+    assert!(eb < ea && eb < e0, "start {e0}, fit {ea}, gated {eb}");
+    for bad in [-0.01, f64::NAN] {
+        let cfg = FitConfig {
+            gate_m: Some(bad),
+            ..plain
+        };
+        assert!(
+            fit_sequence(&model, &field, &start, &cfg).is_err(),
+            "gate {bad}"
+        );
+    }
+}

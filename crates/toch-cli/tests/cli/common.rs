@@ -1,5 +1,5 @@
 //! Helpers shared by the CLI tests.
-#![allow(dead_code)] // each test file uses its own subset
+#![allow(dead_code)] // each test module uses its own subset
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -1,12 +1,10 @@
 //! `synth`, `field`, `fit` and `refine` write the same bytes with one thread and with two
 //! (RAYON_NUM_THREADS, which both rayon and candle's CPU kernels follow).
 
-mod common;
-
 use std::path::Path;
 use std::process::Command;
 
-use common::fixture;
+use crate::common::fixture;
 
 fn run(threads: usize, args: &[&str]) {
     let out = Command::new(env!("CARGO_BIN_EXE_toch-cli"))

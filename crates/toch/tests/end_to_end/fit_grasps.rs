@@ -163,7 +163,7 @@ fn correspondences_alone_recover_the_hand_to_a_millimetre() {
 /// 4.4, 4.0 mm — every start reaches the basin the tracker's start gives (2.9 mm on both
 /// objects). (With the earlier Jacobi preconditioning: 5.5–24.3 mm, 3 of 8 within 10 mm.)
 /// A minute on two cores, so not part of `cargo xtask ci`: run with
-/// `cargo test -p toch --test fit_grasps -- --ignored --nocapture random`.
+/// `cargo test -p toch --test end_to_end -- --ignored --nocapture fit_grasps::random`.
 #[test]
 #[ignore = "a one-minute measurement"]
 fn random_starts_basin() {
@@ -191,7 +191,7 @@ fn random_starts_basin() {
 /// The optional penetration term on the same contact frames, at weights 0, 10, 100 and
 /// 1,000 (official weights otherwise): median MPVPE and the median depth of the deepest
 /// vertex inside the object. A measurement (figures in docs/BENCHMARKS.md), so ignored:
-/// `cargo test -p toch --test fit_grasps -- --ignored --nocapture penetration`.
+/// `cargo test -p toch --test end_to_end -- --ignored --nocapture fit_grasps::penetration`.
 #[test]
 #[ignore = "a measurement"]
 fn penetration_term_sweep() {
@@ -219,7 +219,7 @@ fn penetration_term_sweep() {
 
 /// The objective's terms switched off one group at a time (default solver settings):
 /// median and worst contact-frame MPVPE. A measurement (figures in docs/BENCHMARKS.md):
-/// `cargo test -p toch --test fit_grasps -- --ignored --nocapture ablation`.
+/// `cargo test -p toch --test end_to_end -- --ignored --nocapture fit_grasps::ablation`.
 #[test]
 #[ignore = "a measurement"]
 fn objective_ablation() {

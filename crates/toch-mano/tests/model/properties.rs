@@ -2,9 +2,7 @@
 //! differences in f64) on a synthetic model.
 #![allow(clippy::needless_range_loop)] // index loops mirror the maths here
 
-mod common;
-
-use common::toy_model;
+use crate::common::toy_model;
 use glam::DVec3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

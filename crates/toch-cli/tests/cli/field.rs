@@ -1,8 +1,6 @@
 //! `toch-cli field` end to end on a fixture object and a sequence built in the test.
 
-mod common;
-
-use common::{root, toch};
+use crate::common::{root, toch};
 
 use std::path::Path;
 

@@ -1,9 +1,7 @@
 //! The data and refinement commands end to end on fixture objects: synth → perturb →
 //! dataset build → refine → eval → export, the demo, and bad inputs failing cleanly.
 
-mod common;
-
-use common::{fixture, toch, toch_ok};
+use crate::common::{fixture, toch, toch_ok};
 use toch_field::{Manifest, Sequence};
 
 fn one_line_error(out: &std::process::Output, needles: &[&str]) {

@@ -1,8 +1,6 @@
 //! `toch-cli inspect` end to end, through the real binary.
 
-mod common;
-
-use common::{fixture, toch};
+use crate::common::{fixture, toch};
 
 #[test]
 fn json_report_after_cleaning() {

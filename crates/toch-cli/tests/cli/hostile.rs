@@ -4,11 +4,9 @@
 //! and the problem, and leave no output file (final or temporary) behind. Sequences of 1
 //! and 29 frames are valid input and must refine to finite results.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 
-use common::{fixture, toch, toch_ok};
+use crate::common::{fixture, toch, toch_ok};
 use toch_field::{Sequence, TochField};
 use toch_formats::{Array, Npz};
 use toch_geom::Mesh;
@@ -164,7 +162,7 @@ fn setup() -> Files {
     )
     .unwrap();
     // Checkpoints: another configuration's description over these weights; another hand.
-    let ck = common::root().join("fixtures/checkpoints/small");
+    let ck = crate::common::root().join("fixtures/checkpoints/small");
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(ck.with_extension("json")).unwrap()).unwrap();
     for (name, edit) in [("other_config", "config"), ("other_hand", "hand_models")] {

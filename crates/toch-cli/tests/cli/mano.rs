@@ -1,9 +1,7 @@
 //! `toch-cli mano` end to end: against smplx's outputs on the golden MANO-layout model,
 //! on the built-in hand, and on bad input.
 
-mod common;
-
-use common::{root, toch};
+use crate::common::{root, toch};
 
 use toch_formats::{Array, Npz};
 

@@ -2,13 +2,11 @@
 //! file already in the output folder is complete, and a re-run (`synth`) or `--resume`
 //! (`train`) ends with exactly what an uninterrupted run writes.
 
-mod common;
-
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{fixture, toch_ok};
+use crate::common::{fixture, toch_ok};
 use toch_field::Sequence;
 
 /// Starts `toch-cli args`, waits until `ready` holds, kills it. Returns false when the

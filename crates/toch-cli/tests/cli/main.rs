@@ -1,0 +1,12 @@
+//! The `toch-cli` binary, run as a user runs it. One test binary (one link, tests of all
+//! modules scheduled together) rather than one per file.
+
+mod common;
+
+mod determinism;
+mod field;
+mod hostile;
+mod inspect;
+mod interrupt;
+mod mano;
+mod pipeline;

@@ -1,0 +1,5 @@
+//! Field and sequence behaviour on constructed cases (the golden comparison against
+//! trimesh is its own target, `golden`).
+
+mod properties;
+mod sequence;
