@@ -210,6 +210,14 @@ impl Checkpoint {
         })
     }
 
+    /// Sets every subnormal weight to zero (see [`flush_subnormal`]).
+    fn flush_subnormal_weights(&self) -> Result<()> {
+        for v in self.vars.all_vars() {
+            v.set(&flush_subnormal(v.as_tensor())?)?;
+        }
+        Ok(())
+    }
+
     /// A checkpoint from its two files' contents (`name` is used in errors).
     pub fn from_bytes(
         json: &str,
@@ -252,6 +260,7 @@ impl Checkpoint {
             v.set(t).map_err(|e| bad(format!("`{k}`: {e}")))?;
         }
         drop(data);
+        ck.flush_subnormal_weights()?;
         Ok(ck)
     }
 
@@ -303,6 +312,21 @@ impl Checkpoint {
                 ),
             ));
         }
+        ck.flush_subnormal_weights()?;
         Ok(ck)
     }
+}
+
+/// `t` with its subnormal entries (|x| < `f32::MIN_POSITIVE`, not 0) set to zero.
+///
+/// Why: Adam with L2 weight decay shrinks the weights of units that no longer receive a
+/// gradient geometrically (each step by about lr·decay/ε of their value), so a long run
+/// leaves some of them subnormal, and x86 arithmetic on subnormal operands is many
+/// times slower. A checkpoint with 3 % of its weights subnormal (`small-continued`, as
+/// saved) denoised a sequence 2.2× slower than the same weights with those set to zero,
+/// and trained 2.1× slower (2.6 against 5.4 windows/s, same losses): the unexplained
+/// slowdown of the later epochs of that run. Zero is where those weights are going.
+pub(crate) fn flush_subnormal(t: &candle_core::Tensor) -> candle_core::Result<candle_core::Tensor> {
+    let keep = t.abs()?.ge(f32::MIN_POSITIVE)?;
+    keep.where_cond(t, &t.zeros_like()?)
 }

@@ -202,7 +202,8 @@ impl Adam {
             self.m[k] = ((&self.m[k] * B1)? + (&g * (1.0 - B1))?)?.detach();
             self.v[k] = ((&self.v[k] * B2)? + (g.sqr()? * (1.0 - B2))?)?.detach();
             let update = ((&self.m[k] / bc1)? / ((&self.v[k] / bc2)?.sqrt()? + EPS)?)?;
-            var.set(&(w - (update * lr)?)?)?;
+            // Flushed: see `flush_subnormal` (subnormal weights made steps ~2× slower).
+            var.set(&crate::checkpoint::flush_subnormal(&(w - (update * lr)?)?)?)?;
         }
         Ok(())
     }
@@ -577,5 +578,42 @@ mod tests {
         for (a, b) in after.iter().zip([1.0f32, -2.0, 3.0]) {
             assert!((a.abs() - (b.abs() - 0.3)).abs() < 0.01, "{a} from {b}");
         }
+    }
+
+    /// A weight with no gradient but the L2 decay shrinks geometrically under Adam (each
+    /// step by about lr·decay/ε of itself); it must reach zero without passing through
+    /// subnormal values, which slow every matmul that reads them.
+    #[test]
+    fn adam_never_leaves_a_subnormal_weight() {
+        let dev = Device::Cpu;
+        let w = Var::from_tensor(&Tensor::new(&[1.0f32, 1e-3], &dev).unwrap()).unwrap();
+        let mut opt = Adam::new(vec![("w".into(), w.clone())], 1e-6).unwrap();
+        let mut smallest = f32::INFINITY;
+        // Without the flush this weight is subnormal from step ~1,406 on (f32 arithmetic).
+        for step in 0..1600 {
+            // Only the first weight is in the loss: the second is an idle unit's.
+            let loss = w
+                .as_tensor()
+                .narrow(0, 0, 1)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            opt.backward_step(&loss, 0.005).unwrap();
+            let idle = w.as_tensor().to_vec1::<f32>().unwrap()[1];
+            assert!(
+                idle == 0.0 || idle.abs() >= f32::MIN_POSITIVE,
+                "step {step}: subnormal weight {idle:e}"
+            );
+            if idle != 0.0 {
+                smallest = smallest.min(idle.abs());
+            }
+        }
+        // The decay did go down to where subnormals begin.
+        assert!(
+            smallest < 1e-30,
+            "smallest nonzero idle weight {smallest:e}"
+        );
     }
 }

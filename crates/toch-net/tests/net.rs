@@ -295,3 +295,40 @@ fn inference_on_short_and_long_sequences() {
     let empty = common::field(&pts, 0, 0.0, 0.0);
     assert!(denoise(&ck, &empty, &InferOptions::default(), &cpu()).is_err());
 }
+
+/// Loading sets subnormal weights to zero: the committed `small-continued` file holds
+/// thousands of them (Adam's L2 decay shrinks idle weights geometrically), which made its
+/// inference 2.2× slower; after loading there are none, and no normal weight changed.
+#[test]
+fn loading_flushes_subnormal_weights() {
+    let stem = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fixtures/checkpoints/small-continued");
+    let raw = candle_core::safetensors::load(stem.with_extension("safetensors"), &cpu()).unwrap();
+    let subnormal = |x: f32| x != 0.0 && x.abs() < f32::MIN_POSITIVE;
+    let in_file: usize = raw
+        .values()
+        .map(|t| {
+            let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            v.into_iter().filter(|x| subnormal(*x)).count()
+        })
+        .sum();
+    assert!(in_file > 1000, "{in_file} subnormal weights in the file");
+    let ck = Checkpoint::load(&stem, &cpu()).unwrap();
+    let data = ck.vars.data().lock().unwrap();
+    for (name, var) in data.iter() {
+        let loaded = var
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let stored = raw[name].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (a, b) in loaded.iter().zip(&stored) {
+            assert!(!subnormal(*a), "`{name}` keeps a subnormal weight");
+            assert!(
+                a == b || (subnormal(*b) && *a == 0.0),
+                "`{name}`: {b} loaded as {a}"
+            );
+        }
+    }
+}
