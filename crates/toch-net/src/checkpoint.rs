@@ -149,15 +149,7 @@ impl Checkpoint {
     /// same canonical hand space, else a clear error and nothing is changed.
     pub fn copy_weights_from(&mut self, src: &Checkpoint) -> Result<()> {
         let (a, b) = (&self.meta.config, &src.meta.config);
-        let same_layers = a.input_dim == b.input_dim
-            && a.encoder_widths == b.encoder_widths
-            && a.encoder_gru == b.encoder_gru
-            && a.latent_dim == b.latent_dim
-            && a.decoder_gru == b.decoder_gru
-            && a.decoder_widths == b.decoder_widths
-            && a.head_width == b.head_width
-            && a.window == b.window;
-        if !same_layers {
+        if a.architecture() != b.architecture() {
             return Err(NetError::Invalid(format!(
                 "the checkpoint is the `{}` configuration, this model is `{}`: their layers differ",
                 b.name, a.name

@@ -30,6 +30,18 @@ pub struct NetConfig {
 }
 
 impl NetConfig {
+    /// The configuration without its name and training-only settings (points per
+    /// window): two configurations with equal architectures have the same layers, and
+    /// weights can move between them. Every other field counts, new ones included.
+    pub fn architecture(&self) -> NetConfig {
+        NetConfig {
+            name: String::new(),
+            input_points: 0,
+            query_points: 0,
+            ..self.clone()
+        }
+    }
+
     /// The official widths (`model.py`): 1,506,693 parameters, 2000 input and 2000 query
     /// points, T = 30.
     pub fn paper() -> NetConfig {
