@@ -404,7 +404,9 @@ fn load_resume_state(
         let t = stored
             .get(&format!("w.{name}"))
             .ok_or_else(|| bad(format!("no weights `{name}`")))?;
-        var.set(t).map_err(|e| bad(format!("`{name}`: {e}")))?;
+        // A state saved before Adam flushed its weights may hold subnormals.
+        let t = crate::checkpoint::flush_subnormal(t)?;
+        var.set(&t).map_err(|e| bad(format!("`{name}`: {e}")))?;
     }
     let step = stored
         .get("step")
