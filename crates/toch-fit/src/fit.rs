@@ -157,13 +157,15 @@ fn fit_window_impl(
             corrs.len()
         )));
     }
+    let kept;
     let (corrs, gated) = match (config.gate_m, config.init) {
         (Some(gate), Init::Input) => {
-            gate_correspondences(model, template, corrs, init, config, gate)?
+            let dropped;
+            (kept, dropped) = gate_correspondences(model, template, corrs, init, config, gate)?;
+            (&kept[..], dropped)
         }
-        _ => (corrs.to_vec(), 0),
+        _ => (corrs, 0),
     };
-    let corrs = &corrs[..];
     let mut objective = Objective::new(model, &template.faces, corrs, config.weights, config.pose);
     if let Some((grid, mirrored)) = object
         && config.weights.penetration > 0.0

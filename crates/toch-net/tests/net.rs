@@ -296,39 +296,58 @@ fn inference_on_short_and_long_sequences() {
     assert!(denoise(&ck, &empty, &InferOptions::default(), &cpu()).is_err());
 }
 
-/// Loading sets subnormal weights to zero: the committed `small-continued` file holds
-/// thousands of them (Adam's L2 decay shrinks idle weights geometrically), which made its
-/// inference 2.2× slower; after loading there are none, and no normal weight changed.
+/// Loading sets subnormal weights to zero (Adam's L2 decay shrinks idle weights
+/// geometrically; `small-continued` as first saved had 3.2 % of them, which made its
+/// inference 2.2× slower): a saved checkpoint with subnormals written into two of its
+/// tensors loads, from the file and from bytes, with none, and every other weight equal.
 #[test]
 fn loading_flushes_subnormal_weights() {
-    let stem = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../fixtures/checkpoints/small-continued");
-    let raw = candle_core::safetensors::load(stem.with_extension("safetensors"), &cpu()).unwrap();
-    let subnormal = |x: f32| x != 0.0 && x.abs() < f32::MIN_POSITIVE;
-    let in_file: usize = raw
-        .values()
-        .map(|t| {
-            let v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            v.into_iter().filter(|x| subnormal(*x)).count()
-        })
-        .sum();
-    assert!(in_file > 1000, "{in_file} subnormal weights in the file");
-    let ck = Checkpoint::load(&stem, &cpu()).unwrap();
-    let data = ck.vars.data().lock().unwrap();
-    for (name, var) in data.iter() {
-        let loaded = var
-            .as_tensor()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        let stored = raw[name].flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        for (a, b) in loaded.iter().zip(&stored) {
-            assert!(!subnormal(*a), "`{name}` keeps a subnormal weight");
-            assert!(
-                a == b || (subnormal(*b) && *a == 0.0),
-                "`{name}`: {b} loaded as {a}"
-            );
+    let config = NetConfig::tiny();
+    let ck = Checkpoint::init(&config, common::meta(&config), 3, &cpu()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let stem = dir.path().join("sub");
+    ck.save(&stem).unwrap();
+    let weights = stem.with_extension("safetensors");
+    let mut raw = candle_core::safetensors::load(&weights, &cpu()).unwrap();
+    let mut names: Vec<String> = raw.keys().cloned().collect();
+    names.sort();
+    for name in &names[..2] {
+        let t = &raw[name];
+        let mut v = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (k, x) in v.iter_mut().enumerate().step_by(3) {
+            *x = if k % 2 == 0 { 1e-40 } else { -3e-39 };
         }
+        let edited = Tensor::from_vec(v, t.shape(), &cpu()).unwrap();
+        raw.insert(name.clone(), edited);
+    }
+    candle_core::safetensors::save(&raw, &weights).unwrap();
+    let subnormal = |x: f32| x != 0.0 && x.abs() < f32::MIN_POSITIVE;
+    let json = std::fs::read_to_string(stem.with_extension("json")).unwrap();
+    let bytes = std::fs::read(&weights).unwrap();
+    for loaded in [
+        Checkpoint::load(&stem, &cpu()).unwrap(),
+        Checkpoint::from_bytes(&json, &bytes, "sub", &cpu()).unwrap(),
+    ] {
+        let data = loaded.vars.data().lock().unwrap();
+        let mut flushed = 0;
+        for (name, var) in data.iter() {
+            let got = var
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            let stored = raw[name].flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for (a, b) in got.iter().zip(&stored) {
+                assert!(!subnormal(*a), "`{name}` keeps a subnormal weight");
+                if subnormal(*b) {
+                    assert_eq!(*a, 0.0);
+                    flushed += 1;
+                } else {
+                    assert_eq!(a, b, "`{name}`");
+                }
+            }
+        }
+        assert!(flushed > 10, "{flushed} weights flushed");
     }
 }

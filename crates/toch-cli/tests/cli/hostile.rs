@@ -324,6 +324,17 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["open.ply", "closed"],
         ),
         (
+            args(&[
+                "refine",
+                "--object",
+                &cube,
+                "--seq",
+                &p("gt.npz"),
+                "--gate-mm=-5",
+            ]),
+            vec!["--gate-mm", "≥ 0"],
+        ),
+        (
             args(&["refine", "--object", &p("inf.ply"), "--seq", &p("gt.npz")]),
             vec!["inf.ply"],
         ),
