@@ -126,6 +126,12 @@ impl Stencils {
     }
 }
 
+/// Where a correspondence's template point is on the posed vertices `verts`, from its
+/// stencil `pairs`.
+fn posed_point(verts: &[DVec3], pairs: &[(u32, f64)]) -> DVec3 {
+    pairs.iter().map(|&(v, b)| verts[v as usize] * b).sum()
+}
+
 /// The Gauss-Newton approximation of the Hessian's diagonal blocks: one dense block per
 /// frame over `[orient | transl | pose]` and one over the shape, row-major. The temporal
 /// terms contribute their diagonal blocks; their couplings between frames (and the
@@ -316,10 +322,7 @@ impl<'a> Objective<'a> {
                 self.correspondences[t]
                     .iter()
                     .zip(self.stencils[t].iter())
-                    .map(|(c, pairs)| {
-                        let h: DVec3 = pairs.iter().map(|&(v, b)| verts[v as usize] * b).sum();
-                        (h - c.target.as_dvec3()).length()
-                    })
+                    .map(|(c, pairs)| (posed_point(&verts, pairs) - c.target.as_dvec3()).length())
                     .collect()
             })
             .collect()
@@ -508,7 +511,7 @@ impl<'a> Objective<'a> {
                 let mut vres = vec![DVec3::ZERO; nv];
                 let mut sq = 0.0;
                 for (c, pairs) in self.correspondences[t].iter().zip(self.stencils[t].iter()) {
-                    let h: DVec3 = pairs.iter().map(|&(v, b)| verts[v as usize] * b).sum();
+                    let h = posed_point(verts, pairs);
                     let r = h - c.target.as_dvec3();
                     sq += r.length_squared();
                     let g = r * (2.0 * sc.corr);
