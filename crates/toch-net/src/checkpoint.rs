@@ -217,6 +217,33 @@ impl Checkpoint {
         name: &str,
         device: &Device,
     ) -> Result<Checkpoint> {
+        let meta = Self::parse_meta(json, name)?;
+        Self::from_meta(meta, weights, name, device)
+    }
+
+    /// Loads a checkpoint (either file or the stem) onto `device`. Fails with the file
+    /// named when it is missing, of another format, or its weights do not fit its
+    /// configuration.
+    pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
+        let (weights, json) = checkpoint_paths(path);
+        let read_error = |p: &Path, e: std::io::Error| NetError::Checkpoint {
+            path: p.display().to_string(),
+            message: if e.kind() == std::io::ErrorKind::NotFound {
+                "missing".into()
+            } else {
+                e.to_string()
+            },
+        };
+        let text = std::fs::read_to_string(&json).map_err(|e| read_error(&json, e))?;
+        // The description is checked before the weights are read: a checkpoint of another
+        // format fails on its JSON, whatever its weights file holds.
+        let meta = Self::parse_meta(&text, &json.display().to_string())?;
+        let bytes = std::fs::read(&weights).map_err(|e| read_error(&weights, e))?;
+        Self::from_meta(meta, &bytes, &weights.display().to_string(), device)
+    }
+
+    /// Parses a checkpoint description and checks its format version.
+    fn parse_meta(json: &str, name: &str) -> Result<CheckpointMeta> {
         let bad = |m: String| NetError::Checkpoint {
             path: name.to_string(),
             message: m,
@@ -229,80 +256,52 @@ impl Checkpoint {
                 meta.format
             )));
         }
-        let ck = Checkpoint::init(&meta.config.clone(), meta, 0, device)?;
-        let stored = candle_core::safetensors::load_buffer(weights, device)
-            .map_err(|e| bad(e.to_string()))?;
-        let data = ck
-            .vars
-            .data()
-            .lock()
-            .map_err(|_| NetError::Invalid("variable map poisoned".into()))?;
-        if stored.len() != data.len() {
-            return Err(bad(format!(
-                "{} tensors, the `{}` configuration has {}",
-                stored.len(),
-                ck.meta.config.name,
-                data.len()
-            )));
-        }
-        for (k, v) in data.iter() {
-            let t = stored
-                .get(k)
-                .ok_or_else(|| bad(format!("no tensor `{k}`")))?;
-            v.set(t).map_err(|e| bad(format!("`{k}`: {e}")))?;
-        }
-        drop(data);
-        ck.flush_subnormal_weights()?;
-        Ok(ck)
+        Ok(meta)
     }
 
-    /// Loads a checkpoint (either file or the stem) onto `device`. Fails with the file
-    /// named when it is missing, of another format, or its weights do not fit its
-    /// configuration.
-    pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
-        let (weights, json) = checkpoint_paths(path);
-        let bad = |p: &Path, m: String| NetError::Checkpoint {
-            path: p.display().to_string(),
-            message: m,
+    /// Builds the model `meta` describes and sets its weights from a safetensors buffer,
+    /// which must hold exactly the configuration's tensors with their shapes. The one
+    /// weight loader behind [`Checkpoint::load`] and [`Checkpoint::from_bytes`].
+    fn from_meta(
+        meta: CheckpointMeta,
+        weights: &[u8],
+        name: &str,
+        device: &Device,
+    ) -> Result<Checkpoint> {
+        let ck = Checkpoint::init(&meta.config.clone(), meta, 0, device)?;
+        let misfit = |m: String| NetError::Checkpoint {
+            path: name.to_string(),
+            message: format!(
+                "weights do not fit the `{}` configuration: {m}",
+                ck.meta.config.name
+            ),
         };
-        let text = std::fs::read_to_string(&json).map_err(|e| bad(&json, e.to_string()))?;
-        let meta: CheckpointMeta = serde_json::from_str(&text)
-            .map_err(|e| bad(&json, format!("not a checkpoint description: {e}")))?;
-        if meta.format != CHECKPOINT_FORMAT {
-            return Err(bad(
-                &json,
-                format!(
-                    "format `{}`, this build reads `{CHECKPOINT_FORMAT}`",
-                    meta.format
-                ),
-            ));
-        }
-        let mut ck = Checkpoint::init(&meta.config.clone(), meta, 0, device)?;
-        if !weights.is_file() {
-            return Err(bad(&weights, "missing".into()));
-        }
-        ck.vars.load(&weights).map_err(|e| {
-            bad(
-                &weights,
-                format!(
-                    "weights do not fit the `{}` configuration: {e}",
-                    ck.meta.config.name
-                ),
-            )
+        let stored = candle_core::safetensors::load_buffer(weights, device).map_err(|e| {
+            NetError::Checkpoint {
+                path: name.to_string(),
+                message: e.to_string(),
+            }
         })?;
-        // VarMap::load ignores extra tensors; a file with more tensors is another model.
-        let stored = candle_core::safetensors::load(&weights, &Device::Cpu)
-            .map_err(|e| bad(&weights, e.to_string()))?;
-        if stored.len() != ck.vars.all_vars().len() {
-            return Err(bad(
-                &weights,
-                format!(
-                    "{} tensors, the `{}` configuration has {}",
+        {
+            let data = ck
+                .vars
+                .data()
+                .lock()
+                .map_err(|_| NetError::Invalid("variable map poisoned".into()))?;
+            // A file with more tensors than the configuration is another model.
+            if stored.len() != data.len() {
+                return Err(misfit(format!(
+                    "{} tensors, the configuration has {}",
                     stored.len(),
-                    ck.meta.config.name,
-                    ck.vars.all_vars().len()
-                ),
-            ));
+                    data.len()
+                )));
+            }
+            for (k, v) in data.iter() {
+                let t = stored
+                    .get(k)
+                    .ok_or_else(|| misfit(format!("no tensor `{k}`")))?;
+                v.set(t).map_err(|e| misfit(format!("`{k}`: {e}")))?;
+            }
         }
         ck.flush_subnormal_weights()?;
         Ok(ck)

@@ -230,6 +230,37 @@ fn checkpoints_for_another_model_or_hand_are_refused() {
             .to_string()
             .contains("bad.json")
     );
+    // Truncated weights, weights with a tensor too many and a missing weights file: each
+    // refused by the file loader (naming the weights file) and by the bytes loader.
+    let good = dir.path().join("g");
+    ck.save(&good).unwrap();
+    let good_json = std::fs::read_to_string(dir.path().join("g.json")).unwrap();
+    let bytes = std::fs::read(dir.path().join("g.safetensors")).unwrap();
+    let mut extra = candle_core::safetensors::load_buffer(&bytes, &cpu()).unwrap();
+    extra.insert(
+        "extra.weight".into(),
+        candle_core::Tensor::zeros(3, candle_core::DType::F32, &cpu()).unwrap(),
+    );
+    let extra_path = dir.path().join("extra.safetensors");
+    candle_core::safetensors::save(&extra, &extra_path).unwrap();
+    let cases: [(&str, Vec<u8>); 2] = [
+        ("truncated", bytes[..bytes.len() / 2].to_vec()),
+        ("tensor too many", std::fs::read(&extra_path).unwrap()),
+    ];
+    for (what, weights) in cases {
+        std::fs::write(dir.path().join("g.safetensors"), &weights).unwrap();
+        let e = Checkpoint::load(&good, &cpu()).unwrap_err().to_string();
+        assert!(e.contains("g.safetensors"), "{what}: {e}");
+        assert!(
+            Checkpoint::from_bytes(&good_json, &weights, "g", &cpu()).is_err(),
+            "{what}"
+        );
+    }
+    let e = Checkpoint::load(&good, &cpu()).unwrap_err().to_string();
+    assert!(e.contains("tiny") && e.contains("tensors"), "{e}");
+    std::fs::remove_file(dir.path().join("g.safetensors")).unwrap();
+    let e = Checkpoint::load(&good, &cpu()).unwrap_err().to_string();
+    assert!(e.contains("g.safetensors") && e.contains("missing"), "{e}");
     // A field from another canonical space (another hand model).
     let mut f = common::field(&common::points(50), 10, 0.0, 0.0);
     f.space.scale = 3.0;
