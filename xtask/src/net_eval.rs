@@ -64,7 +64,7 @@ pub fn run(checkpoint: Option<&Path>, split_name: &str, per_object: usize) -> Re
     }
     let mut md = format!(
         "`cargo xtask net-eval --split {split_name} --sequences {per_object}`: {sequences} sequences ({} frames) on {}, protocol B, 2000 points; checkpoint `{}` ({}).\n\n\
-         | field | threshold | stitching | precision [%] | recall [%] | IoU [%] | d MAE [mm] | y error [mm] |\n|---|---|---|---|---|---|---|---|\n",
+         | field | threshold | stitching | precision [%] | recall [%] | IoU [%] | d MAE [mm] | y error [mm] | y error, \\|d\\| ≤ 1 cm [mm] |\n|---|---|---|---|---|---|---|---|---|\n",
         input.frames,
         names.join(", "),
         checkpoint.map_or("shipped".to_string(), |p| p.display().to_string()),
@@ -72,12 +72,13 @@ pub fn run(checkpoint: Option<&Path>, split_name: &str, per_object: usize) -> Re
     );
     let row = |label: &str, t: &str, s: &str, a: &FieldAgreement| {
         format!(
-            "| {label} | {t} | {s} | {:.1} | {:.1} | {:.1} | {:.2} | {:.1} |\n",
+            "| {label} | {t} | {s} | {:.1} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} |\n",
             a.precision_pct(),
             a.recall_pct(),
             a.iou_pct(),
             a.d_mae_mm(),
-            a.y_error_mm()
+            a.y_error_mm(),
+            a.near_y_error_mm()
         )
     };
     md += &row("noisy input", "—", "—", &input);

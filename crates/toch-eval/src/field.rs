@@ -25,9 +25,18 @@ pub struct FieldAgreement {
     /// Σ ‖ŷ − y‖ over the true positives, in metres on the hand template (canonical
     /// distances divided by the canonical scale).
     pub sum_y_m: f64,
+    /// True positives whose ground-truth point is within [`FieldAgreement::NEAR_M`] of
+    /// the hand (|d| ≤ 1 cm): the correspondences that decide where the fingers touch.
+    pub near_true_positives: usize,
+    /// Σ ‖ŷ − y‖ over those, metres on the template.
+    pub sum_near_y_m: f64,
 }
 
 impl FieldAgreement {
+    /// The ground-truth distance (metres) up to which a correspondence counts as near
+    /// contact in [`FieldAgreement::near_y_error_mm`].
+    pub const NEAR_M: f32 = 0.01;
+
     /// Adds the frames of `pred` against `truth` (same points, frames and canonical space).
     pub fn add(&mut self, pred: &TochField, truth: &TochField) -> Result<()> {
         if pred.num_frames() != truth.num_frames() || pred.num_points() != truth.num_points() {
@@ -55,7 +64,12 @@ impl FieldAgreement {
                 if p && t {
                     self.true_positives += 1;
                     self.sum_abs_d_m += (pred.d[f][i] - truth.d[f][i]).abs() as f64;
-                    self.sum_y_m += (pred.y[f][i] - truth.y[f][i]).length() as f64 / scale;
+                    let y_m = (pred.y[f][i] - truth.y[f][i]).length() as f64 / scale;
+                    self.sum_y_m += y_m;
+                    if truth.d[f][i].abs() <= Self::NEAR_M {
+                        self.near_true_positives += 1;
+                        self.sum_near_y_m += y_m;
+                    }
                 }
             }
         }
@@ -90,6 +104,12 @@ impl FieldAgreement {
     /// Mean ‖ŷ − y‖ over the true positives, millimetres on the template (NaN with none).
     pub fn y_error_mm(&self) -> f64 {
         1e3 * self.sum_y_m / self.true_positives as f64
+    }
+
+    /// Mean ‖ŷ − y‖ over the true positives within [`FieldAgreement::NEAR_M`] of the
+    /// hand, millimetres on the template (NaN with none).
+    pub fn near_y_error_mm(&self) -> f64 {
+        1e3 * self.sum_near_y_m / self.near_true_positives as f64
     }
 }
 
@@ -154,6 +174,18 @@ mod tests {
         assert!((a.d_mae_mm() - 3.0).abs() < 1e-3);
         // 0.05 canonical units at scale 5 is 1 cm on the template.
         assert!((a.y_error_mm() - 10.0).abs() < 1e-3);
+        // Both true positives are 1 cm from the hand: near contact, same error.
+        assert_eq!(a.near_true_positives, 2);
+        assert!((a.near_y_error_mm() - 10.0).abs() < 1e-3);
+        // Moved 3 cm away, the second frame's point leaves the near set.
+        let mut far = truth.clone();
+        far.d[1][0] = 0.03;
+        far.y[1][0] = Vec3::new(0.0, 0.15, 0.0);
+        let mut b = FieldAgreement::default();
+        b.add(&pred, &far).unwrap();
+        assert_eq!((b.true_positives, b.near_true_positives), (2, 1));
+        assert!((b.near_y_error_mm() - 10.0).abs() < 1e-3);
+        assert!((b.y_error_mm() - 15.0).abs() < 1e-3);
         // Pooling a second copy keeps the rates and doubles the counts.
         a.add(&pred, &truth).unwrap();
         assert_eq!(a.true_positives, 4);
