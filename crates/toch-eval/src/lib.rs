@@ -9,7 +9,8 @@
 //! it: TOCH's claim is that it does not snap those onto the object).
 //!
 //! [`FieldAgreement`] scores a denoised TOCH field against the ground-truth field
-//! (correspondence precision, recall and IoU; distance and template-point errors).
+//! (correspondence precision, recall and IoU; distance and template-point errors, the
+//! latter also near contact).
 //!
 //! What it is not: no refinement, no I/O beyond what callers pass in.
 
