@@ -416,8 +416,35 @@ fn load_resume_state(
         .copied()
         .unwrap_or(0) as usize;
     opt.restore(step, &stored)?;
-    ck.meta = meta;
-    Ok(Some(tensor_json(stored.get("log"), "log")?))
+    let log: RunLog = tensor_json(stored.get("log"), "log")?;
+    let now = std::mem::take(&mut ck.meta.training);
+    ck.meta = with_resume_recorded(meta, now, log.epochs.len());
+    Ok(Some(log))
+}
+
+/// The run's stored description with this invocation's training record (`now`) added to
+/// its `training.resumed` list, so a checkpoint written after a resume says every way it
+/// was run (a resume may lengthen the schedule), not only how the run began.
+fn with_resume_recorded(
+    mut meta: CheckpointMeta,
+    now: serde_json::Value,
+    after_epoch: usize,
+) -> CheckpointMeta {
+    use serde_json::{Value, json};
+    let mut training = match std::mem::take(&mut meta.training) {
+        Value::Object(m) => m,
+        Value::Null => serde_json::Map::new(),
+        other => [("original".to_string(), other)].into_iter().collect(),
+    };
+    let entry = json!({ "after_epoch": after_epoch, "training": now });
+    match training.get_mut("resumed") {
+        Some(Value::Array(list)) => list.push(entry),
+        _ => {
+            training.insert("resumed".into(), Value::Array(vec![entry]));
+        }
+    }
+    meta.training = Value::Object(training);
+    meta
 }
 
 // The run's inputs are all distinct things a caller chooses; a struct would only rename them.

@@ -157,9 +157,19 @@ fn save_load_round_trip_and_resume_are_exact() {
     std::fs::write(run_b.join(".resume.safetensors.999.tmp"), b"half a file").unwrap();
     std::fs::remove_file(run_b.join("last.safetensors")).unwrap();
     std::fs::write(run_b.join("log.json"), b"").unwrap();
-    let mut b2 = Checkpoint::init(&config, common::meta(&config), 99, &cpu()).unwrap();
+    let mut meta2 = common::meta(&config);
+    meta2.training = serde_json::json!({ "command": "resumed run" });
+    let mut b2 = Checkpoint::init(&config, meta2, 99, &cpu()).unwrap();
     let log = run(&mut b2, "b", 4, true).unwrap();
     assert_eq!(log.epochs.len(), 4);
+    // The checkpoints written after the resume record the resumed invocation too.
+    let last = Checkpoint::load(&run_b.join("last"), &cpu()).unwrap();
+    assert_eq!(
+        last.meta.training["resumed"],
+        serde_json::json!([{ "after_epoch": 2, "training": { "command": "resumed run" } }]),
+        "{}",
+        last.meta.training
+    );
     let batch = data
         .batch(
             &[0, 1],
