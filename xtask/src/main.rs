@@ -86,6 +86,11 @@ enum Cmd {
         /// refine's. With a value other than the default the tables are printed only.
         #[arg(long)]
         gate_mm: Option<f64>,
+        /// Weight of the fits' correspondence term (see `toch_fit::FitWeights::corr`);
+        /// default: refine's. With a value other than the default the tables are
+        /// printed only.
+        #[arg(long)]
+        corr_weight: Option<f64>,
     },
     /// Score a checkpoint's denoised fields against ground-truth fields on synthetic
     /// sequences of the validation (or test) objects, for each stitching rule and
@@ -100,6 +105,10 @@ enum Cmd {
         /// Sequences per object.
         #[arg(long, default_value_t = 4)]
         sequences: usize,
+        /// Also fit the hand to ground-truth fields with the network's d and/or y put in,
+        /// to see which part of the field limits the refinement.
+        #[arg(long)]
+        fit_ablation: bool,
     },
     /// Write seed corpora from the fixtures and run the cargo-fuzz targets in `fuzz/`
     /// (needs a nightly toolchain and `cargo install cargo-fuzz`; docs/FUZZING.md).
@@ -157,12 +166,20 @@ fn main() -> Result<()> {
             split,
             checkpoint,
             gate_mm,
-        } => bench_report::run(sequences, &split, checkpoint.as_deref(), gate_mm),
+            corr_weight,
+        } => bench_report::run(
+            sequences,
+            &split,
+            checkpoint.as_deref(),
+            gate_mm,
+            corr_weight,
+        ),
         Cmd::NetEval {
             checkpoint,
             split,
             sequences,
-        } => net_eval::run(checkpoint.as_deref(), &split, sequences),
+            fit_ablation,
+        } => net_eval::run(checkpoint.as_deref(), &split, sequences, fit_ablation),
         Cmd::Fuzz {
             targets,
             seconds,

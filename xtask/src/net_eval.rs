@@ -4,13 +4,19 @@
 //! threshold, and each result scored against the clean sequence's field. The noisy input
 //! field is scored the same way, as the baseline a network must beat. Choices made from
 //! these figures (stitching, threshold) are made on the validation split.
+//!
+//! With `--fit-ablation` it also fits the hand (refine's fit settings, from the noisy
+//! start) to fields that mix the ground truth with the network's output on the
+//! correspondences both hold, to say which part of the field (which points, d or y)
+//! costs the refinement its accuracy.
 
 use std::path::Path;
 
 use anyhow::{Result, bail};
 use candle_core::Device;
-use toch_eval::FieldAgreement;
-use toch_field::{FieldComputer, FieldConfig, ObjectPoints};
+use toch::RefineOptions;
+use toch_eval::{EvalConfig, EvalObject, FieldAgreement, PreparedTruth};
+use toch_field::{FieldComputer, FieldConfig, ObjectPoints, TochField};
 use toch_mano::{HandModel, Side};
 use toch_net::{InferOptions, Stitch};
 
@@ -18,7 +24,56 @@ use crate::bench_report::{SplitObject, split_names, split_objects};
 use toch_data::dataset::SplitSpec;
 use toch_data::perturb::{PerturbConfig, Protocol, perturb};
 
-pub fn run(checkpoint: Option<&Path>, split_name: &str, per_object: usize) -> Result<()> {
+/// The fields of the fit ablation, in table order.
+const ABLATION: [&str; 10] = [
+    "ground-truth field (the oracle)",
+    "ground truth on the true positives only",
+    "true positives: network d, true y",
+    "true positives: true d, network y",
+    "true positives: network d and y",
+    "network field (what refine fits)",
+    "noisy input field",
+    "network field, |d̂| ≤ 3 cm",
+    "network field, |d̂| ≤ 1.5 cm",
+    "network field, |d̂| ≤ 0.75 cm",
+];
+
+/// `field` with the correspondences farther than `max_m` from the hand dropped.
+fn within(field: &TochField, max_m: f32) -> TochField {
+    let mut f = field.clone();
+    for (c, d) in f.c.iter_mut().zip(&field.d) {
+        for (c, d) in c.iter_mut().zip(d) {
+            *c &= d.abs() <= max_m;
+        }
+    }
+    f
+}
+
+/// The ground-truth field restricted to the correspondences `pred` also holds, with d
+/// and/or y taken from `pred` there.
+fn on_true_positives(truth: &TochField, pred: &TochField, pred_d: bool, pred_y: bool) -> TochField {
+    let mut f = truth.clone();
+    for t in 0..f.num_frames() {
+        for i in 0..f.num_points() {
+            let tp = truth.c[t][i] && pred.c[t][i];
+            f.c[t][i] = tp;
+            if tp && pred_d {
+                f.d[t][i] = pred.d[t][i];
+            }
+            if tp && pred_y {
+                f.y[t][i] = pred.y[t][i];
+            }
+        }
+    }
+    f
+}
+
+pub fn run(
+    checkpoint: Option<&Path>,
+    split_name: &str,
+    per_object: usize,
+    fit_ablation: bool,
+) -> Result<()> {
     if per_object == 0 {
         bail!("--sequences must be at least 1");
     }
@@ -32,8 +87,17 @@ pub fn run(checkpoint: Option<&Path>, split_name: &str, per_object: usize) -> Re
     let mut input = FieldAgreement::default();
     let mut denoised = vec![FieldAgreement::default(); thresholds.len() * stitches.len()];
     let mut sequences = 0;
+    let refine = RefineOptions::default();
+    let ecfg = EvalConfig::default();
+    // Σ MPJPE [mm] and Σ contact IoU [%] per ablation field, over sequences.
+    let mut ablation = [(0.0f64, 0.0f64); ABLATION.len()];
     for object in split_objects(names)? {
         let SplitObject { name, mesh, .. } = &object;
+        let eobj = if fit_ablation {
+            Some(EvalObject::new(mesh, &ecfg)?)
+        } else {
+            None
+        };
         // The points and the field computer depend on the object alone.
         let points = ObjectPoints::sample(mesh, 2000, 0)?;
         let fc = FieldComputer::new(mesh, &points, &model, FieldConfig::default())?;
@@ -59,12 +123,34 @@ pub fn run(checkpoint: Option<&Path>, split_name: &str, per_object: usize) -> Re
                     denoised[ti * stitches.len() + si].add(&pred, &truth)?;
                 }
             }
+            if let Some(eobj) = &eobj {
+                let pred = toch_net::denoise(&ck, &noisy_field, &refine.infer, &device)?;
+                let scorer = PreparedTruth::new(eobj, &gt, &model, &ecfg)?;
+                let fields = [
+                    truth.clone(),
+                    on_true_positives(&truth, &pred, false, false),
+                    on_true_positives(&truth, &pred, true, false),
+                    on_true_positives(&truth, &pred, false, true),
+                    on_true_positives(&truth, &pred, true, true),
+                    pred.clone(),
+                    noisy_field.clone(),
+                    within(&pred, 0.03),
+                    within(&pred, 0.015),
+                    within(&pred, 0.0075),
+                ];
+                for (acc, field) in ablation.iter_mut().zip(&fields) {
+                    let (fitted, _) = toch_fit::fit_sequence(&model, field, &noisy, &refine.fit)?;
+                    let s = scorer.score(&fitted)?.all;
+                    acc.0 += s.mpjpe_mm;
+                    acc.1 += s.contact_iou_pct;
+                }
+            }
             sequences += 1;
         }
     }
     let mut md = format!(
         "`cargo xtask net-eval --split {split_name} --sequences {per_object}`: {sequences} sequences ({} frames) on {}, protocol B, 2000 points; checkpoint `{}` ({}).\n\n\
-         | field | threshold | stitching | precision [%] | recall [%] | IoU [%] | d MAE [mm] | y error [mm] | y error, \\|d\\| ≤ 1 cm [mm] |\n|---|---|---|---|---|---|---|---|---|\n",
+         | field | threshold | stitching | precision [%] | recall [%] | IoU [%] | d MAE [mm] | d bias [mm] | y error [mm] | y error, \\|d\\| ≤ 1 cm [mm] |\n|---|---|---|---|---|---|---|---|---|---|\n",
         input.frames,
         names.join(", "),
         checkpoint.map_or("shipped".to_string(), |p| p.display().to_string()),
@@ -72,11 +158,12 @@ pub fn run(checkpoint: Option<&Path>, split_name: &str, per_object: usize) -> Re
     );
     let row = |label: &str, t: &str, s: &str, a: &FieldAgreement| {
         format!(
-            "| {label} | {t} | {s} | {:.1} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} |\n",
+            "| {label} | {t} | {s} | {:.1} | {:.1} | {:.1} | {:.2} | {:+.2} | {:.1} | {:.1} |\n",
             a.precision_pct(),
             a.recall_pct(),
             a.iou_pct(),
             a.d_mae_mm(),
+            a.d_bias_mm(),
             a.y_error_mm(),
             a.near_y_error_mm()
         )
@@ -90,6 +177,16 @@ pub fn run(checkpoint: Option<&Path>, split_name: &str, per_object: usize) -> Re
                 &format!("{stitch:?}"),
                 &denoised[ti * stitches.len() + si],
             );
+        }
+    }
+    if fit_ablation {
+        md += &format!(
+            "\nFit ablation (refine's fit from the noisy start; threshold {:.3}, {:?}; mean over sequences):\n\n| field fitted | MPJPE [mm] | C-IoU [%] |\n|---|---|---|\n",
+            refine.infer.threshold, refine.infer.stitch
+        );
+        let n = sequences.max(1) as f64;
+        for (label, (mpjpe, ciou)) in ABLATION.iter().zip(ablation) {
+            md += &format!("| {label} | {:.1} | {:.1} |\n", mpjpe / n, ciou / n);
         }
     }
     println!("{md}");

@@ -35,6 +35,12 @@ pub struct Args {
     /// Fit the noisy fields directly, without the auto-encoder (a baseline).
     #[arg(long)]
     pub no_denoise: bool,
+    /// Weight of the correspondence term (the official 20). It sets how closely the hand
+    /// follows the denoised field against the input and the motion priors: lower it
+    /// (0.1–2) for a checkpoint whose fields are no more accurate than the tracker (see
+    /// docs/TRAINING.md).
+    #[arg(long, default_value_t = FitWeights::default().corr)]
+    pub corr_weight: f64,
     /// Weight of the data term to the input translation (0: off, as in the official code).
     #[arg(long, default_value_t = FitWeights::default().input_transl)]
     pub input_transl_weight: f64,
@@ -147,6 +153,7 @@ fn blame(e: TochError, object: String, seq: &Path) -> anyhow::Error {
 
 pub fn run(args: &Args) -> Result<()> {
     crate::common::require_non_negative(&[
+        ("--corr-weight", args.corr_weight),
         ("--input-transl-weight", args.input_transl_weight),
         ("--input-pose-weight", args.input_pose_weight),
         ("--penetration-weight", args.penetration_weight),
@@ -162,6 +169,7 @@ pub fn run(args: &Args) -> Result<()> {
         denoise: !args.no_denoise,
         ..RefineOptions::default()
     };
+    options.fit.weights.corr = args.corr_weight;
     options.fit.weights.input_transl = args.input_transl_weight;
     options.fit.weights.input_pose = args.input_pose_weight;
     options.fit.weights.penetration = args.penetration_weight;

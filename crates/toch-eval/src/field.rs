@@ -22,6 +22,9 @@ pub struct FieldAgreement {
     pub true_positives: usize,
     /// Σ |d̂ − d| over the true positives, metres.
     pub sum_abs_d_m: f64,
+    /// Σ (d̂ − d) over the true positives, metres: positive when the predicted
+    /// distances put the hand farther out than the truth.
+    pub sum_d_m: f64,
     /// Σ ‖ŷ − y‖ over the true positives, in metres on the hand template (canonical
     /// distances divided by the canonical scale).
     pub sum_y_m: f64,
@@ -63,7 +66,9 @@ impl FieldAgreement {
                 self.predicted_positives += p as usize;
                 if p && t {
                     self.true_positives += 1;
-                    self.sum_abs_d_m += (pred.d[f][i] - truth.d[f][i]).abs() as f64;
+                    let dd = (pred.d[f][i] - truth.d[f][i]) as f64;
+                    self.sum_abs_d_m += dd.abs();
+                    self.sum_d_m += dd;
                     let y_m = (pred.y[f][i] - truth.y[f][i]).length() as f64 / scale;
                     self.sum_y_m += y_m;
                     if truth.d[f][i].abs() <= Self::NEAR_M {
@@ -99,6 +104,12 @@ impl FieldAgreement {
     /// Mean |d̂ − d| over the true positives, millimetres (NaN with none).
     pub fn d_mae_mm(&self) -> f64 {
         1e3 * self.sum_abs_d_m / self.true_positives as f64
+    }
+
+    /// Mean d̂ − d over the true positives, millimetres (NaN with none): the bias of the
+    /// distances, positive outward.
+    pub fn d_bias_mm(&self) -> f64 {
+        1e3 * self.sum_d_m / self.true_positives as f64
     }
 
     /// Mean ‖ŷ − y‖ over the true positives, millimetres on the template (NaN with none).
@@ -172,6 +183,8 @@ mod tests {
         assert!((a.recall_pct() - 200.0 / 3.0).abs() < 1e-9);
         assert!((a.iou_pct() - 50.0).abs() < 1e-9);
         assert!((a.d_mae_mm() - 3.0).abs() < 1e-3);
+        // 1.3 cm predicted against 1 cm true: 3 mm outward.
+        assert!((a.d_bias_mm() - 3.0).abs() < 1e-3);
         // 0.05 canonical units at scale 5 is 1 cm on the template.
         assert!((a.y_error_mm() - 10.0).abs() < 1e-3);
         // Both true positives are 1 cm from the hand: near contact, same error.
@@ -186,6 +199,10 @@ mod tests {
         assert_eq!((b.true_positives, b.near_true_positives), (2, 1));
         assert!((b.near_y_error_mm() - 10.0).abs() < 1e-3);
         assert!((b.y_error_mm() - 15.0).abs() < 1e-3);
+        // The far point's truth (3 cm) is beyond the prediction (1.3 cm): errors of
+        // +3 and −17 mm, bias −7, mean absolute 10.
+        assert!((b.d_bias_mm() + 7.0).abs() < 1e-3);
+        assert!((b.d_mae_mm() - 10.0).abs() < 1e-3);
         // Pooling a second copy keeps the rates and doubles the counts.
         a.add(&pred, &truth).unwrap();
         assert_eq!(a.true_positives, 4);

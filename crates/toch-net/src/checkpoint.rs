@@ -72,6 +72,14 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> NetError + '_ {
     }
 }
 
+/// The error for checkpoint file `name` (a path or a caller's label) with a message.
+pub(crate) fn checkpoint_error(name: &str) -> impl Fn(String) -> NetError + '_ {
+    move |message| NetError::Checkpoint {
+        path: name.to_string(),
+        message,
+    }
+}
+
 impl CheckpointMeta {
     /// Whether a canonical space (scale, centre) is this checkpoint's, to float rounding.
     pub fn has_canonical_space(&self, scale: f64, centre: [f64; 3]) -> bool {
@@ -196,10 +204,8 @@ impl Checkpoint {
         std::fs::rename(&tmp, &weights).map_err(io(&weights))?;
         let text = serde_json::to_string_pretty(&self.meta)
             .map_err(|e| NetError::Invalid(e.to_string()))?;
-        toch_formats::write_atomic(&json, text.as_bytes()).map_err(|e| NetError::Checkpoint {
-            path: json.display().to_string(),
-            message: e.to_string(),
-        })
+        toch_formats::write_atomic(&json, text.as_bytes())
+            .map_err(|e| checkpoint_error(&json.display().to_string())(e.to_string()))
     }
 
     /// Sets every subnormal weight to zero (see [`flush_subnormal`]).
@@ -226,13 +232,14 @@ impl Checkpoint {
     /// configuration.
     pub fn load(path: &Path, device: &Device) -> Result<Checkpoint> {
         let (weights, json) = checkpoint_paths(path);
-        let read_error = |p: &Path, e: std::io::Error| NetError::Checkpoint {
-            path: p.display().to_string(),
-            message: if e.kind() == std::io::ErrorKind::NotFound {
-                "missing".into()
-            } else {
-                e.to_string()
-            },
+        let read_error = |p: &Path, e: std::io::Error| {
+            checkpoint_error(&p.display().to_string())(
+                if e.kind() == std::io::ErrorKind::NotFound {
+                    "missing".into()
+                } else {
+                    e.to_string()
+                },
+            )
         };
         let text = std::fs::read_to_string(&json).map_err(|e| read_error(&json, e))?;
         // The description is checked before the weights are read: a checkpoint of another
@@ -244,10 +251,7 @@ impl Checkpoint {
 
     /// Parses a checkpoint description and checks its format version.
     fn parse_meta(json: &str, name: &str) -> Result<CheckpointMeta> {
-        let bad = |m: String| NetError::Checkpoint {
-            path: name.to_string(),
-            message: m,
-        };
+        let bad = checkpoint_error(name);
         let meta: CheckpointMeta = serde_json::from_str(json)
             .map_err(|e| bad(format!("not a checkpoint description: {e}")))?;
         if meta.format != CHECKPOINT_FORMAT {
@@ -269,19 +273,15 @@ impl Checkpoint {
         device: &Device,
     ) -> Result<Checkpoint> {
         let ck = Checkpoint::init(&meta.config.clone(), meta, 0, device)?;
-        let misfit = |m: String| NetError::Checkpoint {
-            path: name.to_string(),
-            message: format!(
+        let bad = checkpoint_error(name);
+        let misfit = |m: String| {
+            bad(format!(
                 "weights do not fit the `{}` configuration: {m}",
                 ck.meta.config.name
-            ),
+            ))
         };
-        let stored = candle_core::safetensors::load_buffer(weights, device).map_err(|e| {
-            NetError::Checkpoint {
-                path: name.to_string(),
-                message: e.to_string(),
-            }
-        })?;
+        let stored = candle_core::safetensors::load_buffer(weights, device)
+            .map_err(|e| bad(e.to_string()))?;
         {
             let data = ck
                 .vars

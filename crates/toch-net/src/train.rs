@@ -388,10 +388,8 @@ fn load_resume_state(
     if !path.is_file() {
         return Ok(None);
     }
-    let bad = |m: String| NetError::Checkpoint {
-        path: path.display().to_string(),
-        message: m,
-    };
+    let path_name = path.display().to_string();
+    let bad = crate::checkpoint::checkpoint_error(&path_name);
     let stored = candle_core::safetensors::load(&path, device).map_err(|e| bad(e.to_string()))?;
     let meta: CheckpointMeta = tensor_json(stored.get("meta"), "meta")?;
     if meta.config != ck.meta.config {

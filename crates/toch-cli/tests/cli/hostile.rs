@@ -335,6 +335,17 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["--gate-mm", "≥ 0"],
         ),
         (
+            args(&[
+                "refine",
+                "--object",
+                &cube,
+                "--seq",
+                &p("gt.npz"),
+                "--corr-weight=-1",
+            ]),
+            vec!["--corr-weight", "≥ 0"],
+        ),
+        (
             args(&["refine", "--object", &p("inf.ply"), "--seq", &p("gt.npz")]),
             vec!["inf.ply"],
         ),
