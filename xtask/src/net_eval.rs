@@ -33,9 +33,9 @@ const ABLATION: [&str; 10] = [
     "true positives: network d and y",
     "network field (what refine fits)",
     "noisy input field",
-    "network field, |d̂| ≤ 3 cm",
-    "network field, |d̂| ≤ 1.5 cm",
-    "network field, |d̂| ≤ 0.75 cm",
+    "network field, \\|d̂\\| ≤ 3 cm",
+    "network field, \\|d̂\\| ≤ 1.5 cm",
+    "network field, \\|d̂\\| ≤ 0.75 cm",
 ];
 
 /// `field` with the correspondences farther than `max_m` from the hand dropped.
@@ -150,7 +150,7 @@ pub fn run(
     }
     let mut md = format!(
         "`cargo xtask net-eval --split {split_name} --sequences {per_object}`: {sequences} sequences ({} frames) on {}, protocol B, 2000 points; checkpoint `{}` ({}).\n\n\
-         | field | threshold | stitching | precision [%] | recall [%] | IoU [%] | d MAE [mm] | d bias [mm] | y error [mm] | y error, \\|d\\| ≤ 1 cm [mm] |\n|---|---|---|---|---|---|---|---|---|---|\n",
+         | field | threshold | stitching | precision [%] | recall [%] | IoU [%] | d MAE [mm] | d bias [mm] | y error [mm] | y error, \\|d\\| ≤ 1 cm [mm] | d bias, \\|d\\| ≤ 1 cm [mm] |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
         input.frames,
         names.join(", "),
         checkpoint.map_or("shipped".to_string(), |p| p.display().to_string()),
@@ -158,14 +158,15 @@ pub fn run(
     );
     let row = |label: &str, t: &str, s: &str, a: &FieldAgreement| {
         format!(
-            "| {label} | {t} | {s} | {:.1} | {:.1} | {:.1} | {:.2} | {:+.2} | {:.1} | {:.1} |\n",
+            "| {label} | {t} | {s} | {:.1} | {:.1} | {:.1} | {:.2} | {:+.2} | {:.1} | {:.1} | {:+.2} |\n",
             a.precision_pct(),
             a.recall_pct(),
             a.iou_pct(),
             a.d_mae_mm(),
             a.d_bias_mm(),
             a.y_error_mm(),
-            a.near_y_error_mm()
+            a.near_y_error_mm(),
+            a.near_d_bias_mm()
         )
     };
     md += &row("noisy input", "—", "—", &input);

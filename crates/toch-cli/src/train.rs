@@ -39,6 +39,12 @@ pub struct Args {
     /// Cap on training windows per epoch (0: all).
     #[arg(long, default_value_t = 0)]
     pub max_windows_per_epoch: usize,
+    /// Weight of the template-point (y) loss (official: 20).
+    #[arg(long, default_value_t = TrainConfig::default().y_weight)]
+    pub y_weight: f64,
+    /// Weight of the distance (d) loss (official: 5).
+    #[arg(long, default_value_t = TrainConfig::default().d_weight)]
+    pub d_weight: f64,
     /// Seed of initialisation, sampling and augmentation.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -57,6 +63,10 @@ pub struct Args {
 }
 
 pub fn run(args: &Args) -> Result<()> {
+    crate::common::require_non_negative(&[
+        ("--y-weight", args.y_weight),
+        ("--d-weight", args.d_weight),
+    ])?;
     let Some(mut config) = NetConfig::by_name(&args.config) else {
         bail!(
             "--config must be paper, small or tiny, not `{}`",
@@ -96,6 +106,8 @@ pub fn run(args: &Args) -> Result<()> {
         restart_epochs: args.restart_epochs,
         max_windows_per_epoch: args.max_windows_per_epoch,
         seed: args.seed,
+        y_weight: args.y_weight,
+        d_weight: args.d_weight,
         ..TrainConfig::default()
     };
     let meta = CheckpointMeta {

@@ -33,6 +33,8 @@ pub struct FieldAgreement {
     pub near_true_positives: usize,
     /// Σ ‖ŷ − y‖ over those, metres on the template.
     pub sum_near_y_m: f64,
+    /// Σ (d̂ − d) over those, metres.
+    pub sum_near_d_m: f64,
 }
 
 impl FieldAgreement {
@@ -74,6 +76,7 @@ impl FieldAgreement {
                     if truth.d[f][i].abs() <= Self::NEAR_M {
                         self.near_true_positives += 1;
                         self.sum_near_y_m += y_m;
+                        self.sum_near_d_m += dd;
                     }
                 }
             }
@@ -115,6 +118,12 @@ impl FieldAgreement {
     /// Mean ‖ŷ − y‖ over the true positives, millimetres on the template (NaN with none).
     pub fn y_error_mm(&self) -> f64 {
         1e3 * self.sum_y_m / self.true_positives as f64
+    }
+
+    /// Mean d̂ − d over the true positives within [`FieldAgreement::NEAR_M`] of the
+    /// hand, millimetres (NaN with none).
+    pub fn near_d_bias_mm(&self) -> f64 {
+        1e3 * self.sum_near_d_m / self.near_true_positives as f64
     }
 
     /// Mean ‖ŷ − y‖ over the true positives within [`FieldAgreement::NEAR_M`] of the
@@ -202,6 +211,8 @@ mod tests {
         // The far point's truth (3 cm) is beyond the prediction (1.3 cm): errors of
         // +3 and −17 mm, bias −7, mean absolute 10.
         assert!((b.d_bias_mm() + 7.0).abs() < 1e-3);
+        // Only the first frame's point (+3 mm) is near.
+        assert!((b.near_d_bias_mm() - 3.0).abs() < 1e-3);
         assert!((b.d_mae_mm() - 10.0).abs() < 1e-3);
         // Pooling a second copy keeps the rates and doubles the counts.
         a.add(&pred, &truth).unwrap();
