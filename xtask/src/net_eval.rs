@@ -8,7 +8,7 @@
 //! With `--fit-ablation` it also fits the hand (refine's fit settings, from the noisy
 //! start) to fields that mix the ground truth with the network's output on the
 //! correspondences both hold, to say which part of the field (which points, d or y)
-//! costs the refinement its accuracy.
+//! costs the refinement its accuracy, and to the network's field kept only near the hand.
 
 use std::path::Path;
 
@@ -16,7 +16,7 @@ use anyhow::{Result, bail};
 use candle_core::Device;
 use toch::RefineOptions;
 use toch_eval::{EvalConfig, EvalObject, FieldAgreement, PreparedTruth};
-use toch_field::{FieldComputer, FieldConfig, ObjectPoints, TochField};
+use toch_field::{FieldComputer, ObjectPoints, TochField};
 use toch_mano::{HandModel, Side};
 use toch_net::{InferOptions, Stitch};
 
@@ -98,9 +98,10 @@ pub fn run(
         } else {
             None
         };
-        // The points and the field computer depend on the object alone.
-        let points = ObjectPoints::sample(mesh, 2000, 0)?;
-        let fc = FieldComputer::new(mesh, &points, &model, FieldConfig::default())?;
+        // The points and the field computer depend on the object alone; refine's, so the
+        // ablation's "network field" is the field refine fits.
+        let points = ObjectPoints::sample(mesh, refine.num_points, refine.seed)?;
+        let fc = FieldComputer::new(mesh, &points, &model, refine.field)?;
         for (k, seed, gt) in object.sequences(&model, per_object)? {
             eprintln!("{name} #{k}");
             let noisy = perturb(
@@ -149,10 +150,11 @@ pub fn run(
         }
     }
     let mut md = format!(
-        "`cargo xtask net-eval --split {split_name} --sequences {per_object}`: {sequences} sequences ({} frames) on {}, protocol B, 2000 points; checkpoint `{}` ({}).\n\n\
+        "`cargo xtask net-eval --split {split_name} --sequences {per_object}`: {sequences} sequences ({} frames) on {}, protocol B, {} points; checkpoint `{}` ({}).\n\n\
          | field | threshold | stitching | precision [%] | recall [%] | IoU [%] | d MAE [mm] | d bias [mm] | y error [mm] | y error, \\|d\\| ≤ 1 cm [mm] | d bias, \\|d\\| ≤ 1 cm [mm] |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
         input.frames,
         names.join(", "),
+        refine.num_points,
         checkpoint.map_or("shipped".to_string(), |p| p.display().to_string()),
         ck.meta.config.name,
     );
