@@ -494,6 +494,17 @@ fn every_command_refuses_broken_input_cleanly() {
             ]),
             vec!["other_config", "configuration"],
         ),
+        (
+            args(&[
+                "train",
+                "--data",
+                &p("not_a_dataset"),
+                "--y-weight=-1",
+                "--out",
+                "OUT",
+            ]),
+            vec!["--y-weight", "≥ 0"],
+        ),
     ];
     let mut failures = Vec::new();
     for (i, (argv, needles)) in cases.iter().enumerate() {
