@@ -82,12 +82,13 @@ pub fn run(
     let split = SplitSpec::default();
     let names = split_names(&split, split_name)?;
     let model = HandModel::builtin(Side::Right)?;
-    let thresholds = [0.5f32, toch::calibrated_threshold(6.0)];
+    let refine = RefineOptions::default();
+    // The official 0.5 and refine's (the calibrated 6/7).
+    let thresholds = [0.5f32, refine.infer.threshold];
     let stitches = [Stitch::Blend, Stitch::Owner];
     let mut input = FieldAgreement::default();
     let mut denoised = vec![FieldAgreement::default(); thresholds.len() * stitches.len()];
     let mut sequences = 0;
-    let refine = RefineOptions::default();
     let ecfg = EvalConfig::default();
     // Σ MPJPE [mm] and Σ contact IoU [%] per ablation field, over sequences.
     let mut ablation = [(0.0f64, 0.0f64); ABLATION.len()];
@@ -113,6 +114,7 @@ pub fn run(
             let truth = fc.compute(&gt.hand_vertices_object_frame(&model)?)?;
             let noisy_field = fc.compute(&noisy.hand_vertices_object_frame(&model)?)?;
             input.add(&noisy_field, &truth)?;
+            let mut refined_field = None;
             for (ti, &threshold) in thresholds.iter().enumerate() {
                 for (si, &stitch) in stitches.iter().enumerate() {
                     let opts = InferOptions {
@@ -122,10 +124,17 @@ pub fn run(
                     };
                     let pred = toch_net::denoise(&ck, &noisy_field, &opts, &device)?;
                     denoised[ti * stitches.len() + si].add(&pred, &truth)?;
+                    if opts == refine.infer {
+                        refined_field = Some(pred);
+                    }
                 }
             }
             if let Some(eobj) = &eobj {
-                let pred = toch_net::denoise(&ck, &noisy_field, &refine.infer, &device)?;
+                // Refine's setting is one of the table's (its threshold, Blend): reused.
+                let pred = match refined_field {
+                    Some(pred) => pred,
+                    None => toch_net::denoise(&ck, &noisy_field, &refine.infer, &device)?,
+                };
                 let scorer = PreparedTruth::new(eobj, &gt, &model, &ecfg)?;
                 let fields = [
                     truth.clone(),
