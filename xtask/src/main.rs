@@ -91,6 +91,11 @@ enum Cmd {
         /// printed only.
         #[arg(long)]
         corr_weight: Option<f64>,
+        /// Distance cap of the fits (mm; see `toch_fit::FitConfig::max_distance_m`);
+        /// default: refine's. With a value other than the default the tables are printed
+        /// only.
+        #[arg(long)]
+        max_distance_mm: Option<f64>,
     },
     /// Score a checkpoint's denoised fields against ground-truth fields on synthetic
     /// sequences of the validation (or test) objects, for each stitching rule and
@@ -167,12 +172,16 @@ fn main() -> Result<()> {
             checkpoint,
             gate_mm,
             corr_weight,
+            max_distance_mm,
         } => bench_report::run(
             sequences,
             &split,
             checkpoint.as_deref(),
-            gate_mm,
-            corr_weight,
+            bench_report::FitOverrides {
+                gate_mm,
+                corr_weight,
+                max_distance_mm,
+            },
         ),
         Cmd::NetEval {
             checkpoint,

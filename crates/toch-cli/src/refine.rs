@@ -57,6 +57,11 @@ pub struct Args {
     /// against template points y a network got wrong (see docs/BENCHMARKS.md).
     #[arg(long)]
     pub gate_mm: Option<f64>,
+    /// Fit only the correspondences whose field distance |d| is at most this many
+    /// millimetres (off by default, as in the official code): a network's d and y are
+    /// most reliable near contact (see docs/BENCHMARKS.md).
+    #[arg(long)]
+    pub max_distance_mm: Option<f64>,
     /// σ(logit) above which a denoised point is a correspondence (default 6/7, a
     /// calibrated 0.5 for the official positive weight 6; the official code used 0.5).
     #[arg(long)]
@@ -158,6 +163,7 @@ pub fn run(args: &Args) -> Result<()> {
         ("--input-pose-weight", args.input_pose_weight),
         ("--penetration-weight", args.penetration_weight),
         ("--gate-mm", args.gate_mm.unwrap_or(0.0)),
+        ("--max-distance-mm", args.max_distance_mm.unwrap_or(0.0)),
     ])?;
     let seq = Sequence::read(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
@@ -174,6 +180,7 @@ pub fn run(args: &Args) -> Result<()> {
     options.fit.weights.input_pose = args.input_pose_weight;
     options.fit.weights.penetration = args.penetration_weight;
     options.fit.gate_m = args.gate_mm.map(|g| g * 1e-3);
+    options.fit.max_distance_m = args.max_distance_mm.map(|m| m * 1e-3);
     if let Some(t) = args.threshold {
         options.infer.threshold = t;
     }

@@ -45,6 +45,11 @@ pub struct FitConfig {
     /// correct target can be from the tracked hand; one much farther usually comes from
     /// a wrong template point y, and a single one pulls a whole finger to the wrong place.
     pub gate_m: Option<f64>,
+    /// Distance cap (metres; `None`: no cap, as the official code): points whose field
+    /// distance |d| exceeds this are not made correspondences. A denoised field's d and y
+    /// are most reliable near contact, and a far point says where the hand is only
+    /// through a long ray, so one wrong y there moves the hand as much as a contact does.
+    pub max_distance_m: Option<f64>,
 }
 
 impl Default for FitConfig {
@@ -56,6 +61,7 @@ impl Default for FitConfig {
             stage2: Solver::lbfgs(300),
             init: Init::Input,
             gate_m: None,
+            max_distance_m: None,
         }
     }
 }
@@ -102,6 +108,15 @@ pub fn correspondences(
     field: &TochField,
     template: &CanonicalTemplate,
 ) -> Vec<Vec<Correspondence>> {
+    correspondences_within(field, template, f32::INFINITY)
+}
+
+/// [`correspondences`] of the points whose distance |d| is at most `max_distance_m`.
+pub fn correspondences_within(
+    field: &TochField,
+    template: &CanonicalTemplate,
+    max_distance_m: f32,
+) -> Vec<Vec<Correspondence>> {
     (0..field.num_frames())
         .map(|t| {
             field
@@ -110,6 +125,9 @@ pub fn correspondences(
                 .enumerate()
                 .filter_map(|(i, target)| {
                     let target = target?;
+                    if field.d[t][i].abs() > max_distance_m {
+                        return None;
+                    }
                     let (triangle, barycentric) = template.project(field.y[t][i])?;
                     Some(Correspondence {
                         triangle,
@@ -367,7 +385,16 @@ pub fn fit_sequence_with_object(
         model.clone()
     };
     let template = CanonicalTemplate::new(model)?;
-    let corrs = correspondences(field, &template);
+    let cap = match config.max_distance_m {
+        Some(cap) if cap.is_nan() || cap < 0.0 => {
+            return Err(FitError::Mismatch(format!(
+                "the distance cap must be a distance ≥ 0, not {cap}"
+            )));
+        }
+        Some(cap) => cap as f32,
+        None => f32::INFINITY,
+    };
+    let corrs = correspondences_within(field, &template, cap);
     let m = DMat3::from_diagonal(DVec3::new(-1.0, 1.0, 1.0));
     let frame_pose = |f: usize| {
         let (r, t) = (init.object_rotation(f), init.obj_transl[f]);

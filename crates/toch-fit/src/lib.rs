@@ -24,8 +24,8 @@ mod solve;
 
 pub use error::{FitError, Result};
 pub use fit::{
-    FitConfig, FitReport, Init, correspondences, fit_sequence, fit_sequence_with_object,
-    fit_window, penetration_grid,
+    FitConfig, FitReport, Init, correspondences, correspondences_within, fit_sequence,
+    fit_sequence_with_object, fit_window, penetration_grid,
 };
 pub use objective::{Correspondence, Evaluation, FitWeights, Objective, PoseParam};
 pub use solve::{Solver, StageReport};

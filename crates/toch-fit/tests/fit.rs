@@ -9,7 +9,10 @@ use glam::DVec3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use toch_field::{CanonicalTemplate, FieldComputer, FieldConfig, ObjectPoints};
-use toch_fit::{FitConfig, FitWeights, Objective, PoseParam, correspondences, fit_sequence};
+use toch_fit::{
+    FitConfig, FitWeights, Objective, PoseParam, correspondences, correspondences_within,
+    fit_sequence,
+};
 use toch_mano::{HandModel, Side};
 
 #[test]
@@ -371,6 +374,20 @@ fn degenerate_correspondences_give_finite_fits() {
     }
 }
 
+/// Mean distance between the hand vertices of `s` and of `gt` over all frames (metres).
+fn mpvpe_m(model: &HandModel, gt: &toch_field::Sequence, s: &toch_field::Sequence) -> f64 {
+    let (v, w) = (
+        s.hand_vertices_world(model).unwrap(),
+        gt.hand_vertices_world(model).unwrap(),
+    );
+    v.iter()
+        .flatten()
+        .zip(w.iter().flatten())
+        .map(|(p, q)| (*p - *q).length())
+        .sum::<f64>()
+        / (gt.len() * model.num_vertices()) as f64
+}
+
 /// The agreement gate: a field whose correspondences are a fifth wrong (template points
 /// swapped for the frame's farthest one, ≥ 5 cm away on the hand, as a network's bad y is) pulls the fit off;
 /// gated at 30 mm against the start (ground truth + the official noise), nearly all the
@@ -424,16 +441,7 @@ fn agreement_gate_drops_wrong_template_points() {
         "dropped {} for {wrong} wrong",
         rb.gated
     );
-    let gt_v = gt.hand_vertices_world(&model).unwrap();
-    let mpvpe = |s: &toch_field::Sequence| {
-        let v = s.hand_vertices_world(&model).unwrap();
-        v.iter()
-            .flatten()
-            .zip(gt_v.iter().flatten())
-            .map(|(p, q)| (*p - *q).length())
-            .sum::<f64>()
-            / (t * model.num_vertices()) as f64
-    };
+    let mpvpe = |s: &toch_field::Sequence| mpvpe_m(&model, &gt, s);
     let (e0, ea, eb) = (mpvpe(&start), mpvpe(&a), mpvpe(&b));
     eprintln!(
         "MPVPE: start {:.2} mm, fit {:.2} mm, gated fit {:.2} mm",
@@ -450,6 +458,81 @@ fn agreement_gate_drops_wrong_template_points() {
         assert!(
             fit_sequence(&model, &field, &start, &cfg).is_err(),
             "gate {bad}"
+        );
+    }
+}
+
+/// The distance cap: the correspondences fitted are exactly the field's points within
+/// the cap, so template points y made wrong beyond it (as a network's far y are) do not
+/// move the hand, while uncapped they pull it off.
+#[test]
+fn distance_cap_fits_only_near_points() {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let t = 6;
+    let cap = 0.006f32;
+    let (apple, gt) = ground_truth(&model, t);
+    let mut field = field_of(&apple, &gt, &model, 2000);
+    let template = CanonicalTemplate::new(&model).unwrap();
+    let count = |c: &[Vec<toch_fit::Correspondence>]| c.iter().map(Vec::len).sum::<usize>();
+    let all = count(&correspondences(&field, &template));
+    assert_eq!(
+        count(&correspondences_within(&field, &template, f32::INFINITY)),
+        all
+    );
+    let near: usize = (0..t)
+        .map(|f| {
+            (0..field.c[f].len())
+                .filter(|&i| field.c[f][i] && field.d[f][i].abs() <= cap)
+                .count()
+        })
+        .sum();
+    assert!(near > 20 * t && near * 2 < all, "{near} of {all} near");
+    // Every far template point becomes the one farthest from it in its frame.
+    for f in 0..t {
+        let ys: Vec<glam::Vec3> = (0..field.c[f].len())
+            .filter(|&i| field.c[f][i])
+            .map(|i| field.y[f][i])
+            .collect();
+        for i in 0..field.c[f].len() {
+            if field.c[f][i] && field.d[f][i].abs() > cap {
+                let y = field.y[f][i];
+                field.y[f][i] = ys
+                    .iter()
+                    .copied()
+                    .max_by(|a, b| (*a - y).length().total_cmp(&(*b - y).length()))
+                    .unwrap();
+            }
+        }
+    }
+    let within = correspondences_within(&field, &template, cap);
+    assert!(count(&within) <= near && count(&within) * 100 >= near * 99);
+    let start = perturbed(&gt, 7);
+    let plain = FitConfig::default();
+    let capped = FitConfig {
+        max_distance_m: Some(cap as f64),
+        ..plain
+    };
+    let (a, ra) = fit_sequence(&model, &field, &start, &plain).unwrap();
+    let (b, rb) = fit_sequence(&model, &field, &start, &capped).unwrap();
+    assert_eq!(ra.correspondences, all);
+    assert_eq!(rb.correspondences, count(&within));
+    let mpvpe = |s: &toch_field::Sequence| mpvpe_m(&model, &gt, s);
+    let (e0, ea, eb) = (mpvpe(&start), mpvpe(&a), mpvpe(&b));
+    eprintln!(
+        "MPVPE: start {:.2} mm, fit {:.2} mm, capped fit {:.2} mm",
+        e0 * 1e3,
+        ea * 1e3,
+        eb * 1e3
+    );
+    assert!(eb < ea && eb < e0, "start {e0}, fit {ea}, capped {eb}");
+    for bad in [-0.01, f64::NAN] {
+        let cfg = FitConfig {
+            max_distance_m: Some(bad),
+            ..plain
+        };
+        assert!(
+            fit_sequence(&model, &field, &start, &cfg).is_err(),
+            "cap {bad}"
         );
     }
 }

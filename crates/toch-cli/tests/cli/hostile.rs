@@ -346,6 +346,17 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["--corr-weight", "≥ 0"],
         ),
         (
+            args(&[
+                "refine",
+                "--object",
+                &cube,
+                "--seq",
+                &p("gt.npz"),
+                "--max-distance-mm=NaN",
+            ]),
+            vec!["--max-distance-mm", "≥ 0"],
+        ),
+        (
             args(&["refine", "--object", &p("inf.ply"), "--seq", &p("gt.npz")]),
             vec!["inf.ply"],
         ),
