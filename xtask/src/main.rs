@@ -96,6 +96,11 @@ enum Cmd {
         /// only.
         #[arg(long)]
         max_distance_mm: Option<f64>,
+        /// Scale of the fits' robust correspondence term (mm; see
+        /// `toch_fit::FitWeights::corr_scale_m`); default: refine's. With a value other
+        /// than the default the tables are printed only.
+        #[arg(long)]
+        corr_scale_mm: Option<f64>,
     },
     /// Score a checkpoint's denoised fields against ground-truth fields on synthetic
     /// sequences of the validation (or test) objects, for each stitching rule and
@@ -173,6 +178,7 @@ fn main() -> Result<()> {
             gate_mm,
             corr_weight,
             max_distance_mm,
+            corr_scale_mm,
         } => bench_report::run(
             sequences,
             &split,
@@ -181,6 +187,7 @@ fn main() -> Result<()> {
                 gate_mm,
                 corr_weight,
                 max_distance_mm,
+                corr_scale_mm,
             },
         ),
         Cmd::NetEval {

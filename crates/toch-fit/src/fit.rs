@@ -168,6 +168,12 @@ fn fit_window_impl(
             "the penetration term needs the object (fit_sequence_with_object)".into(),
         ));
     }
+    let scale = config.weights.corr_scale_m;
+    if scale.is_nan() || scale < 0.0 {
+        return Err(FitError::Mismatch(format!(
+            "the correspondence scale must be a distance ≥ 0, not {scale}"
+        )));
+    }
     if init.len() != corrs.len() {
         return Err(FitError::Mismatch(format!(
             "{} initial frames for {} field frames",

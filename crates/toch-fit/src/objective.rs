@@ -43,6 +43,11 @@ pub struct FitWeights {
     /// official code; 0 = off; needs the object, see
     /// [`fit_sequence_with_object`](crate::fit_sequence_with_object)).
     pub penetration: f64,
+    /// Scale σ of a robust correspondence term (metres; 0 = the official squared error):
+    /// each squared residual s costs the Geman–McClure σ²·s/(σ² + s) instead, the same
+    /// for s ≪ σ² and at most σ², so a correspondence whose template point is wrong by
+    /// several σ stops pulling while the right ones still do.
+    pub corr_scale_m: f64,
 }
 
 impl Default for FitWeights {
@@ -67,6 +72,7 @@ impl FitWeights {
             input_transl: 0.0,
             input_pose: 0.0,
             penetration: 0.0,
+            corr_scale_m: 0.0,
         }
     }
 }
@@ -504,17 +510,26 @@ impl<'a> Objective<'a> {
             }
         }
         // Correspondences: residuals, scattered onto the vertices, then Jᵀr per frame.
-        let per_frame: Vec<(f64, f64, toch_mano::ParamGradient)> = (0..nt)
+        let per_frame: Vec<((f64, f64), f64, toch_mano::ParamGradient)> = (0..nt)
             .into_par_iter()
             .map(|t| {
                 let verts = &states[t].output.vertices;
                 let mut vres = vec![DVec3::ZERO; nv];
-                let mut sq = 0.0;
+                let (mut sq, mut robust) = (0.0, 0.0);
+                let k = self.weights.corr_scale_m * self.weights.corr_scale_m;
                 for (c, pairs) in self.correspondences[t].iter().zip(self.stencils[t].iter()) {
                     let h = posed_point(verts, pairs);
                     let r = h - c.target.as_dvec3();
-                    sq += r.length_squared();
-                    let g = r * (2.0 * sc.corr);
+                    let q = r.length_squared();
+                    sq += q;
+                    // ρ(q) and dρ/dq: Geman–McClure, or q itself.
+                    let (rho, drho) = if k > 0.0 {
+                        (k * q / (k + q), (k / (k + q)).powi(2))
+                    } else {
+                        (q, 1.0)
+                    };
+                    robust += rho;
+                    let g = r * (2.0 * sc.corr * drho);
                     for &(v, b) in pairs {
                         vres[v as usize] += g * b;
                     }
@@ -540,17 +555,18 @@ impl<'a> Objective<'a> {
                     }
                 }
                 (
-                    sq,
+                    (sq, robust),
                     pen,
                     states[t].jtr(self.model, &vres, Some(&joint_res[t])),
                 )
             })
             .collect();
         let mut grad = vec![0.0; self.len()];
-        let mut cost_corr_sq = 0.0;
+        let (mut cost_corr_sq, mut cost_corr) = (0.0, 0.0);
         let mut cost_pen = 0.0;
-        for (t, (sq, pen, g)) in per_frame.iter().enumerate() {
+        for (t, ((sq, robust), pen, g)) in per_frame.iter().enumerate() {
             cost_corr_sq += sq;
+            cost_corr += robust;
             cost_pen += pen;
             let o = s + t * fl;
             grad[o..o + 3].copy_from_slice(&g.global_orient.to_array());
@@ -593,7 +609,7 @@ impl<'a> Objective<'a> {
                 }
             }
         }
-        let cost = sc.corr * cost_corr_sq
+        let cost = sc.corr * cost_corr
             + sc.accel * cost_acc
             + sc.shape * cost_shape
             + sc.pose * cost_pose

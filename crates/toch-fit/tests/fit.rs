@@ -29,10 +29,17 @@ fn objective_gradient_matches_finite_differences() {
         input_pose: 0.5,
         ..FitWeights::default()
     };
+    // And the robust correspondence term, at a scale the random point's residuals
+    // straddle.
+    let robust = FitWeights {
+        corr_scale_m: 0.05,
+        ..FitWeights::default()
+    };
     for (pose, weights) in [
         (PoseParam::AxisAngle, FitWeights::default()),
         (PoseParam::Pca(12), FitWeights::default()),
         (PoseParam::AxisAngle, with_input),
+        (PoseParam::AxisAngle, robust),
     ] {
         let obj = Objective::new(&model, &template.faces, &corrs, weights, pose);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
