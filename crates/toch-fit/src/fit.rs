@@ -49,6 +49,8 @@ pub struct FitConfig {
     /// distance |d| exceeds this are not made correspondences. A denoised field's d and y
     /// are most reliable near contact, and a far point says where the hand is only
     /// through a long ray, so one wrong y there moves the hand as much as a contact does.
+    /// Applied where the correspondences are built, by [`fit_sequence`]; [`fit_window`]
+    /// takes them built (see [`correspondences_within`]).
     pub max_distance_m: Option<f64>,
 }
 
