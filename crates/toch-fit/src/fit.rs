@@ -170,12 +170,7 @@ fn fit_window_impl(
             "the penetration term needs the object (fit_sequence_with_object)".into(),
         ));
     }
-    let scale = config.weights.corr_scale_m;
-    if scale.is_nan() || scale < 0.0 {
-        return Err(FitError::Mismatch(format!(
-            "the correspondence scale must be a distance ≥ 0, not {scale}"
-        )));
-    }
+    require_distance("the correspondence scale", config.weights.corr_scale_m)?;
     if init.len() != corrs.len() {
         return Err(FitError::Mismatch(format!(
             "{} initial frames for {} field frames",
@@ -258,6 +253,16 @@ fn fit_window_impl(
     ))
 }
 
+/// Refuses a setting `what` that should be a distance (metres) but is negative or NaN.
+fn require_distance(what: &str, v: f64) -> Result<()> {
+    if v.is_nan() || v < 0.0 {
+        return Err(FitError::Mismatch(format!(
+            "{what} must be a distance ≥ 0, not {v}"
+        )));
+    }
+    Ok(())
+}
+
 /// The correspondences whose target the starting hand `init` misses by at most `gate`
 /// metres, and how many were dropped.
 fn gate_correspondences(
@@ -268,11 +273,7 @@ fn gate_correspondences(
     config: &FitConfig,
     gate: f64,
 ) -> Result<(Vec<Vec<Correspondence>>, usize)> {
-    if gate.is_nan() || gate < 0.0 {
-        return Err(FitError::Mismatch(format!(
-            "the agreement gate must be a distance ≥ 0, not {gate}"
-        )));
-    }
+    require_distance("the agreement gate", gate)?;
     let objective = Objective::new(model, &template.faces, corrs, config.weights, config.pose);
     let (s, fl) = (model.num_betas(), objective.frame_len());
     let x0 = input_vector(model, init, config.pose, s, fl)?;
@@ -394,12 +395,10 @@ pub fn fit_sequence_with_object(
     };
     let template = CanonicalTemplate::new(model)?;
     let cap = match config.max_distance_m {
-        Some(cap) if cap.is_nan() || cap < 0.0 => {
-            return Err(FitError::Mismatch(format!(
-                "the distance cap must be a distance ≥ 0, not {cap}"
-            )));
+        Some(cap) => {
+            require_distance("the distance cap", cap)?;
+            cap as f32
         }
-        Some(cap) => cap as f32,
         None => f32::INFINITY,
     };
     let corrs = correspondences_within(field, &template, cap);

@@ -381,6 +381,15 @@ fn degenerate_correspondences_give_finite_fits() {
     }
 }
 
+/// The template point of `ys` (a frame's, not empty) farthest from `y`: what a network's
+/// wrong y is made of in the tests below.
+fn farthest(ys: &[glam::Vec3], y: glam::Vec3) -> glam::Vec3 {
+    ys.iter()
+        .copied()
+        .max_by(|a, b| (*a - y).length().total_cmp(&(*b - y).length()))
+        .expect("a frame with correspondences")
+}
+
 /// Mean distance between the hand vertices of `s` and of `gt` over all frames (metres).
 fn mpvpe_m(model: &HandModel, gt: &toch_field::Sequence, s: &toch_field::Sequence) -> f64 {
     let (v, w) = (
@@ -410,14 +419,7 @@ fn agreement_gate_drops_wrong_template_points() {
         let idx: Vec<usize> = (0..field.c[f].len()).filter(|&i| field.c[f][i]).collect();
         let ys: Vec<glam::Vec3> = idx.iter().map(|&j| field.y[f][j]).collect();
         for &i in idx.iter().step_by(5) {
-            // The frame's template point farthest from this one.
-            let far = ys
-                .iter()
-                .copied()
-                .max_by(|a, b| {
-                    let (da, db) = ((*a - field.y[f][i]).length(), (*b - field.y[f][i]).length());
-                    da.total_cmp(&db)
-                })
+            let far = Some(farthest(&ys, field.y[f][i]))
                 .filter(|y| (*y - field.y[f][i]).length() >= 0.05);
             if let Some(y) = far {
                 field.y[f][i] = y;
@@ -502,12 +504,7 @@ fn distance_cap_fits_only_near_points() {
             .collect();
         for i in 0..field.c[f].len() {
             if field.c[f][i] && field.d[f][i].abs() > cap {
-                let y = field.y[f][i];
-                field.y[f][i] = ys
-                    .iter()
-                    .copied()
-                    .max_by(|a, b| (*a - y).length().total_cmp(&(*b - y).length()))
-                    .unwrap();
+                field.y[f][i] = farthest(&ys, field.y[f][i]);
             }
         }
     }
