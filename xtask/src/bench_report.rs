@@ -96,15 +96,17 @@ pub fn split_objects(names: &[String]) -> Result<Vec<SplitObject>> {
 }
 
 impl SplitObject {
-    /// Up to `per_object` synthetic ground-truth sequences of 90–150 frames, seeded by the
-    /// object's place in its split and the sequence number `k`: `(k, seed, sequence)`.
+    /// Synthetic ground-truth sequences of 90–150 frames numbered `ks` (fewer where a
+    /// seed finds no grasp), seeded by the object's place in its split and the sequence
+    /// number `k`: `(k, seed, sequence)`. A range that starts later gives sequences that
+    /// share no seed with an earlier one (held-out checks).
     pub fn sequences(
         &self,
         model: &HandModel,
-        per_object: usize,
+        ks: std::ops::Range<usize>,
     ) -> Result<Vec<(usize, u64, Sequence)>> {
         let mut out = Vec::new();
-        for k in 0..per_object {
+        for k in ks {
             let seed = sequence_seed(20221023, self.index, k);
             let config = MotionConfig {
                 frames: (90, 150),
@@ -133,6 +135,7 @@ pub struct FitOverrides {
 
 pub fn run(
     per_object: usize,
+    first_sequence: usize,
     split_name: &str,
     checkpoint: Option<&Path>,
     overrides: FitOverrides,
@@ -176,8 +179,10 @@ pub fn run(
     if let Some(m) = corr_scale_mm {
         options.fit.weights.corr_scale_m = m * 1e-3;
     }
-    let write_doc =
-        split_name == "test" && checkpoint.is_none() && options == RefineOptions::default();
+    let write_doc = split_name == "test"
+        && checkpoint.is_none()
+        && first_sequence == 0
+        && options == RefineOptions::default();
     let ecfg = EvalConfig::default();
     let protocols: [(&str, Protocol, Option<f64>); 5] = [
         ("T 0.01 m", Protocol::T, Some(0.01)),
@@ -207,7 +212,9 @@ pub fn run(
         // denoiser would output.
         let points = ObjectPoints::sample(mesh, options.num_points, options.seed)?;
         let fc = FieldComputer::new(mesh, &points, &model, options.field)?;
-        for (k, seed, gt) in object.sequences(&model, per_object)? {
+        for (k, seed, gt) in
+            object.sequences(&model, first_sequence..first_sequence + per_object)?
+        {
             frames += gt.len();
             let truth = PreparedTruth::new(&eobj, &gt, &model, &ecfg)?;
             let truth_field = fc.compute(&gt.hand_vertices_object_frame(&model)?)?;
@@ -236,6 +243,9 @@ pub fn run(
         }
     }
     let mut command = format!("cargo xtask bench-report --sequences {per_object}");
+    if first_sequence > 0 {
+        command += &format!(" --first-sequence {first_sequence}");
+    }
     if split_name != "test" {
         command += &format!(" --split {split_name}");
     }

@@ -75,6 +75,10 @@ enum Cmd {
         /// Sequences per object.
         #[arg(long, default_value_t = 1)]
         sequences: usize,
+        /// Number of each object's first sequence (later ones share no seed with
+        /// `--first-sequence 0`; held-out checks). Not 0: the tables are printed only.
+        #[arg(long, default_value_t = 0)]
+        first_sequence: usize,
         /// `test` (written into docs/BENCHMARKS.md) or `val` (printed only).
         #[arg(long, default_value = "test")]
         split: String,
@@ -115,6 +119,9 @@ enum Cmd {
         /// Sequences per object.
         #[arg(long, default_value_t = 4)]
         sequences: usize,
+        /// Number of each object's first sequence (see `bench-report --first-sequence`).
+        #[arg(long, default_value_t = 0)]
+        first_sequence: usize,
         /// Also fit the hand to ground-truth fields with the network's d and/or y put in,
         /// to see which part of the field limits the refinement.
         #[arg(long)]
@@ -173,6 +180,7 @@ fn main() -> Result<()> {
         Cmd::PreprocessGrab { .. } => unreachable!("handled above"),
         Cmd::BenchReport {
             sequences,
+            first_sequence,
             split,
             checkpoint,
             gate_mm,
@@ -181,6 +189,7 @@ fn main() -> Result<()> {
             corr_scale_mm,
         } => bench_report::run(
             sequences,
+            first_sequence,
             &split,
             checkpoint.as_deref(),
             bench_report::FitOverrides {
@@ -194,8 +203,14 @@ fn main() -> Result<()> {
             checkpoint,
             split,
             sequences,
+            first_sequence,
             fit_ablation,
-        } => net_eval::run(checkpoint.as_deref(), &split, sequences, fit_ablation),
+        } => net_eval::run(
+            checkpoint.as_deref(),
+            &split,
+            first_sequence..first_sequence + sequences,
+            fit_ablation,
+        ),
         Cmd::Fuzz {
             targets,
             seconds,

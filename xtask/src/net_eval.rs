@@ -10,6 +10,7 @@
 //! correspondences both hold, to say which part of the field (which points, d or y)
 //! costs the refinement its accuracy, and to the network's field kept only near the hand.
 
+use std::ops::Range;
 use std::path::Path;
 
 use anyhow::{Result, bail};
@@ -71,10 +72,10 @@ fn on_true_positives(truth: &TochField, pred: &TochField, pred_d: bool, pred_y: 
 pub fn run(
     checkpoint: Option<&Path>,
     split_name: &str,
-    per_object: usize,
+    ks: Range<usize>,
     fit_ablation: bool,
 ) -> Result<()> {
-    if per_object == 0 {
+    if ks.is_empty() {
         bail!("--sequences must be at least 1");
     }
     let device = Device::Cpu;
@@ -103,7 +104,7 @@ pub fn run(
         // ablation's "network field" is the field refine fits.
         let points = ObjectPoints::sample(mesh, refine.num_points, refine.seed)?;
         let fc = FieldComputer::new(mesh, &points, &model, refine.field)?;
-        for (k, seed, gt) in object.sequences(&model, per_object)? {
+        for (k, seed, gt) in object.sequences(&model, ks.clone())? {
             eprintln!("{name} #{k}");
             let noisy = perturb(
                 &gt,
@@ -158,9 +159,14 @@ pub fn run(
             sequences += 1;
         }
     }
+    let first = match ks.start {
+        0 => String::new(),
+        k => format!(" --first-sequence {k}"),
+    };
     let mut md = format!(
-        "`cargo xtask net-eval --split {split_name} --sequences {per_object}`: {sequences} sequences ({} frames) on {}, protocol B, {} points; checkpoint `{}` ({}).\n\n\
+        "`cargo xtask net-eval --split {split_name} --sequences {}{first}`: {sequences} sequences ({} frames) on {}, protocol B, {} points; checkpoint `{}` ({}).\n\n\
          | field | threshold | stitching | precision [%] | recall [%] | IoU [%] | d MAE [mm] | d bias [mm] | y error [mm] | y error, \\|d\\| ≤ 1 cm [mm] | d bias, \\|d\\| ≤ 1 cm [mm] |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        ks.len(),
         input.frames,
         names.join(", "),
         refine.num_points,

@@ -178,22 +178,20 @@ fn fit_window_impl(
             corrs.len()
         )));
     }
-    let kept;
-    let (corrs, gated) = match (config.gate_m, config.init) {
-        (Some(gate), Init::Input) => {
-            let dropped;
-            (kept, dropped) = gate_correspondences(model, template, corrs, init, config, gate)?;
-            (&kept[..], dropped)
-        }
-        _ => (corrs, 0),
-    };
     let mut objective = Objective::new(model, &template.faces, corrs, config.weights, config.pose);
+    let (s, fl) = (model.num_betas(), objective.frame_len());
+    let gated = match (config.gate_m, config.init) {
+        (Some(gate), Init::Input) => {
+            require_distance("the agreement gate", gate)?;
+            objective.retain_within(&input_vector(model, init, config.pose, s, fl)?, gate)
+        }
+        _ => 0,
+    };
     if let Some((grid, mirrored)) = object
         && config.weights.penetration > 0.0
     {
         objective = objective.with_object(grid, mirrored);
     }
-    let (s, fl) = (model.num_betas(), objective.frame_len());
     if let PoseParam::Pca(k) = config.pose
         && (k == 0 || k > model.num_pca_components())
     {
@@ -218,7 +216,7 @@ fn fit_window_impl(
     {
         objective = objective.with_anchor(input_vector(model, init, config.pose, s, fl)?);
     }
-    let n_corr = corrs.iter().map(Vec::len).sum();
+    let n_corr = objective.correspondences.iter().map(Vec::len).sum();
     // Stage 1: orientation and translation of every frame.
     let rigid: Vec<usize> = (0..corrs.len())
         .flat_map(|t| (s + t * fl..s + t * fl + 6).collect::<Vec<_>>())
@@ -261,38 +259,6 @@ fn require_distance(what: &str, v: f64) -> Result<()> {
         )));
     }
     Ok(())
-}
-
-/// The correspondences whose target the starting hand `init` misses by at most `gate`
-/// metres, and how many were dropped.
-fn gate_correspondences(
-    model: &HandModel,
-    template: &CanonicalTemplate,
-    corrs: &[Vec<Correspondence>],
-    init: &[HandParams],
-    config: &FitConfig,
-    gate: f64,
-) -> Result<(Vec<Vec<Correspondence>>, usize)> {
-    require_distance("the agreement gate", gate)?;
-    let objective = Objective::new(model, &template.faces, corrs, config.weights, config.pose);
-    let (s, fl) = (model.num_betas(), objective.frame_len());
-    let x0 = input_vector(model, init, config.pose, s, fl)?;
-    let distances = objective.correspondence_distances(&x0);
-    let kept: Vec<Vec<Correspondence>> = corrs
-        .iter()
-        .zip(&distances)
-        .map(|(frame, dist)| {
-            frame
-                .iter()
-                .zip(dist)
-                .filter(|&(_, &d)| d <= gate)
-                .map(|(c, _)| *c)
-                .collect()
-        })
-        .collect();
-    let dropped =
-        corrs.iter().map(Vec::len).sum::<usize>() - kept.iter().map(Vec::len).sum::<usize>();
-    Ok((kept, dropped))
 }
 
 /// Projects an axis-angle articulation onto the first k PCA components (least squares for

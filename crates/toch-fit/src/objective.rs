@@ -1,5 +1,7 @@
 //! The fitting objective over a window of frames, with its exact gradient.
 
+use std::borrow::Cow;
+
 use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 use toch_geom::SdfGrid;
@@ -102,7 +104,8 @@ pub enum PoseParam {
 pub struct Objective<'a> {
     pub(crate) model: &'a HandModel,
     pub(crate) faces: &'a [[u32; 3]],
-    pub(crate) correspondences: &'a [Vec<Correspondence>],
+    /// Borrowed as given; owned once [`Objective::retain_within`] has dropped some.
+    pub(crate) correspondences: Cow<'a, [Vec<Correspondence>]>,
     pub(crate) weights: FitWeights,
     pub(crate) pose: PoseParam,
     /// The input parameters the data terms pull toward (same layout as `x`).
@@ -129,6 +132,15 @@ struct Stencils {
 impl Stencils {
     fn iter(&self) -> impl Iterator<Item = &[(u32, f64)]> {
         self.starts.windows(2).map(|w| &self.pairs[w[0]..w[1]])
+    }
+
+    /// The vertices (sorted, each once) of a model with `n` vertices that the pairs use.
+    fn vertices(&self, n: usize) -> Vec<u32> {
+        let mut seen = vec![false; n];
+        for &(v, _) in &self.pairs {
+            seen[v as usize] = true;
+        }
+        (0..n as u32).filter(|&v| seen[v as usize]).collect()
     }
 }
 
@@ -202,7 +214,7 @@ impl<'a> Objective<'a> {
         let mut objective = Objective {
             model,
             faces,
-            correspondences,
+            correspondences: Cow::Borrowed(correspondences),
             weights,
             pose,
             anchor: None,
@@ -215,22 +227,53 @@ impl<'a> Objective<'a> {
                 starts: vec![0],
                 pairs: Vec::new(),
             };
-            let mut seen = vec![false; model.num_vertices()];
             for c in frame {
-                objective.vertex_weights(c, |v, b| {
-                    seen[v] = true;
-                    st.pairs.push((v as u32, b));
-                });
+                objective.vertex_weights(c, |v, b| st.pairs.push((v as u32, b)));
                 st.starts.push(st.pairs.len());
             }
-            objective.observed.push(
-                (0..seen.len() as u32)
-                    .filter(|&v| seen[v as usize])
-                    .collect(),
-            );
+            objective.observed.push(st.vertices(model.num_vertices()));
             objective.stencils.push(st);
         }
         objective
+    }
+
+    /// Drops the correspondences whose template point the hand at `x` puts more than
+    /// `max_m` metres from its target (the agreement gate); returns how many it dropped.
+    /// The kept ones keep their stencils, so nothing is sealed or weighted again.
+    pub fn retain_within(&mut self, x: &[f64], max_m: f64) -> usize {
+        let distances = self.correspondence_distances(x);
+        let before: usize = self.correspondences.iter().map(Vec::len).sum();
+        let mut kept = Vec::with_capacity(self.frames());
+        let mut stencils = Vec::with_capacity(self.frames());
+        for ((frame, st), dist) in self
+            .correspondences
+            .iter()
+            .zip(&self.stencils)
+            .zip(&distances)
+        {
+            let mut kept_st = Stencils {
+                starts: vec![0],
+                pairs: Vec::new(),
+            };
+            let mut kept_frame = Vec::new();
+            for ((c, pairs), &d) in frame.iter().zip(st.iter()).zip(dist) {
+                if d <= max_m {
+                    kept_frame.push(*c);
+                    kept_st.pairs.extend_from_slice(pairs);
+                    kept_st.starts.push(kept_st.pairs.len());
+                }
+            }
+            kept.push(kept_frame);
+            stencils.push(kept_st);
+        }
+        // With the object every vertex stays posed (see `with_object`).
+        if self.object.is_none() {
+            let n = self.model.num_vertices();
+            self.observed = stencils.iter().map(|st| st.vertices(n)).collect();
+        }
+        self.stencils = stencils;
+        self.correspondences = Cow::Owned(kept);
+        before - self.correspondences.iter().map(Vec::len).sum::<usize>()
     }
 
     /// Adds the object for the penetration term: its signed distance `grid`, sampled in
