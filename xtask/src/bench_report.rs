@@ -133,16 +133,25 @@ pub struct FitOverrides {
     pub corr_scale_mm: Option<f64>,
 }
 
+/// Sequences `first..first + count` of each object (`--first-sequence`, `--sequences`).
+pub fn sequence_range(first: usize, count: usize) -> Result<std::ops::Range<usize>> {
+    if count == 0 {
+        bail!("--sequences must be at least 1");
+    }
+    match first.checked_add(count) {
+        Some(end) => Ok(first..end),
+        None => bail!(
+            "--first-sequence {first} with --sequences {count} is past the last sequence number"
+        ),
+    }
+}
+
 pub fn run(
-    per_object: usize,
-    first_sequence: usize,
+    ks: std::ops::Range<usize>,
     split_name: &str,
     checkpoint: Option<&Path>,
     overrides: FitOverrides,
 ) -> Result<()> {
-    if per_object == 0 {
-        bail!("--sequences must be at least 1");
-    }
     let FitOverrides {
         gate_mm,
         corr_weight,
@@ -181,7 +190,7 @@ pub fn run(
     }
     let write_doc = split_name == "test"
         && checkpoint.is_none()
-        && first_sequence == 0
+        && ks.start == 0
         && options == RefineOptions::default();
     let ecfg = EvalConfig::default();
     let protocols: [(&str, Protocol, Option<f64>); 5] = [
@@ -212,9 +221,7 @@ pub fn run(
         // denoiser would output.
         let points = ObjectPoints::sample(mesh, options.num_points, options.seed)?;
         let fc = FieldComputer::new(mesh, &points, &model, options.field)?;
-        for (k, seed, gt) in
-            object.sequences(&model, first_sequence..first_sequence + per_object)?
-        {
+        for (k, seed, gt) in object.sequences(&model, ks.clone())? {
             frames += gt.len();
             let truth = PreparedTruth::new(&eobj, &gt, &model, &ecfg)?;
             let truth_field = fc.compute(&gt.hand_vertices_object_frame(&model)?)?;
@@ -242,9 +249,9 @@ pub fn run(
             }
         }
     }
-    let mut command = format!("cargo xtask bench-report --sequences {per_object}");
-    if first_sequence > 0 {
-        command += &format!(" --first-sequence {first_sequence}");
+    let mut command = format!("cargo xtask bench-report --sequences {}", ks.len());
+    if ks.start > 0 {
+        command += &format!(" --first-sequence {}", ks.start);
     }
     if split_name != "test" {
         command += &format!(" --split {split_name}");

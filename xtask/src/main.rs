@@ -188,8 +188,7 @@ fn main() -> Result<()> {
             max_distance_mm,
             corr_scale_mm,
         } => bench_report::run(
-            sequences,
-            first_sequence,
+            bench_report::sequence_range(first_sequence, sequences)?,
             &split,
             checkpoint.as_deref(),
             bench_report::FitOverrides {
@@ -208,7 +207,7 @@ fn main() -> Result<()> {
         } => net_eval::run(
             checkpoint.as_deref(),
             &split,
-            first_sequence..first_sequence + sequences,
+            bench_report::sequence_range(first_sequence, sequences)?,
             fit_ablation,
         ),
         Cmd::Fuzz {

@@ -13,7 +13,7 @@
 use std::ops::Range;
 use std::path::Path;
 
-use anyhow::{Result, bail};
+use anyhow::Result;
 use candle_core::Device;
 use toch::RefineOptions;
 use toch_eval::{EvalConfig, EvalObject, FieldAgreement, PreparedTruth};
@@ -75,9 +75,6 @@ pub fn run(
     ks: Range<usize>,
     fit_ablation: bool,
 ) -> Result<()> {
-    if ks.is_empty() {
-        bail!("--sequences must be at least 1");
-    }
     let device = Device::Cpu;
     let ck = toch::load_checkpoint(checkpoint, &device)?;
     let split = SplitSpec::default();
