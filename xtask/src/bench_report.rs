@@ -146,6 +146,15 @@ pub fn sequence_range(first: usize, count: usize) -> Result<std::ops::Range<usiz
     }
 }
 
+/// The command-line flags that select the sequences `ks` (the inverse of
+/// [`sequence_range`]), for the commands the reports print.
+pub fn sequence_flags(ks: &std::ops::Range<usize>) -> String {
+    match ks.start {
+        0 => format!("--sequences {}", ks.len()),
+        k => format!("--sequences {} --first-sequence {k}", ks.len()),
+    }
+}
+
 pub fn run(
     ks: std::ops::Range<usize>,
     split_name: &str,
@@ -249,10 +258,7 @@ pub fn run(
             }
         }
     }
-    let mut command = format!("cargo xtask bench-report --sequences {}", ks.len());
-    if ks.start > 0 {
-        command += &format!(" --first-sequence {}", ks.start);
-    }
+    let mut command = format!("cargo xtask bench-report {}", sequence_flags(&ks));
     if split_name != "test" {
         command += &format!(" --split {split_name}");
     }

@@ -21,7 +21,7 @@ use toch_field::{FieldComputer, ObjectPoints, TochField};
 use toch_mano::{HandModel, Side};
 use toch_net::{InferOptions, Stitch};
 
-use crate::bench_report::{SplitObject, split_names, split_objects};
+use crate::bench_report::{SplitObject, sequence_flags, split_names, split_objects};
 use toch_data::dataset::SplitSpec;
 use toch_data::perturb::{PerturbConfig, Protocol, perturb};
 
@@ -156,14 +156,10 @@ pub fn run(
             sequences += 1;
         }
     }
-    let first = match ks.start {
-        0 => String::new(),
-        k => format!(" --first-sequence {k}"),
-    };
     let mut md = format!(
-        "`cargo xtask net-eval --split {split_name} --sequences {}{first}`: {sequences} sequences ({} frames) on {}, protocol B, {} points; checkpoint `{}` ({}).\n\n\
+        "`cargo xtask net-eval --split {split_name} {}`: {sequences} sequences ({} frames) on {}, protocol B, {} points; checkpoint `{}` ({}).\n\n\
          | field | threshold | stitching | precision [%] | recall [%] | IoU [%] | d MAE [mm] | d bias [mm] | y error [mm] | y error, \\|d\\| ≤ 1 cm [mm] | d bias, \\|d\\| ≤ 1 cm [mm] |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
-        ks.len(),
+        sequence_flags(&ks),
         input.frames,
         names.join(", "),
         refine.num_points,

@@ -122,7 +122,6 @@ pub struct Objective<'a> {
 }
 
 /// Per correspondence of one frame, the (vertex, weight) pairs its point is made of.
-#[derive(Default)]
 struct Stencils {
     /// Where correspondence k's pairs start in `pairs` (one more entry than points).
     starts: Vec<usize>,
@@ -130,6 +129,14 @@ struct Stencils {
 }
 
 impl Stencils {
+    /// No correspondences yet.
+    fn new() -> Self {
+        Stencils {
+            starts: vec![0],
+            pairs: Vec::new(),
+        }
+    }
+
     fn iter(&self) -> impl Iterator<Item = &[(u32, f64)]> {
         self.starts.windows(2).map(|w| &self.pairs[w[0]..w[1]])
     }
@@ -223,10 +230,7 @@ impl<'a> Objective<'a> {
             object: None,
         };
         for frame in correspondences {
-            let mut st = Stencils {
-                starts: vec![0],
-                pairs: Vec::new(),
-            };
+            let mut st = Stencils::new();
             for c in frame {
                 objective.vertex_weights(c, |v, b| st.pairs.push((v as u32, b)));
                 st.starts.push(st.pairs.len());
@@ -242,7 +246,7 @@ impl<'a> Objective<'a> {
     /// The kept ones keep their stencils, so nothing is sealed or weighted again.
     pub fn retain_within(&mut self, x: &[f64], max_m: f64) -> usize {
         let distances = self.correspondence_distances(x);
-        let before: usize = self.correspondences.iter().map(Vec::len).sum();
+        let mut dropped = 0;
         let mut kept = Vec::with_capacity(self.frames());
         let mut stencils = Vec::with_capacity(self.frames());
         for ((frame, st), dist) in self
@@ -251,16 +255,15 @@ impl<'a> Objective<'a> {
             .zip(&self.stencils)
             .zip(&distances)
         {
-            let mut kept_st = Stencils {
-                starts: vec![0],
-                pairs: Vec::new(),
-            };
+            let mut kept_st = Stencils::new();
             let mut kept_frame = Vec::new();
             for ((c, pairs), &d) in frame.iter().zip(st.iter()).zip(dist) {
                 if d <= max_m {
                     kept_frame.push(*c);
                     kept_st.pairs.extend_from_slice(pairs);
                     kept_st.starts.push(kept_st.pairs.len());
+                } else {
+                    dropped += 1;
                 }
             }
             kept.push(kept_frame);
@@ -273,7 +276,7 @@ impl<'a> Objective<'a> {
         }
         self.stencils = stencils;
         self.correspondences = Cow::Owned(kept);
-        before - self.correspondences.iter().map(Vec::len).sum::<usize>()
+        dropped
     }
 
     /// Adds the object for the penetration term: its signed distance `grid`, sampled in
