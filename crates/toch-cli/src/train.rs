@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, anyhow, bail};
 use candle_core::Device;
 use toch_net::data::FieldDataset;
 use toch_net::train::{TrainConfig, train};
@@ -81,7 +81,7 @@ pub fn run(args: &Args) -> Result<()> {
         config.query_points = n;
     }
     let device = if args.cuda {
-        Device::new_cuda(0).context("no CUDA device (build with --features cuda)")?
+        cuda_device()?
     } else {
         Device::Cpu
     };
@@ -194,4 +194,22 @@ pub fn run(args: &Args) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// CUDA device 0 for `--cuda`, or an error naming which of the two obstacles stands in
+/// the way: a binary built without CUDA, or no usable device (driver, GPU).
+fn cuda_device() -> Result<Device> {
+    if !candle_core::utils::cuda_is_available() {
+        bail!(
+            "--cuda needs a binary built with CUDA: `cargo build --release -p toch-cli --features cuda` (needs a CUDA toolkit)"
+        );
+    }
+    Device::new_cuda(0).map_err(|e| {
+        // candle appends a backtrace when RUST_BACKTRACE is set; the cause is the inner error.
+        let e = match e {
+            candle_core::Error::WithBacktrace { inner, .. } => *inner,
+            e => e,
+        };
+        anyhow!("--cuda: no usable CUDA device 0: {e}")
+    })
 }

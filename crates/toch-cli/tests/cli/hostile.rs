@@ -516,6 +516,19 @@ fn every_command_refuses_broken_input_cleanly() {
             ]),
             vec!["--y-weight", "≥ 0"],
         ),
+        (
+            // A CPU-only build says how to get a CUDA one; a CUDA build without a GPU
+            // says there is no usable device. Either way, before any data is read.
+            args(&[
+                "train",
+                "--data",
+                &p("not_a_dataset"),
+                "--cuda",
+                "--out",
+                "OUT",
+            ]),
+            vec!["--cuda", "CUDA"],
+        ),
     ];
     let mut failures = Vec::new();
     for (i, (argv, needles)) in cases.iter().enumerate() {
