@@ -10,13 +10,13 @@ use std::path::Path;
 
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
-use toch::RefineOptions;
+use toch::{Denoiser, FieldSource, RefineOptions};
 use toch_data::dataset::SplitSpec;
 use toch_data::grasp::GraspObject;
 use toch_data::motion::{MotionConfig, sequence_seed, synthesize_sequence};
 use toch_data::perturb::{PerturbConfig, Protocol, perturb};
-use toch_eval::{EvalConfig, EvalObject, PreparedTruth, Summary};
-use toch_field::{FieldComputer, ObjectPoints, Sequence};
+use toch_eval::{EvalConfig, EvalObject, PreparedTruth, Report};
+use toch_field::{ConsensusConfig, FieldComputer, ObjectPoints, Sequence};
 use toch_geom::{Mesh, clean, read_mesh};
 use toch_mano::{HandModel, Side};
 
@@ -31,27 +31,34 @@ struct Acc {
     iv: f64,
     ciou: f64,
     pd: f64,
+    /// Approach-band distance error × frames, and the frames.
+    ad: f64,
+    ad_frames: f64,
 }
 
 impl Acc {
-    fn add(&mut self, s: &Summary) {
+    fn add(&mut self, r: &Report) {
+        let s = &r.all;
         self.n += 1.0;
         self.mpjpe += s.mpjpe_mm;
         self.mpvpe += s.mpvpe_mm;
         self.iv += s.iv_cm3;
         self.ciou += s.contact_iou_pct;
         self.pd += s.pd_max_mm;
+        self.ad += r.approach_distance_error_mm * r.approach_distance_frames as f64;
+        self.ad_frames += r.approach_distance_frames as f64;
     }
 
     fn row(&self, label: &str) -> String {
         let n = self.n.max(1.0);
         format!(
-            "| {label} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} |\n",
+            "| {label} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} | {:.1} |\n",
             self.mpjpe / n,
             self.mpvpe / n,
             self.iv / n,
             self.ciou / n,
-            self.pd / n
+            self.pd / n,
+            self.ad / self.ad_frames.max(1.0)
         )
     }
 }
@@ -121,8 +128,9 @@ impl SplitObject {
     }
 }
 
-/// Fit settings that differ from refine's defaults (`None`: refine's).
-pub struct FitOverrides {
+/// Refine settings that differ from refine's defaults (`None`: refine's).
+#[derive(Default)]
+pub struct Overrides {
     /// `--gate-mm`.
     pub gate_mm: Option<f64>,
     /// `--corr-weight`.
@@ -131,6 +139,125 @@ pub struct FitOverrides {
     pub max_distance_mm: Option<f64>,
     /// `--corr-scale-mm`.
     pub corr_scale_mm: Option<f64>,
+    /// `--denoiser`.
+    pub denoiser: Option<String>,
+    /// `--field-source`.
+    pub field_source: Option<String>,
+    /// `--snap-mm`.
+    pub snap_mm: Option<f64>,
+    /// `--consensus-radius`.
+    pub consensus_radius: Option<usize>,
+    /// `--consensus-share`.
+    pub consensus_share: Option<f64>,
+}
+
+impl Overrides {
+    /// Refine's options with these changes, and the flags that make them.
+    fn apply(&self) -> Result<(RefineOptions, String)> {
+        let mut o = RefineOptions::default();
+        let mut flags = String::new();
+        for (flag, value) in [
+            ("--gate-mm", self.gate_mm),
+            ("--corr-weight", self.corr_weight),
+            ("--max-distance-mm", self.max_distance_mm),
+            ("--corr-scale-mm", self.corr_scale_mm),
+            ("--snap-mm", self.snap_mm),
+            ("--consensus-share", self.consensus_share),
+        ] {
+            if let Some(v) = value {
+                if !(v >= 0.0 && v.is_finite()) {
+                    bail!("{flag} must be a finite number ≥ 0, not {v}");
+                }
+                flags += &format!(" {flag} {v}");
+            }
+        }
+        if let Some(g) = self.gate_mm {
+            o.fit.gate_m = Some(g * 1e-3);
+        }
+        if let Some(w) = self.corr_weight {
+            o.fit.weights.corr = w;
+        }
+        if let Some(m) = self.max_distance_mm {
+            o.fit.max_distance_m = Some(m * 1e-3);
+        }
+        if let Some(m) = self.corr_scale_mm {
+            o.fit.weights.corr_scale_m = m * 1e-3;
+        }
+        if let Some(m) = self.snap_mm {
+            o.snap_m = Some(m as f32 * 1e-3);
+        }
+        let mut consensus = ConsensusConfig::default();
+        if let Some(r) = self.consensus_radius {
+            consensus.radius = r;
+            flags += &format!(" --consensus-radius {r}");
+        }
+        if let Some(q) = self.consensus_share {
+            consensus.min_share = q as f32;
+        }
+        consensus.validate()?;
+        if let Some(d) = &self.denoiser {
+            o.denoiser = match d.as_str() {
+                "network" => Denoiser::Network,
+                "consensus" => Denoiser::Consensus(consensus),
+                "none" => Denoiser::None,
+                other => bail!("--denoiser must be network, consensus or none, not `{other}`"),
+            };
+            flags += &format!(" --denoiser {d}");
+        }
+        if let Some(f) = &self.field_source {
+            o.field_source = match f.as_str() {
+                "input" => Some(FieldSource::Input),
+                "temporal-fit" => Some(FieldSource::TemporalFit),
+                other => bail!("--field-source must be input or temporal-fit, not `{other}`"),
+            };
+            flags += &format!(" --field-source {f}");
+        }
+        Ok((o, flags))
+    }
+}
+
+/// A noise protocol of the table: its label, its key for `--protocols`, the config.
+struct ProtocolRow {
+    label: &'static str,
+    key: &'static str,
+    config: PerturbConfig,
+}
+
+/// The table's protocols: the paper's five and tracker-like correlated B (AR(1) drift
+/// with ρ = 0.9 per frame at 30 fps, B's marginal σ, no white jitter).
+fn protocol_rows() -> Vec<ProtocolRow> {
+    vec![
+        ProtocolRow {
+            label: "T 0.01 m",
+            key: "T1",
+            config: PerturbConfig::protocol(Protocol::T, Some(0.01)),
+        },
+        ProtocolRow {
+            label: "T 0.02 m",
+            key: "T2",
+            config: PerturbConfig::protocol(Protocol::T, Some(0.02)),
+        },
+        ProtocolRow {
+            label: "R 0.3",
+            key: "R3",
+            config: PerturbConfig::protocol(Protocol::R, Some(0.3)),
+        },
+        ProtocolRow {
+            label: "R 0.5",
+            key: "R5",
+            config: PerturbConfig::protocol(Protocol::R, Some(0.5)),
+        },
+        ProtocolRow {
+            label: "B 0.01 m & 0.3",
+            key: "B",
+            config: PerturbConfig::protocol(Protocol::B, None),
+        },
+        ProtocolRow {
+            label: "B correlated (AR(1) drift, ρ = 0.9 per frame)",
+            key: "Bc",
+            config: PerturbConfig::protocol(Protocol::B, None).drifting(),
+        },
+    ]
 }
 
 /// Sequences `first..first + count` of each object (`--first-sequence`, `--sequences`).
@@ -159,68 +286,64 @@ pub fn run(
     ks: std::ops::Range<usize>,
     split_name: &str,
     checkpoint: Option<&Path>,
-    overrides: FitOverrides,
+    overrides: &Overrides,
+    protocols: Option<&str>,
 ) -> Result<()> {
-    let FitOverrides {
-        gate_mm,
-        corr_weight,
-        max_distance_mm,
-        corr_scale_mm,
-    } = overrides;
-    for (flag, value) in [
-        ("--gate-mm", gate_mm),
-        ("--corr-weight", corr_weight),
-        ("--max-distance-mm", max_distance_mm),
-        ("--corr-scale-mm", corr_scale_mm),
-    ] {
-        if let Some(v) = value
-            && !(v >= 0.0 && v.is_finite())
-        {
-            bail!("{flag} must be a finite number ≥ 0, not {v}");
+    let (options, flags) = overrides.apply()?;
+    let mut rows = protocol_rows();
+    if let Some(keys) = protocols {
+        let want: Vec<&str> = keys.split(',').map(str::trim).collect();
+        if let Some(bad) = want.iter().find(|k| !rows.iter().any(|r| r.key == **k)) {
+            bail!("--protocols: unknown protocol `{bad}` (T1, T2, R3, R5, B, Bc)");
         }
+        rows.retain(|r| want.contains(&r.key));
     }
     let model = HandModel::builtin(Side::Right)?;
     let device = Device::Cpu;
     let ck = toch::load_checkpoint(checkpoint, &device)?;
     let split = SplitSpec::default();
     let names = split_names(&split, split_name)?;
-    let mut options = RefineOptions::default();
-    if let Some(g) = gate_mm {
-        options.fit.gate_m = Some(g * 1e-3);
-    }
-    if let Some(w) = corr_weight {
-        options.fit.weights.corr = w;
-    }
-    if let Some(m) = max_distance_mm {
-        options.fit.max_distance_m = Some(m * 1e-3);
-    }
-    if let Some(m) = corr_scale_mm {
-        options.fit.weights.corr_scale_m = m * 1e-3;
-    }
     let write_doc = split_name == "test"
         && checkpoint.is_none()
         && ks.start == 0
+        && protocols.is_none()
         && options == RefineOptions::default();
     let ecfg = EvalConfig::default();
-    let protocols: [(&str, Protocol, Option<f64>); 5] = [
-        ("T 0.01 m", Protocol::T, Some(0.01)),
-        ("T 0.02 m", Protocol::T, Some(0.02)),
-        ("R 0.3", Protocol::R, Some(0.3)),
-        ("R 0.5", Protocol::R, Some(0.5)),
-        ("B 0.01 m & 0.3", Protocol::B, None),
-    ];
+    let temporal = RefineOptions {
+        denoiser: Denoiser::None,
+        field_source: Some(FieldSource::Input),
+        snap_m: None,
+        ..options.clone()
+    };
+    let mut temporal_fit_options = temporal.clone();
+    temporal_fit_options.fit.weights.corr = 0.0;
+    let consensus = RefineOptions {
+        denoiser: Denoiser::Consensus(ConsensusConfig::default()),
+        ..temporal.clone()
+    };
+    let refine_label = format!(
+        "TOCH refine ({}{})",
+        match (checkpoint, options.denoiser) {
+            (_, Denoiser::Consensus(_)) => "consensus denoiser".to_string(),
+            (_, Denoiser::None) => "no denoiser".to_string(),
+            (Some(p), Denoiser::Network) => format!("checkpoint {}", p.display()),
+            (None, Denoiser::Network) => "shipped checkpoint".to_string(),
+        },
+        match options.resolved_field_source(&ck) {
+            FieldSource::Input => "",
+            FieldSource::TemporalFit => ", fields of the temporal fit",
+        }
+    );
     let methods = [
         "input (no refinement)",
         "temporal smoothing (±2 frames)",
-        "fit to the noisy field (no network)",
-        if checkpoint.is_some() {
-            "TOCH refine (given checkpoint)"
-        } else {
-            "TOCH refine (shipped checkpoint)"
-        },
+        "temporal fit (no correspondences)",
+        "fit to the noisy field (no denoiser)",
+        "consensus denoiser (no learning)",
+        refine_label.as_str(),
         "fit to the ground-truth field (oracle)",
     ];
-    let mut table = vec![vec![Acc::default(); methods.len()]; protocols.len()];
+    let mut table = vec![vec![Acc::default(); methods.len()]; rows.len()];
     let mut gt_acc = Acc::default();
     let mut frames = 0usize;
     for object in split_objects(names)? {
@@ -234,26 +357,32 @@ pub fn run(
             frames += gt.len();
             let truth = PreparedTruth::new(&eobj, &gt, &model, &ecfg)?;
             let truth_field = fc.compute(&gt.hand_vertices_object_frame(&model)?)?;
-            gt_acc.add(&truth.score(&gt)?.all);
-            for (pi, (label, p, level)) in protocols.iter().enumerate() {
-                eprintln!("{name} #{k}: {label}");
-                let noisy = perturb(
-                    &gt,
-                    &model,
-                    &PerturbConfig::protocol(*p, *level),
-                    seed ^ pi as u64,
-                )?;
-                let c = toch::compare_with_baselines(
-                    &noisy, mesh, &model, &ck, &options, &device, true,
-                )?;
-                let plain = c.fitted_noisy.expect("asked for").sequence;
+            gt_acc.add(&truth.score(&gt)?);
+            for (pi, row) in rows.iter().enumerate() {
+                eprintln!("{name} #{k}: {}", row.label);
+                // The seed of each protocol is its place among all six, so that a
+                // `--protocols` subset sees the same noise as the full table.
+                let place = protocol_rows()
+                    .iter()
+                    .position(|r| r.key == row.key)
+                    .expect("a row of the table");
+                let noisy = perturb(&gt, &model, &row.config, seed ^ place as u64)?;
+                let run = |o: &RefineOptions| {
+                    toch::refine(&noisy, mesh, &model, &ck, o, &device).map(|r| r.sequence)
+                };
                 let (oracle, _) =
                     toch_fit::fit_sequence(&model, &truth_field, &noisy, &options.fit)?;
-                for (mi, seq) in [&noisy, &c.smoothed, &plain, &c.refined.sequence, &oracle]
-                    .into_iter()
-                    .enumerate()
-                {
-                    table[pi][mi].add(&truth.score(seq)?.all);
+                let results = [
+                    noisy.clone(),
+                    toch::smooth_parameters(&noisy, 2),
+                    run(&temporal_fit_options)?,
+                    run(&temporal)?,
+                    run(&consensus)?,
+                    run(&options)?,
+                    oracle,
+                ];
+                for (mi, seq) in results.iter().enumerate() {
+                    table[pi][mi].add(&truth.score(seq)?);
                 }
             }
         }
@@ -265,28 +394,22 @@ pub fn run(
     if let Some(p) = checkpoint {
         command += &format!(" --checkpoint {}", p.display());
     }
-    if let Some(g) = gate_mm {
-        command += &format!(" --gate-mm {g}");
+    command += &flags;
+    if let Some(p) = protocols {
+        command += &format!(" --protocols {p}");
     }
-    if let Some(w) = corr_weight {
-        command += &format!(" --corr-weight {w}");
-    }
-    if let Some(m) = max_distance_mm {
-        command += &format!(" --max-distance-mm {m}");
-    }
-    if let Some(m) = corr_scale_mm {
-        command += &format!(" --corr-scale-mm {m}");
-    }
+    let (b0, b1) = toch_eval::APPROACH_BAND_MM;
     let mut md = format!(
-        "{BEGIN}\n\nGenerated by `{command}`: {} sequences ({frames} frames) on the {split_name} objects {}, built-in right hand; metrics over all frames (MPJPE/MPVPE unaligned in the object frame, IV solid at 2 mm, contact IoU at ±2 mm on 2000 object points, PD max-surface per frame). Ground truth itself: IV {:.2} cm³, PD {:.1} mm.\n\n",
+        "{BEGIN}\n\nGenerated by `{command}`: {} sequences ({frames} frames) on the {split_name} objects {}, built-in right hand; metrics over all frames (MPJPE/MPVPE unaligned in the object frame, IV solid at 2 mm, contact IoU at ±2 mm on 2000 object points, PD max-surface per frame; AD: mean error of the closest hand–object distance over the frames whose true hand is {b0}–{b1} mm from the object, the snapping check). Ground truth itself: IV {:.2} cm³, PD {:.1} mm.\n\n",
         gt_acc.n,
         names.join(", "),
         gt_acc.iv / gt_acc.n.max(1.0),
         gt_acc.pd / gt_acc.n.max(1.0)
     );
-    for (pi, (label, _, _)) in protocols.iter().enumerate() {
+    for (pi, row) in rows.iter().enumerate() {
         md += &format!(
-            "**{label}**\n\n| method | MPJPE [mm] | MPVPE [mm] | IV [cm³] | C-IoU [%] | PD [mm] |\n|---|---|---|---|---|---|\n"
+            "**{}**\n\n| method | MPJPE [mm] | MPVPE [mm] | IV [cm³] | C-IoU [%] | PD [mm] | AD [mm] |\n|---|---|---|---|---|---|---|\n",
+            row.label
         );
         for (mi, m) in methods.iter().enumerate() {
             md += &table[pi][mi].row(m);

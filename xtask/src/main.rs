@@ -105,6 +105,25 @@ enum Cmd {
         /// than the default the tables are printed only.
         #[arg(long)]
         corr_scale_mm: Option<f64>,
+        /// Refine's denoiser (`network`, `consensus`, `none`); default: refine's.
+        #[arg(long)]
+        denoiser: Option<String>,
+        /// Which hand refine computes the fields from (`input`, `temporal-fit`).
+        #[arg(long)]
+        field_source: Option<String>,
+        /// Refine's contact snapping (mm); default: off.
+        #[arg(long)]
+        snap_mm: Option<f64>,
+        /// Window radius of refine's consensus denoiser (frames).
+        #[arg(long)]
+        consensus_radius: Option<usize>,
+        /// Share of a window's frames the consensus needs for a correspondence.
+        #[arg(long)]
+        consensus_share: Option<f64>,
+        /// Only these protocols, comma-separated keys: T1, T2, R3, R5, B, Bc (printed
+        /// only).
+        #[arg(long)]
+        protocols: Option<String>,
     },
     /// Score a checkpoint's denoised fields against ground-truth fields on synthetic
     /// sequences of the validation (or test) objects, for each stitching rule and
@@ -187,16 +206,28 @@ fn main() -> Result<()> {
             corr_weight,
             max_distance_mm,
             corr_scale_mm,
+            denoiser,
+            field_source,
+            snap_mm,
+            consensus_radius,
+            consensus_share,
+            protocols,
         } => bench_report::run(
             bench_report::sequence_range(first_sequence, sequences)?,
             &split,
             checkpoint.as_deref(),
-            bench_report::FitOverrides {
+            &bench_report::Overrides {
                 gate_mm,
                 corr_weight,
                 max_distance_mm,
                 corr_scale_mm,
+                denoiser,
+                field_source,
+                snap_mm,
+                consensus_radius,
+                consensus_share,
             },
+            protocols.as_deref(),
         ),
         Cmd::NetEval {
             checkpoint,

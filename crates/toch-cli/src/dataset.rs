@@ -3,8 +3,8 @@
 use std::path::PathBuf;
 
 use anyhow::{Result, bail};
-use toch_data::dataset::{BuildConfig, DatasetObject, SplitSpec, build_dataset};
-use toch_data::perturb::{PerturbConfig, Protocol};
+use toch_data::dataset::{BuildConfig, DatasetObject, Prefit, SplitSpec, build_dataset_with};
+use toch_data::perturb::PerturbConfig;
 use toch_mano::{HandModel, LoadOptions, Side};
 
 use crate::common::{load_object, mesh_files, npz_files, progress};
@@ -47,9 +47,16 @@ pub struct BuildArgs {
     /// Noisy variants per clip (independent noise draws).
     #[arg(long, default_value_t = 4)]
     pub variants: usize,
-    /// Noise protocol of the variants: T, R or B.
-    #[arg(long, default_value = "B")]
-    pub protocol: String,
+    /// Noise protocols of the variants, comma-separated: T, R or B, each with a `c` for
+    /// its tracker-like correlated form (AR(1) drift, ρ = 0.9 per frame at 30 fps, the
+    /// same marginal σ); variant k uses the (k mod count)-th. Example: `B,Bc`.
+    #[arg(long, default_value = "B", value_delimiter = ',')]
+    pub protocol: Vec<String>,
+    /// Which hand the noisy fields are computed from: `input` (the perturbed hand, as
+    /// TOCH) or `temporal-fit` (refine's fitter run on it with no correspondences: the
+    /// training data of a denoiser used with `refine --field-source temporal-fit`).
+    #[arg(long, default_value = "input", value_parser = ["input", "temporal-fit"])]
+    pub field_source: String,
     /// Seed of point sampling and noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -74,9 +81,14 @@ pub fn run(args: &Args) -> Result<()> {
 }
 
 fn build(args: &BuildArgs) -> Result<()> {
-    let Some(protocol) = Protocol::parse(&args.protocol) else {
-        bail!("--protocol must be T, R or B, not `{}`", args.protocol);
-    };
+    let noise = args
+        .protocol
+        .iter()
+        .map(|p| match PerturbConfig::parse_protocol(p) {
+            Some(n) => Ok(n),
+            None => bail!("--protocol: `{p}` is not T, R or B (with an optional `c`: Bc)"),
+        })
+        .collect::<Result<Vec<_>>>()?;
     let objects = mesh_files(&args.objects)?
         .iter()
         .map(|f| {
@@ -114,7 +126,8 @@ fn build(args: &BuildArgs) -> Result<()> {
         num_points: args.points,
         window: args.window,
         stride: args.stride,
-        noise: PerturbConfig::protocol(protocol, None),
+        noise,
+        input_hand: args.field_source.clone(),
         noisy_variants: args.variants,
         seed: args.seed,
         split,
@@ -126,13 +139,22 @@ fn build(args: &BuildArgs) -> Result<()> {
         ..BuildConfig::default()
     };
     let bar = progress(sequences.len(), "shards");
-    let manifest = build_dataset(
+    let fit = toch_fit::FitConfig::default();
+    let temporal_fit = |seq: &toch_field::Sequence, model: &HandModel| {
+        toch::temporal_fit(model, seq, &fit).map_err(|e| e.to_string())
+    };
+    let prefit: Option<Prefit> = match args.field_source.as_str() {
+        "temporal-fit" => Some(&temporal_fit),
+        _ => None,
+    };
+    let manifest = build_dataset_with(
         &sequences,
         &objects,
         &right,
         &left,
         &args.out,
         &config,
+        prefit,
         &|| bar.inc(1),
     )?;
     bar.finish_and_clear();

@@ -4,10 +4,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use candle_core::Device;
-use toch::{RefineOptions, Refined, TochError};
-use toch_field::Sequence;
+use toch::{Denoiser, FieldSource, RefineOptions, Refined, TochError};
+use toch_field::{ConsensusConfig, Sequence};
 use toch_fit::FitWeights;
 use toch_mano::{HandModel, LoadOptions};
+use toch_net::Checkpoint;
 
 use crate::common::load_object;
 
@@ -32,9 +33,28 @@ pub struct Args {
     /// Object points of the fields.
     #[arg(long, default_value_t = 2000)]
     pub points: usize,
-    /// Fit the noisy fields directly, without the auto-encoder (a baseline).
+    /// What turns the input's fields into the fields the hand is fitted to: `network`
+    /// (the checkpoint), `consensus` (per-point robust temporal consensus, no learning)
+    /// or `none` (fit the fields as computed, a baseline).
+    #[arg(long, default_value = "network", value_parser = ["network", "consensus", "none"])]
+    pub denoiser: String,
+    /// Which hand the fields are computed from: `input` (the tracked hand, as TOCH does)
+    /// or `temporal-fit` (the input after the fitter's temporal model, no
+    /// correspondences). Default: as the checkpoint's training fields were (with
+    /// `--denoiser network`), else `input`.
+    #[arg(long, value_parser = ["input", "temporal-fit"])]
+    pub field_source: Option<String>,
+    /// Frames on each side of the consensus window (with `--denoiser consensus`).
+    #[arg(long, default_value_t = ConsensusConfig::default().radius)]
+    pub consensus_radius: usize,
+    /// Share of a window's frames that must have a correspondence at a point for the
+    /// consensus to keep one (with `--denoiser consensus`).
+    #[arg(long, default_value_t = ConsensusConfig::default().min_share)]
+    pub consensus_share: f32,
+    /// Snap contacts: after denoising, set d to 0 for every correspondence with |d| at most
+    /// this many millimetres (off by default).
     #[arg(long)]
-    pub no_denoise: bool,
+    pub snap_mm: Option<f32>,
     /// Weight of the correspondence term (the official 20). It sets how closely the hand
     /// follows the denoised field against the input and the motion priors: lower it
     /// (0.1–2) for a checkpoint whose fields are no more accurate than the tracker (see
@@ -98,26 +118,54 @@ pub struct TransferArgs {
     pub hand_model: String,
 }
 
-fn summary(r: &Refined, json: bool) -> Result<()> {
+/// Correspondences of a field: in all, and the frames that have at least one.
+fn count_correspondences(field: &toch_field::TochField) -> (usize, usize) {
+    field.c.iter().fold((0, 0), |(n, f), frame| {
+        let k = frame.iter().filter(|&&c| c).count();
+        (n + k, f + (k > 0) as usize)
+    })
+}
+
+/// What the fields the hand was fitted to came from, in words.
+fn denoiser_words(options: &RefineOptions, source: FieldSource, transfer: bool) -> String {
+    let what = if transfer {
+        "the network's transfer".to_string()
+    } else {
+        format!("denoiser `{}`", options.denoiser.name())
+    };
+    match source {
+        FieldSource::Input => what,
+        FieldSource::TemporalFit => format!("{what} on the fields of the temporal fit"),
+    }
+}
+
+fn summary(
+    r: &Refined,
+    options: &RefineOptions,
+    ck: &Checkpoint,
+    transfer: bool,
+    json: bool,
+) -> Result<()> {
     crate::common::log(|| format!("fit stage 1: {:?}", r.fit.stage1));
     crate::common::log(|| format!("fit stage 2: {:?}", r.fit.stage2));
-    crate::common::log(|| {
-        let c: usize = r
-            .target_field
-            .c
-            .iter()
-            .map(|f| f.iter().filter(|&&x| x).count())
-            .sum();
-        let ci: usize = r
-            .input_field
-            .c
-            .iter()
-            .map(|f| f.iter().filter(|&&x| x).count())
-            .sum();
-        format!("correspondences: input field {ci}, fitted field {c}")
-    });
+    let frames = r.sequence.len();
+    let (input_c, _) = count_correspondences(&r.input_field);
+    let (target_c, target_frames) = count_correspondences(&r.target_field);
+    let field_source = options.resolved_field_source(ck);
+    let source = denoiser_words(options, field_source, transfer);
     let rep = serde_json::json!({
         "times_s": r.times,
+        "denoiser": if transfer { "transfer" } else { options.denoiser.name() },
+        "field_source": match field_source {
+            FieldSource::Input => "input",
+            FieldSource::TemporalFit => "temporal-fit",
+        },
+        "snap_mm": options.snap_m.map(|m| m as f64 * 1000.0),
+        "correspondences": {
+            "input_field": input_c,
+            "fitted_field": target_c,
+            "fitted_field_frames": target_frames,
+        },
         "fit": {
             "stage1": format!("{:?}", r.fit.stage1),
             "stage2": format!("{:?}", r.fit.stage2),
@@ -125,16 +173,32 @@ fn summary(r: &Refined, json: bool) -> Result<()> {
             "correspondences": r.fit.correspondences,
             "gated": r.fit.gated,
         },
-        "frames": r.sequence.len(),
+        "frames": frames,
     });
+    if target_c == 0 && options.denoiser != Denoiser::None {
+        eprintln!(
+            "warning: {source} produced no correspondences in any of the {frames} frames, so the \
+             hand was fitted by the temporal model and the data terms to the input alone \
+             (the same as `--denoiser none --corr-weight 0`)"
+        );
+    } else if target_frames < frames {
+        crate::common::log(|| {
+            format!(
+                "{} of {frames} frames have no correspondence after the denoiser",
+                frames - target_frames
+            )
+        });
+    }
     if json {
         println!("{}", serde_json::to_string_pretty(&rep)?);
     } else {
         let t = &r.times;
-        let n = r.sequence.len().max(1) as f64;
+        let n = frames.max(1) as f64;
         println!(
-            "{} frames: fields {:.2} s, network {:.2} s, fit {:.2} s, total {:.2} s ({:.1} frames/s); {} correspondences, final RMSE {:.2} mm",
-            r.sequence.len(),
+            "{source}: {target_c} correspondences in {target_frames} of {frames} frames (input field: {input_c})"
+        );
+        println!(
+            "{frames} frames: fields {:.2} s, network {:.2} s, fit {:.2} s, total {:.2} s ({:.1} frames/s); {} correspondences fitted, final RMSE {:.2} mm",
             t.field_s,
             t.network_s,
             t.fit_s,
@@ -164,6 +228,7 @@ pub fn run(args: &Args) -> Result<()> {
         ("--penetration-weight", args.penetration_weight),
         ("--gate-mm", args.gate_mm.unwrap_or(0.0)),
         ("--max-distance-mm", args.max_distance_mm.unwrap_or(0.0)),
+        ("--snap-mm", args.snap_mm.unwrap_or(0.0) as f64),
     ])?;
     let seq = Sequence::read(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
@@ -172,7 +237,19 @@ pub fn run(args: &Args) -> Result<()> {
     let ck = toch::load_checkpoint(args.checkpoint.as_deref(), &device)?;
     let mut options = RefineOptions {
         num_points: args.points,
-        denoise: !args.no_denoise,
+        denoiser: match args.denoiser.as_str() {
+            "consensus" => Denoiser::Consensus(ConsensusConfig {
+                radius: args.consensus_radius,
+                min_share: args.consensus_share,
+            }),
+            "none" => Denoiser::None,
+            _ => Denoiser::Network,
+        },
+        field_source: args.field_source.as_deref().map(|f| match f {
+            "temporal-fit" => FieldSource::TemporalFit,
+            _ => FieldSource::Input,
+        }),
+        snap_m: args.snap_mm.map(|m| m * 1e-3),
         ..RefineOptions::default()
     };
     options.fit.weights.corr = args.corr_weight;
@@ -191,7 +268,7 @@ pub fn run(args: &Args) -> Result<()> {
     let r = toch::refine(&seq, &object, &model, &ck, &options, &device)
         .map_err(|e| blame(e, args.object.display().to_string(), &args.seq))?;
     r.sequence.write(&args.out)?;
-    summary(&r, args.json)
+    summary(&r, &options, &ck, false, args.json)
 }
 
 pub fn transfer(args: &TransferArgs) -> Result<()> {
@@ -201,23 +278,16 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
     let (_, target) = load_object(&args.target_object)?;
     let device = Device::Cpu;
     let ck = toch::load_checkpoint(args.checkpoint.as_deref(), &device)?;
-    let r = toch::transfer(
-        &seq,
-        &source,
-        &target,
-        &model,
-        &ck,
-        &RefineOptions::default(),
-        &device,
-    )
-    .map_err(|e| {
-        let objects = format!(
-            "{} or {}",
-            args.source_object.display(),
-            args.target_object.display()
-        );
-        blame(e, objects, &args.seq)
-    })?;
+    let options = RefineOptions::default();
+    let r =
+        toch::transfer(&seq, &source, &target, &model, &ck, &options, &device).map_err(|e| {
+            let objects = format!(
+                "{} or {}",
+                args.source_object.display(),
+                args.target_object.display()
+            );
+            blame(e, objects, &args.seq)
+        })?;
     r.sequence.write(&args.out)?;
-    summary(&r, false)
+    summary(&r, &options, &ck, true, false)
 }

@@ -69,7 +69,7 @@ pub fn run(args: &Args) -> Result<()> {
     ])?;
     let Some(mut config) = NetConfig::by_name(&args.config) else {
         bail!(
-            "--config must be paper, small or tiny, not `{}`",
+            "--config must be paper, small, residual or tiny, not `{}`",
             args.config
         );
     };
@@ -130,6 +130,7 @@ pub fn run(args: &Args) -> Result<()> {
             "init": args.init.as_ref().map(|p| p.display().to_string()),
         }),
         metrics: serde_json::Value::Null,
+        input_hand: m.input_hand.clone(),
     };
     let mut ck = Checkpoint::init(&config, meta, args.seed, &device)?;
     if let (Some(path), Some(src)) = (&args.init, &init) {

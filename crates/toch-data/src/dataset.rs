@@ -68,8 +68,12 @@ pub struct BuildConfig {
     pub window: usize,
     /// Window stride, frames.
     pub stride: usize,
-    /// Noise of the noisy variants.
-    pub noise: PerturbConfig,
+    /// Noise of the noisy variants: variant k draws from `noise[k % noise.len()]`, so
+    /// one dataset can mix protocols (i.i.d. and correlated). Not empty.
+    pub noise: Vec<PerturbConfig>,
+    /// Which hand the noisy variants' fields are computed from: `"input"` (the perturbed
+    /// hand, as TOCH) or the name of the [`Prefit`] given to [`build_dataset_with`].
+    pub input_hand: String,
     /// Noisy variants per clip (each an independent draw; training picks a different one
     /// each epoch).
     pub noisy_variants: usize,
@@ -89,7 +93,8 @@ impl Default for BuildConfig {
             num_points: 8000,
             window: 30,
             stride: 15,
-            noise: PerturbConfig::protocol(Protocol::B, None),
+            noise: vec![PerturbConfig::protocol(Protocol::B, None)],
+            input_hand: "input".into(),
             noisy_variants: 4,
             seed: 0,
             field: FieldConfig::default(),
@@ -143,6 +148,12 @@ pub fn object_frame_hands(seq: &Sequence, model: &HandModel) -> Result<Vec<Vec<D
     }
 }
 
+/// A map from a perturbed sequence to the sequence whose hand the noisy fields are
+/// computed from (for example the fitter's temporal fit of it, for a denoiser that runs
+/// after it). Errors are reported with the sequence file's name.
+pub type Prefit<'a> =
+    &'a (dyn Fn(&Sequence, &HandModel) -> std::result::Result<Sequence, String> + Sync);
+
 /// Builds (or resumes) a dataset in `out` from `sequences` (files whose `object_name`
 /// names one of `objects`). `progress` is called once per sequence. Every sequence is
 /// read (which validates it) before `out` is created or touched.
@@ -155,6 +166,32 @@ pub fn build_dataset(
     config: &BuildConfig,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Manifest> {
+    build_dataset_with(sequences, objects, right, left, out, config, None, progress)
+}
+
+/// [`build_dataset`] whose noisy fields are computed from `prefit` of each perturbed
+/// sequence (`None`: from the perturbed sequence itself; `config.input_hand` names it).
+#[allow(clippy::too_many_arguments)]
+pub fn build_dataset_with(
+    sequences: &[PathBuf],
+    objects: &[DatasetObject],
+    right: &HandModel,
+    left: &HandModel,
+    out: &Path,
+    config: &BuildConfig,
+    prefit: Option<Prefit>,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Manifest> {
+    if config.noise.is_empty() {
+        return Err(DataError::Invalid("no noise settings given".into()));
+    }
+    if prefit.is_none() != (config.input_hand == "input") {
+        return Err(DataError::Invalid(format!(
+            "input hand `{}` needs {} prefit",
+            config.input_hand,
+            if prefit.is_none() { "a" } else { "no" }
+        )));
+    }
     if config.window == 0 || config.num_points == 0 {
         return Err(DataError::Invalid(
             "window and point count must be positive".into(),
@@ -204,7 +241,7 @@ pub fn build_dataset(
     let shards: Vec<Result<Option<ManifestShard>>> = sequences
         .par_iter()
         .map(|path| {
-            let r = build_one(path, &computers, right, left, out, config);
+            let r = build_one(path, &computers, right, left, out, config, prefit);
             progress();
             r
         })
@@ -239,7 +276,9 @@ pub fn build_dataset(
         stride: config.stride,
         cutoff_m: config.field.cutoff_m,
         noisy_variants: config.noisy_variants,
-        noise: serde_json::to_value(config.noise).map_err(|e| DataError::Invalid(e.to_string()))?,
+        noise: serde_json::to_value(&config.noise)
+            .map_err(|e| DataError::Invalid(e.to_string()))?,
+        input_hand: config.input_hand.clone(),
         seed: config.seed,
         objects: manifest_objects,
         shards: manifest_shards,
@@ -256,6 +295,7 @@ fn build_one(
     left: &HandModel,
     out: &Path,
     config: &BuildConfig,
+    prefit: Option<Prefit>,
 ) -> Result<Option<ManifestShard>> {
     let seq = Sequence::read(path)?;
     let file_name = path
@@ -317,10 +357,15 @@ fn build_one(
             let mut noisy = perturb(
                 &seq,
                 model,
-                &config.noise,
+                &config.noise[k % config.noise.len()],
                 sequence_seed(config.seed, base as usize, k),
             )?;
             noisy.hand_verts = None;
+            if let Some(prefit) = prefit {
+                noisy = prefit(&noisy, model).map_err(|e| DataError::file(path, e))?;
+                noisy.hand_verts = None;
+                noisy.hand_joints = None;
+            }
             let mut hands = noisy.hand_vertices_object_frame(model)?;
             if let Some(model_clean) = &model_clean {
                 // Recorded vertices (e.g. a personal template): apply the noise as the

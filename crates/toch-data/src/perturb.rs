@@ -60,6 +60,10 @@ pub enum NoiseMode {
     },
 }
 
+/// Correlation time of [`PerturbConfig::drifting`], seconds: ρ = exp(−1/(30 fps · τ)) =
+/// 0.9 per frame.
+pub const DRIFT_CORRELATION_S: f64 = 0.316_374;
+
 /// Noise levels.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct PerturbConfig {
@@ -105,6 +109,30 @@ impl PerturbConfig {
                     ..base
                 }
             }
+        }
+    }
+
+    /// The same σ as tracker-like drift: first-order autoregressive with ρ = 0.9 per frame
+    /// at 30 fps ([`DRIFT_CORRELATION_S`]) and no white jitter, so the marginal σ per
+    /// frame is unchanged but smoothing cannot remove it.
+    pub fn drifting(self) -> PerturbConfig {
+        PerturbConfig {
+            mode: NoiseMode::Correlated {
+                correlation_s: DRIFT_CORRELATION_S,
+                jitter_fraction: 0.0,
+            },
+            ..self
+        }
+    }
+
+    /// `T`, `R` or `B` at their default levels (i.i.d., the paper's), or the same with a
+    /// trailing `c` for [`PerturbConfig::drifting`] (`Bc`); case-insensitive.
+    pub fn parse_protocol(s: &str) -> Option<PerturbConfig> {
+        match s.strip_suffix(['c', 'C']) {
+            Some(n) if !n.is_empty() => {
+                Some(PerturbConfig::protocol(Protocol::parse(n)?, None).drifting())
+            }
+            _ => Some(PerturbConfig::protocol(Protocol::parse(s)?, None)),
         }
     }
 
@@ -303,6 +331,27 @@ mod tests {
         let b = perturb(&seq, &model, &PerturbConfig::protocol(Protocol::B, None), 1).unwrap();
         let so = std(b.hand_global_orient.iter().flat_map(|v| v.to_array()));
         assert!((so - 0.05).abs() < 0.003, "{so}");
+    }
+
+    #[test]
+    fn protocol_names_parse_with_their_drifting_forms() {
+        let b = PerturbConfig::protocol(Protocol::B, None);
+        assert_eq!(PerturbConfig::parse_protocol("b"), Some(b));
+        let bc = PerturbConfig::parse_protocol("Bc").unwrap();
+        assert_eq!(bc.transl_sigma_m, b.transl_sigma_m);
+        let NoiseMode::Correlated {
+            correlation_s,
+            jitter_fraction,
+        } = bc.mode
+        else {
+            panic!("{bc:?}")
+        };
+        // ρ = 0.9 per frame at 30 fps.
+        assert!(((-1.0 / (30.0 * correlation_s)).exp() - 0.9).abs() < 1e-6);
+        assert_eq!(jitter_fraction, 0.0);
+        for bad in ["", "c", "X", "Bcc", "BB"] {
+            assert_eq!(PerturbConfig::parse_protocol(bad), None, "{bad}");
+        }
     }
 
     #[test]

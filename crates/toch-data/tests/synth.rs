@@ -4,9 +4,10 @@
 
 use std::path::{Path, PathBuf};
 
-use toch_data::dataset::{BuildConfig, DatasetObject, build_dataset};
+use toch_data::dataset::{BuildConfig, DatasetObject, Prefit, build_dataset, build_dataset_with};
 use toch_data::grasp::GraspObject;
 use toch_data::motion::{MotionConfig, SynthSequence, synthesize_set};
+use toch_data::perturb::{PerturbConfig, Protocol};
 use toch_field::{FieldComputer, FieldShard, Manifest, ObjectPoints, SparseField};
 use toch_geom::{Mesh, clean, read_mesh};
 use toch_mano::{HandModel, Side};
@@ -171,4 +172,49 @@ fn shards_hold_the_fields_and_a_rebuild_resumes() {
             .unwrap(),
         stamp
     );
+
+    // A prefit that maps every perturbed sequence back to the clean one makes every noisy
+    // variant the clean field: the noisy fields are computed from the prefit's hand.
+    // Variants alternate between the given noise settings, recorded in the manifest.
+    let by_file: Vec<(usize, toch_field::Sequence)> = seqs
+        .iter()
+        .map(|s| (s.sequence.len(), s.sequence.clone()))
+        .collect();
+    let back_to_clean = |noisy: &toch_field::Sequence, _: &HandModel| {
+        by_file
+            .iter()
+            .find(|(t, s)| *t == noisy.len() && s.obj_transl == noisy.obj_transl)
+            .map(|(_, s)| s.clone())
+            .ok_or_else(|| "no clean sequence".to_string())
+    };
+    let mixed = BuildConfig {
+        noise: vec![
+            PerturbConfig::protocol(Protocol::B, None),
+            PerturbConfig::protocol(Protocol::B, None).drifting(),
+        ],
+        input_hand: "clean".into(),
+        ..config.clone()
+    };
+    let out2 = dir.path().join("ds-prefit");
+    let prefit: Prefit = &back_to_clean;
+    let m2 = build_dataset_with(
+        &files,
+        &objects,
+        &right,
+        &left,
+        &out2,
+        &mixed,
+        Some(prefit),
+        &|| {},
+    )
+    .unwrap();
+    assert_eq!(m2.input_hand, "clean");
+    assert_eq!(m2.noise.as_array().map(Vec::len), Some(2));
+    let shard = FieldShard::read(out2.join(&m2.shards[0].file)).unwrap();
+    assert!(shard.noisy.iter().all(|v| *v == shard.clean));
+    // A prefit must be named, and a named one given.
+    let e = build_dataset(&files, &objects, &right, &left, &out2, &mixed, &|| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("needs a prefit"), "{e}");
 }

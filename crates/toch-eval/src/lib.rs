@@ -179,7 +179,18 @@ pub struct Report {
     pub per_frame_contact_iou_pct: Vec<f64>,
     /// Per-frame penetration (max), mm.
     pub per_frame_pd_max_mm: Vec<f64>,
+    /// Snapping check: over the ground-truth frames whose hand is 5–30 mm from the object
+    /// ([`APPROACH_BAND_MM`]), the mean absolute error of the closest hand–object distance,
+    /// mm (0 when there are none). A refiner that pulls approaching hands onto the object
+    /// raises it.
+    pub approach_distance_error_mm: f64,
+    /// Frames in that band.
+    pub approach_distance_frames: usize,
 }
+
+/// The ground-truth hand–object distances (mm) of the frames that
+/// [`Report::approach_distance_error_mm`] averages over: near the object but not touching.
+pub const APPROACH_BAND_MM: (f64, f64) = (5.0, 30.0);
 
 /// Per-frame point lists.
 pub type Frames = Vec<Vec<DVec3>>;
@@ -526,6 +537,17 @@ impl<'a> PreparedTruth<'a> {
             }
         };
         let all: Vec<usize> = (0..t).collect();
+        let band: Vec<usize> = (0..t)
+            .filter(|&f| {
+                let d = gvals[f].min_distance_mm;
+                d >= APPROACH_BAND_MM.0 && d <= APPROACH_BAND_MM.1
+            })
+            .collect();
+        let approach_distance_error_mm = band
+            .iter()
+            .map(|&f| (pvals[f].min_distance_mm - gvals[f].min_distance_mm).abs())
+            .sum::<f64>()
+            / band.len().max(1) as f64;
         Ok(Report {
             config: config.clone(),
             all: summarise(&all),
@@ -535,6 +557,8 @@ impl<'a> PreparedTruth<'a> {
             per_frame_mpjpe_mm: mpjpe,
             per_frame_contact_iou_pct: iou,
             per_frame_pd_max_mm: pvals.iter().map(|v| v.pd_max_mm).collect(),
+            approach_distance_error_mm,
+            approach_distance_frames: band.len(),
         })
     }
 }

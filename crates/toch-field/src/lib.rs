@@ -7,18 +7,22 @@
 //! - [`FieldComputer`] computes fields frame by frame (parallel, deterministic).
 //! - [`TochField`] holds them and reads/writes `.npz`; [`TochField::targets`] gives the
 //!   fitting targets `o + d·n`, [`CanonicalTemplate::project`] the Proj_Y projection.
+//! - [`temporal_consensus`] is a non-learned denoiser: per-point robust temporal
+//!   consensus of `(c, d, y)` in the object frame.
 //! - [`Sequence`] is the interaction-sequence file format shared by all crates above
 //!   (`docs/FORMATS.md`).
 //!
 //! This crate does not train, fit or evaluate; it computes and stores fields.
 
 mod canonical;
+mod consensus;
 mod error;
 mod field;
 mod sequence;
 mod shard;
 
 pub use canonical::{CanonicalSpace, CanonicalTemplate, TOCH_MANO_CENTRE, TOCH_MANO_SCALE};
+pub use consensus::{ConsensusConfig, temporal_consensus};
 pub use error::{FieldError, Result};
 pub use field::{FieldComputer, FieldConfig, ObjectPoints, TochField};
 pub use sequence::Sequence;

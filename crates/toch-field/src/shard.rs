@@ -406,6 +406,10 @@ pub struct Manifest {
     pub noisy_variants: usize,
     /// The noise settings, as the builder recorded them.
     pub noise: serde_json::Value,
+    /// Which hand the noisy fields were computed from: `input` (the perturbed hand) or
+    /// the builder's prefit (e.g. `temporal-fit`). Older manifests: `input`.
+    #[serde(default = "input_hand_default")]
+    pub input_hand: String,
     /// Seed of point sampling and noise.
     pub seed: u64,
     /// Objects with their splits.
@@ -414,6 +418,10 @@ pub struct Manifest {
     pub shards: Vec<ManifestShard>,
     /// Counts per split.
     pub counts: std::collections::BTreeMap<String, SplitCounts>,
+}
+
+fn input_hand_default() -> String {
+    "input".into()
 }
 
 impl Manifest {

@@ -15,6 +15,7 @@ fn checkpoint(config: &NetConfig) -> Checkpoint {
         canonical_centre: [0.0; 3],
         training: serde_json::Value::Null,
         metrics: serde_json::Value::Null,
+        input_hand: "input".into(),
     };
     Checkpoint::init(config, meta, 0, &Device::Cpu).unwrap()
 }

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
@@ -32,6 +32,16 @@ pub struct CheckpointMeta {
     pub training: serde_json::Value,
     /// Metrics (validation losses, …).
     pub metrics: serde_json::Value,
+    /// Which hand the training fields were computed from: `input` (the perturbed hand,
+    /// as TOCH) or `temporal-fit` (refine's fitter run on it with no correspondences).
+    /// Refine computes its fields the same way unless told otherwise. Older
+    /// checkpoints: `input`.
+    #[serde(default = "input_hand_default")]
+    pub input_hand: String,
+}
+
+fn input_hand_default() -> String {
+    "input".into()
 }
 
 /// A model with its variables and description.
@@ -155,9 +165,21 @@ impl Checkpoint {
     /// Copies `src`'s weights into this model (a warm start for fine-tuning): both must
     /// have the same layer widths (the points per training window may differ) and the
     /// same canonical hand space, else a clear error and nothing is changed.
+    ///
+    /// One exception: a residual model ([`NetConfig::query_field`]) starts from a plain
+    /// one of the same widths. Its first decoder layer's extra input columns (the field
+    /// at the query point) start at zero, and so do its correction heads, so the
+    /// warm-started model outputs the plain model's field with the input's own y and d
+    /// wherever the input has a correspondence.
     pub fn copy_weights_from(&mut self, src: &Checkpoint) -> Result<()> {
         let (a, b) = (&self.meta.config, &src.meta.config);
-        if a.architecture() != b.architecture() {
+        let to_residual = a.query_field
+            && !b.query_field
+            && NetConfig {
+                query_field: true,
+                ..b.architecture()
+            } == a.architecture();
+        if a.architecture() != b.architecture() && !to_residual {
             return Err(NetError::Invalid(format!(
                 "the checkpoint is the `{}` configuration, this model is `{}`: their layers differ",
                 b.name, a.name
@@ -171,19 +193,53 @@ impl Checkpoint {
                 m.hand_models.join(", ")
             )));
         }
-        let from = src.named_vars()?;
+        let from: std::collections::HashMap<String, candle_core::Var> =
+            src.named_vars()?.into_iter().collect();
         let to = self.named_vars()?;
-        for ((ka, va), (kb, vb)) in to.iter().zip(&from) {
-            if ka != kb || va.dims() != vb.dims() {
+        // The first decoder layer of a residual model reads more channels: the plain
+        // model's weights fill its first columns. Its correction heads are its own.
+        let widened = |k: &str| to_residual && k == "dec0.w0.weight";
+        let own = |k: &str| {
+            to_residual && (k.starts_with("dec_corr_res.") || k.starts_with("dec_dist_res."))
+        };
+        if to.iter().filter(|(k, _)| !own(k)).count() != from.len() {
+            return Err(NetError::Invalid(format!(
+                "the checkpoint has {} tensors, this model {}",
+                from.len(),
+                to.len()
+            )));
+        }
+        for (ka, va) in to.iter().filter(|(k, _)| !own(k)) {
+            let Some(vb) = from.get(ka) else {
+                return Err(NetError::Invalid(format!("the checkpoint has no `{ka}`")));
+            };
+            let fits = if widened(ka) {
+                va.dims()[0] == vb.dims()[0] && va.dims()[1] >= vb.dims()[1]
+            } else {
+                va.dims() == vb.dims()
+            };
+            if !fits {
                 return Err(NetError::Invalid(format!(
-                    "the checkpoint's `{kb}` {:?} does not match `{ka}` {:?}",
+                    "the checkpoint's `{ka}` {:?} does not match this model's {:?}",
                     vb.dims(),
                     va.dims()
                 )));
             }
         }
-        for ((_, va), (_, vb)) in to.iter().zip(&from) {
-            va.set(&vb.as_tensor().to_device(va.device())?)?;
+        for (ka, va) in &to {
+            let v = if own(ka) {
+                va.as_tensor().zeros_like()?
+            } else {
+                let v = from[ka].as_tensor().to_device(va.device())?;
+                if widened(ka) {
+                    let extra = va.dims()[1] - v.dims()[1];
+                    let zeros = Tensor::zeros((v.dims()[0], extra), v.dtype(), v.device())?;
+                    Tensor::cat(&[&v, &zeros], 1)?
+                } else {
+                    v
+                }
+            };
+            va.set(&v)?;
         }
         Ok(())
     }

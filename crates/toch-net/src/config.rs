@@ -27,6 +27,13 @@ pub struct NetConfig {
     pub query_points: usize,
     /// Window length, frames.
     pub window: usize,
+    /// The decoder also sees the input field at its query point, `(c, y, d)`, and where
+    /// the input has a correspondence two more heads predict a correction of it
+    /// (`y = y_in + Δy`, `d = d_in + Δd`; elsewhere the decoder's own y and d): a residual
+    /// denoiser. It decodes only on the input's own points (no transfer). Older
+    /// checkpoints: false.
+    #[serde(default)]
+    pub query_field: bool,
 }
 
 impl NetConfig {
@@ -57,6 +64,7 @@ impl NetConfig {
             input_points: 2000,
             query_points: 2000,
             window: 30,
+            query_field: false,
         }
     }
 
@@ -75,6 +83,23 @@ impl NetConfig {
             query_points: 256,
             ..NetConfig::paper()
         }
+    }
+
+    /// `small`'s widths with the residual decoder ([`NetConfig::query_field`]): it corrects
+    /// the field it is given (for example the field of refine's temporal fit) instead of
+    /// rebuilding it from the per-frame latent alone.
+    pub fn residual() -> NetConfig {
+        NetConfig {
+            name: "residual".into(),
+            query_field: true,
+            ..NetConfig::small()
+        }
+    }
+
+    /// Per-point channels of a query: position and normal (6), plus the input field's
+    /// `c, y, d` (5) with [`NetConfig::query_field`].
+    pub fn query_dim(&self) -> usize {
+        if self.query_field { 11 } else { 6 }
     }
 
     /// For tests: trains in seconds.
@@ -99,6 +124,7 @@ impl NetConfig {
             "paper" => Some(NetConfig::paper()),
             "small" => Some(NetConfig::small()),
             "tiny" => Some(NetConfig::tiny()),
+            "residual" => Some(NetConfig::residual()),
             _ => None,
         }
     }

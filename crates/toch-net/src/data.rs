@@ -65,8 +65,11 @@ pub struct Batch {
     pub dims: (usize, usize, usize, usize),
     /// `(B, T, Ne, 11)`: x, c, y, d (metres), n.
     pub input: Vec<f32>,
-    /// `(B, T, Nq, 6)`: x, n.
+    /// `(B, T, Nq, Q)`: x, n (Q = 6), then the noisy field's c, y, d (metres) there
+    /// (Q = 11, [`NetConfig::query_field`]).
     pub query: Vec<f32>,
+    /// Q, channels per query point.
+    pub query_dim: usize,
     /// `(B, T, Nq)` ground-truth correspondence flags.
     pub c: Vec<f32>,
     /// `(B, T, Nq, 3)` ground-truth canonical points.
@@ -170,10 +173,12 @@ impl FieldDataset {
     pub fn batch(&self, ids: &[usize], config: &NetConfig, sampling: Sampling) -> Result<Batch> {
         let (ne, nq, t) = (config.input_points, config.query_points, config.window);
         let b = ids.len();
+        let qd = config.query_dim();
         let mut out = Batch {
             dims: (b, t, ne, nq),
             input: vec![0.0; b * t * ne * 11],
-            query: vec![0.0; b * t * nq * 6],
+            query: vec![0.0; b * t * nq * qd],
+            query_dim: qd,
             c: vec![0.0; b * t * nq],
             y: vec![0.0; b * t * nq * 3],
             d: vec![0.0; b * t * nq],
@@ -256,9 +261,12 @@ impl FieldDataset {
                 for (k, &p) in perm[ne..ne + nq].iter().enumerate() {
                     let x = rot * obj.points[p as usize];
                     let nn = rot * obj.normals[p as usize];
-                    let o = (base_q + k) * 6;
+                    let o = (base_q + k) * qd;
                     out.query[o..o + 3].copy_from_slice(&x.to_array());
                     out.query[o + 3..o + 6].copy_from_slice(&nn.to_array());
+                }
+                if config.query_field {
+                    fill_query_field(noisy, frame, &slot, base_q, &mut out.query);
                 }
                 fill_input(
                     noisy,
@@ -282,6 +290,26 @@ fn fill_input(field: &SparseField, frame: usize, slot: &[i32], input: &mut [f32]
             input[o + 3] = 1.0;
             input[o + 4..o + 7].copy_from_slice(&yv.to_array());
             input[o + 7] = dv;
+        }
+    }
+}
+
+/// The noisy field at the query points: channels 6.. of each query, `c, y, d`.
+fn fill_query_field(
+    field: &SparseField,
+    frame: usize,
+    slot: &[i32],
+    base_q: usize,
+    query: &mut [f32],
+) {
+    let (idx, d, y) = field.frame(frame);
+    for ((&i, &dv), yv) in idx.iter().zip(d).zip(y) {
+        let s = slot[i as usize];
+        if s < 0 && s != i32::MIN {
+            let o = (base_q + (-(s + 1)) as usize) * 11;
+            query[o + 6] = 1.0;
+            query[o + 7..o + 10].copy_from_slice(&yv.to_array());
+            query[o + 10] = dv;
         }
     }
 }

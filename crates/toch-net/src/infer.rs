@@ -95,6 +95,13 @@ pub fn transfer(
     device: &Device,
 ) -> Result<TochField> {
     check_compatible(ck, source)?;
+    let cfg = &ck.meta.config;
+    if cfg.query_field && (target.points != source.points || target.normals != source.normals) {
+        return Err(NetError::Invalid(format!(
+            "the checkpoint's `{}` model corrects the field at its own points and cannot decode on another object's (grasp transfer): use a checkpoint without a residual decoder, such as the shipped `small`",
+            cfg.name
+        )));
+    }
     let frames = source.num_frames();
     if frames == 0 {
         return Err(NetError::Invalid("the field has no frames".into()));
@@ -102,8 +109,8 @@ pub fn transfer(
     if source.num_points() == 0 || target.points.is_empty() {
         return Err(NetError::Invalid("no object points".into()));
     }
-    let cfg = &ck.meta.config;
     let t = cfg.window;
+    let qd = cfg.query_dim();
     let src = NormalisedPoints::new(&source.points, &source.normals);
     let dst = NormalisedPoints::new(&target.points, &target.normals);
     let (ns, nt) = (src.points.len(), dst.points.len());
@@ -122,6 +129,8 @@ pub fn transfer(
     for chunk in starts.chunks(opts.batch.max(1)) {
         let b = chunk.len();
         let mut input = vec![0.0f32; b * t * ns * 11];
+        // With a residual decoder each frame's query carries the field at its (own) points.
+        let mut frame_query = vec![0.0f32; if cfg.query_field { b * t * nt * qd } else { 0 }];
         for (bi, &s) in chunk.iter().enumerate() {
             for ft in 0..t {
                 let f = (s + ft).min(frames - 1);
@@ -136,12 +145,28 @@ pub fn transfer(
                         input[o + 7] = source.d[f][i];
                     }
                 }
+                if cfg.query_field {
+                    let base = (bi * t + ft) * nt * qd;
+                    for i in 0..nt {
+                        let o = base + i * qd;
+                        frame_query[o..o + 6].copy_from_slice(&query[i * 6..i * 6 + 6]);
+                        if source.c[f][i] {
+                            frame_query[o + 6] = 1.0;
+                            frame_query[o + 7..o + 10].copy_from_slice(&source.y[f][i].to_array());
+                            frame_query[o + 10] = source.d[f][i];
+                        }
+                    }
+                }
             }
         }
         let input = Tensor::from_vec(input, (b, t, ns, 11), device)?;
-        let q = Tensor::from_slice(&query, (1, 1, nt, 6), device)?
-            .broadcast_as((b, t, nt, 6))?
-            .contiguous()?;
+        let q = if cfg.query_field {
+            Tensor::from_vec(frame_query, (b, t, nt, qd), device)?
+        } else {
+            Tensor::from_slice(&query, (1, 1, nt, 6), device)?
+                .broadcast_as((b, t, nt, 6))?
+                .contiguous()?
+        };
         let pred = ck.model.forward(&input, &q)?;
         let prob: Vec<f32> = candle_nn::ops::sigmoid(&pred.c_logit)?
             .flatten_all()?

@@ -35,6 +35,8 @@ pub struct TemporalPointAE {
     dec_block3: PointNetBlock,
     dec_corr: PointLinear,
     dec_dist: PointLinear,
+    /// With [`NetConfig::query_field`]: the corrections of the input's y and d.
+    dec_res: Option<(PointLinear, PointLinear)>,
 }
 
 impl TemporalPointAE {
@@ -42,7 +44,7 @@ impl TemporalPointAE {
     pub fn new(config: &NetConfig, vb: VarBuilder) -> Result<TemporalPointAE> {
         let [a0, a1, a2, a3] = config.encoder_widths;
         let [b0, b1, b2] = config.decoder_widths;
-        let cond = 2 * config.decoder_gru + 6;
+        let cond = 2 * config.decoder_gru + config.query_dim();
         Ok(TemporalPointAE {
             config: config.clone(),
             enc: [
@@ -67,6 +69,14 @@ impl TemporalPointAE {
             dec_block3: PointNetBlock::new(2 * b2 + 1, config.head_width, false, vb.pp("dec3"))?,
             dec_corr: PointLinear::new(2 * config.head_width, 3, vb.pp("dec_corr"))?,
             dec_dist: PointLinear::new(2 * config.head_width, 1, vb.pp("dec_dist"))?,
+            dec_res: if config.query_field {
+                Some((
+                    PointLinear::new(2 * config.head_width, 3, vb.pp("dec_corr_res"))?,
+                    PointLinear::new(2 * config.head_width, 1, vb.pp("dec_dist_res"))?,
+                ))
+            } else {
+                None
+            },
         })
     }
 
@@ -88,14 +98,15 @@ impl TemporalPointAE {
         self.fc_latent.forward(&self.enc_rnn.forward(&g)?)
     }
 
-    /// Decodes latents `(B, T, latent)` on query points `(B, T, N, 6)` (position,
-    /// normal).
+    /// Decodes latents `(B, T, latent)` on query points `(B, T, N, Q)`: position and
+    /// normal, then with [`NetConfig::query_field`] the input field there, `c, y, d`
+    /// (metres) (`Q` = [`NetConfig::query_dim`]).
     pub fn decode(&self, z: &Tensor, query: &Tensor) -> Result<Prediction> {
         let (b, t, n, _) = query.dims4()?;
         let r = self.dec_rnn.forward(z)?; // (B, T, 2Hd)
         let hd = r.dim(2)?;
-        // [GRU state broadcast to every point | query position and normal]
-        let q = query.reshape((b * t, n, 6))?;
+        // [GRU state broadcast to every point | query position and normal (| field)]
+        let q = query.reshape((b * t, n, self.config.query_dim()))?;
         let mut h = self.dec[0].forward_parts(Some(&r.reshape((b * t, hd))?), &[&q])?;
         for block in &self.dec[1..] {
             h = block.forward(&h)?;
@@ -104,10 +115,22 @@ impl TemporalPointAE {
         // The y and d heads see the contact probability: [h | σ(c)].
         let p = candle_nn::ops::sigmoid(&c_logit)?;
         let h = self.dec_block3.forward_parts(None, &[&h, &p])?;
+        let mut y = self.dec_corr.forward(&h)?;
+        let mut d_dm = self.dec_dist.forward(&h)?;
+        if let Some((corr_res, dist_res)) = &self.dec_res {
+            // Where the input has a correspondence, a correction of its y and d (d in
+            // decimetres); elsewhere the decoder's own y and d, as without the field.
+            let c_in = q.narrow(2, 6, 1)?;
+            let keep = (1.0 - &c_in)?;
+            let y_in = (q.narrow(2, 7, 3)? + corr_res.forward(&h)?)?;
+            let d_in = ((q.narrow(2, 10, 1)? * 10.0)? + dist_res.forward(&h)?)?;
+            y = (y.broadcast_mul(&keep)? + y_in.broadcast_mul(&c_in)?)?;
+            d_dm = (d_dm.broadcast_mul(&keep)? + d_in.broadcast_mul(&c_in)?)?;
+        }
         Ok(Prediction {
             c_logit: c_logit.reshape((b, t, n))?,
-            y: self.dec_corr.forward(&h)?.reshape((b, t, n, 3))?,
-            d_dm: self.dec_dist.forward(&h)?.reshape((b, t, n))?,
+            y: y.reshape((b, t, n, 3))?,
+            d_dm: d_dm.reshape((b, t, n))?,
         })
     }
 

@@ -91,7 +91,7 @@ pub struct LossParts {
 pub struct BatchTensors {
     /// `(B, T, Ne, 11)`.
     pub input: Tensor,
-    /// `(B, T, Nq, 6)`.
+    /// `(B, T, Nq, Q)`, Q = [`crate::NetConfig::query_dim`].
     pub query: Tensor,
     /// `(B, T, Nq)`.
     pub c: Tensor,
@@ -109,7 +109,7 @@ impl Batch {
         let (b, t, ne, nq) = self.dims;
         Ok(BatchTensors {
             input: Tensor::from_slice(&self.input, (b, t, ne, 11), device)?,
-            query: Tensor::from_slice(&self.query, (b, t, nq, 6), device)?,
+            query: Tensor::from_slice(&self.query, (b, t, nq, self.query_dim), device)?,
             c: Tensor::from_slice(&self.c, (b, t, nq), device)?,
             y: Tensor::from_slice(&self.y, (b, t, nq, 3), device)?,
             d: Tensor::from_slice(&self.d, (b, t, nq), device)?,

@@ -392,3 +392,84 @@ fn loading_flushes_subnormal_weights() {
         assert!(flushed > 10, "{flushed} weights flushed");
     }
 }
+
+/// The residual decoder: its query carries the input field; warm-started from a plain
+/// model of the same widths it outputs the plain model's contacts with the input's own y
+/// and d (its y and d heads start at zero); it decodes only on the input's own points.
+#[test]
+fn residual_model_corrects_the_input_field() {
+    let plain_config = NetConfig::tiny();
+    let config = NetConfig {
+        name: "tiny-residual".into(),
+        query_field: true,
+        ..NetConfig::tiny()
+    };
+    assert_eq!(config.query_dim(), 11);
+    assert_eq!(NetConfig::residual().query_dim(), 11);
+    assert_eq!(NetConfig::small().query_dim(), 6);
+    let plain = Checkpoint::init(&plain_config, common::meta(&plain_config), 1, &cpu()).unwrap();
+    let mut ck = Checkpoint::init(&config, common::meta(&config), 2, &cpu()).unwrap();
+    // Five more inputs to the first decoder layer (width 16) and the two correction
+    // heads on the last block's 16 channels: 80 + 51 + 17 parameters.
+    assert_eq!(
+        ck.num_parameters(),
+        plain.num_parameters() + 5 * 16 + 51 + 17
+    );
+    ck.copy_weights_from(&plain).unwrap();
+    // A plain model cannot start from a residual one.
+    let mut back = Checkpoint::init(&plain_config, common::meta(&plain_config), 3, &cpu()).unwrap();
+    let e = back.copy_weights_from(&ck).unwrap_err().to_string();
+    assert!(e.contains("layers differ"), "{e}");
+
+    let x = Tensor::rand(0f32, 1f32, (1, 30, 40, 11), &cpu()).unwrap();
+    let pos = Tensor::rand(0f32, 1f32, (1, 30, 40, 6), &cpu()).unwrap();
+    // The input field at the query points: c alternating 1/0, y and d random.
+    let c: Vec<f32> = (0..30 * 40).map(|k| (k % 2) as f32).collect();
+    let c = Tensor::from_vec(c, (1, 30, 40, 1), &cpu()).unwrap();
+    let y_in = Tensor::rand(-1f32, 1f32, (1, 30, 40, 3), &cpu()).unwrap();
+    let d_in = Tensor::rand(-0.01f32, 0.05f32, (1, 30, 40, 1), &cpu()).unwrap();
+    let q = Tensor::cat(&[&pos, &c, &y_in, &d_in], 3).unwrap();
+    let p = ck.model.forward(&x, &q).unwrap();
+    let p0 = plain.model.forward(&x, &pos).unwrap();
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    for (a, b) in flat(&p.c_logit).iter().zip(flat(&p0.c_logit)) {
+        assert!((a - b).abs() < 1e-5, "{a} {b}");
+    }
+    // Where c_in = 1 the input's y and d (d in decimetres), elsewhere the plain model's.
+    let (cf, yf, df) = (flat(&c), flat(&y_in), flat(&d_in));
+    let (y, y0, d, d0) = (flat(&p.y), flat(&p0.y), flat(&p.d_dm), flat(&p0.d_dm));
+    for k in 0..cf.len() {
+        let (want_y, want_d) = if cf[k] == 1.0 {
+            (&yf[3 * k..3 * k + 3], 10.0 * df[k])
+        } else {
+            (&y0[3 * k..3 * k + 3], d0[k])
+        };
+        for (a, b) in y[3 * k..3 * k + 3].iter().zip(want_y) {
+            assert!((a - b).abs() < 1e-5, "{k}: {a} {b}");
+        }
+        assert!((d[k] - want_d).abs() < 1e-5, "{k}: {} {want_d}", d[k]);
+    }
+
+    // Inference: at threshold 0 every point is a correspondence; where the input has one,
+    // its y and d come back unchanged (the heads are still zero).
+    let pts = common::points(60);
+    let f = common::field(&pts, 40, 0.3, 0.002);
+    let opts = InferOptions {
+        threshold: 0.0,
+        ..InferOptions::default()
+    };
+    let out = denoise(&ck, &f, &opts, &cpu()).unwrap();
+    for t in 0..40 {
+        for i in 0..60 {
+            if f.c[t][i] {
+                assert!((out.d[t][i] - f.d[t][i]).abs() < 1e-6);
+                assert!((out.y[t][i] - f.y[t][i]).length() < 1e-5);
+            }
+        }
+    }
+    let other = common::points(50);
+    let e = toch_net::transfer(&ck, &f, &other, &opts, &cpu())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("cannot decode on another object"), "{e}");
+}

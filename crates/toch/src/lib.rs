@@ -14,7 +14,10 @@
 use std::time::Instant;
 
 use candle_core::Device;
-use toch_field::{FieldComputer, FieldConfig, ObjectPoints, Sequence, TochField};
+use toch_field::{
+    ConsensusConfig, FieldComputer, FieldConfig, ObjectPoints, Sequence, TochField,
+    temporal_consensus,
+};
 use toch_fit::{FitConfig, FitReport, fit_sequence_with_object};
 use toch_geom::{Mesh, MeshReport};
 use toch_mano::HandModel;
@@ -64,8 +67,48 @@ pub struct RefineOptions {
     pub infer: InferOptions,
     /// Fitting settings (initialised from the input by default).
     pub fit: FitConfig,
-    /// Denoise with the network; `false` fits the noisy field directly (a baseline).
-    pub denoise: bool,
+    /// What turns the fields into the fields the hand is fitted to.
+    pub denoiser: Denoiser,
+    /// Which hand the fields are computed from; `None`: as the checkpoint's training
+    /// fields were ([`toch_net::CheckpointMeta::input_hand`]) with the network, the input
+    /// otherwise.
+    pub field_source: Option<FieldSource>,
+    /// Contact snapping (metres; `None`: off): after denoising, every correspondence with
+    /// |d| at most this has its d set to 0, so the fit closes small gaps and undoes
+    /// shallow penetration.
+    pub snap_m: Option<f32>,
+}
+
+/// What turns the fields of the input into the fields the hand is fitted to.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Denoiser {
+    /// The auto-encoder checkpoint.
+    Network,
+    /// Per-point robust temporal consensus ([`toch_field::temporal_consensus`]).
+    Consensus(ConsensusConfig),
+    /// None: the fields as computed.
+    None,
+}
+
+impl Denoiser {
+    /// Its name on the command line and in reports.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Denoiser::Network => "network",
+            Denoiser::Consensus(_) => "consensus",
+            Denoiser::None => "none",
+        }
+    }
+}
+
+/// Which hand the fields are computed from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FieldSource {
+    /// The input (tracked) hand, as TOCH does.
+    Input,
+    /// The temporal fit of the input: the same fitter with no correspondences, so the
+    /// fields start from a hand whose frame-to-frame noise is already smoothed out.
+    TemporalFit,
 }
 
 /// The contact threshold on σ(logit) that corresponds to a calibrated probability of 0.5
@@ -75,6 +118,20 @@ pub struct RefineOptions {
 /// that predicts the base rate everywhere then turns every point into a correspondence.
 pub fn calibrated_threshold(pos_weight: f64) -> f32 {
     (pos_weight / (1.0 + pos_weight)) as f32
+}
+
+impl RefineOptions {
+    /// The hand the fields are computed from with `checkpoint` (see
+    /// [`RefineOptions::field_source`]).
+    pub fn resolved_field_source(&self, checkpoint: &Checkpoint) -> FieldSource {
+        match (self.field_source, self.denoiser) {
+            (Some(f), _) => f,
+            (None, Denoiser::Network) if checkpoint.meta.input_hand == "temporal-fit" => {
+                FieldSource::TemporalFit
+            }
+            (None, _) => FieldSource::Input,
+        }
+    }
 }
 
 impl Default for RefineOptions {
@@ -88,7 +145,9 @@ impl Default for RefineOptions {
                 ..InferOptions::default()
             },
             fit: FitConfig::default(),
-            denoise: true,
+            denoiser: Denoiser::Network,
+            field_source: None,
+            snap_m: None,
         }
     }
 }
@@ -217,24 +276,36 @@ fn pipeline(
     let points = ObjectPoints::sample(source, options.num_points, options.seed)?;
     let fc = FieldComputer::new(source, &points, model, options.field)?;
     let input_field = fc.compute(&hands(seq, model)?)?;
+    let prefit = match options.resolved_field_source(checkpoint) {
+        FieldSource::Input => None,
+        FieldSource::TemporalFit => Some(temporal_fit(model, seq, &options.fit)?),
+    };
+    let source_field = match &prefit {
+        Some(p) => fc.compute(&hands(p, model)?)?,
+        None => input_field.clone(),
+    };
     let field_s = start.elapsed().as_secs_f64();
     let t1 = Instant::now();
-    let target_field = match target {
-        Some(t) => {
+    let mut target_field = match (target, options.denoiser) {
+        (Some(t), _) => {
             let tgt = ObjectPoints::sample(t, options.num_points, options.seed)?;
             // The field lives in the mirrored frame for left hands; so must the target.
-            let tgt = if input_field.mirrored {
+            let tgt = if source_field.mirrored {
                 tgt.mirrored()
             } else {
                 tgt
             };
-            toch_net::transfer(checkpoint, &input_field, &tgt, &options.infer, device)?
+            toch_net::transfer(checkpoint, &source_field, &tgt, &options.infer, device)?
         }
-        None if options.denoise => {
-            toch_net::denoise(checkpoint, &input_field, &options.infer, device)?
+        (None, Denoiser::Network) => {
+            toch_net::denoise(checkpoint, &source_field, &options.infer, device)?
         }
-        None => input_field.clone(),
+        (None, Denoiser::Consensus(cfg)) => temporal_consensus(&source_field, &cfg)?,
+        (None, Denoiser::None) => source_field.clone(),
     };
+    if let Some(m) = options.snap_m {
+        snap_contacts(&mut target_field, m);
+    }
     let network_s = t1.elapsed().as_secs_f64();
     let t2 = Instant::now();
     // The penetration term (off by default) needs the object the hand is fitted to.
@@ -243,6 +314,8 @@ fn pipeline(
     } else {
         None
     };
+    // The final fit starts from, and is anchored to, the input (not the temporal fit):
+    // the data terms then weigh the tracker's evidence once, as without a prefit.
     let (sequence, fit) =
         fit_sequence_with_object(model, &target_field, seq, &options.fit, grid.as_ref())?;
     Ok(Refined {
@@ -257,6 +330,36 @@ fn pipeline(
             total_s: start.elapsed().as_secs_f64(),
         },
     })
+}
+
+/// The temporal fit of `seq`: the fitter with no correspondences, so only the data terms
+/// to the input and the motion and shape priors shape the hand (`fit`'s correspondence
+/// settings do not matter).
+pub fn temporal_fit(model: &HandModel, seq: &Sequence, fit: &FitConfig) -> Result<Sequence> {
+    let t = seq.len();
+    let empty = TochField {
+        points: Vec::new(),
+        normals: Vec::new(),
+        c: vec![Vec::new(); t],
+        d: vec![Vec::new(); t],
+        y: vec![Vec::new(); t],
+        cutoff_m: FieldConfig::default().cutoff_m,
+        space: toch_field::CanonicalTemplate::new(model)?.space,
+        model: model.name().into(),
+        mirrored: seq.side == toch_mano::Side::Left,
+    };
+    Ok(toch_fit::fit_sequence(model, &empty, seq, fit)?.0)
+}
+
+/// Sets d to 0 for every correspondence with |d| ≤ `max_m` (see [`RefineOptions::snap_m`]).
+pub fn snap_contacts(field: &mut TochField, max_m: f32) {
+    for (c, d) in field.c.iter().zip(field.d.iter_mut()) {
+        for (c, d) in c.iter().zip(d.iter_mut()) {
+            if *c && d.abs() <= max_m {
+                *d = 0.0;
+            }
+        }
+    }
 }
 
 /// One noisy sequence through refinement and its baselines, as the demo and the
@@ -284,7 +387,7 @@ pub fn compare_with_baselines(
 ) -> Result<Comparison> {
     let fitted_noisy = if fit_without_network {
         let plain = RefineOptions {
-            denoise: false,
+            denoiser: Denoiser::None,
             ..options.clone()
         };
         Some(refine(noisy, object, model, checkpoint, &plain, device)?)

@@ -128,6 +128,40 @@ fn synth_perturb_build_refine_eval_export() {
     let refined = Sequence::read(d("refined.npz")).unwrap();
     assert_eq!(refined.len(), seq.len());
     assert!(refined.hand_verts.is_some() && refined.hand_joints.is_some());
+    // What refine says about its denoiser: the shipped checkpoint yields no
+    // correspondences at the calibrated threshold, and refine warns that the fit was the
+    // temporal model alone; the consensus denoiser reports its count.
+    let denoise = |denoiser: &str, out: &str| {
+        let o = toch(&[
+            "refine",
+            "--object",
+            &can,
+            "--seq",
+            &d("noisy.npz"),
+            "--out",
+            &d(out),
+            "--points",
+            "500",
+            "--denoiser",
+            denoiser,
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        (report, String::from_utf8_lossy(&o.stderr).into_owned())
+    };
+    let (report, stderr) = denoise("network", "refined_net.npz");
+    assert_eq!(report["denoiser"], "network");
+    let produced = report["correspondences"]["fitted_field"].as_u64().unwrap();
+    assert_eq!(
+        produced == 0,
+        stderr.contains("produced no correspondences"),
+        "{stderr}"
+    );
+    let (report, stderr) = denoise("consensus", "refined_consensus.npz");
+    assert_eq!(report["denoiser"], "consensus");
+    assert!(report["correspondences"]["fitted_field"].as_u64().unwrap() > 0);
+    assert!(!stderr.contains("produced no correspondences"), "{stderr}");
     let table = toch_ok(&[
         "eval",
         "--object",

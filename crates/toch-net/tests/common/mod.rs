@@ -102,6 +102,7 @@ pub fn dataset(dir: &Path, n: usize, clips: usize, frames: usize) -> Manifest {
         cutoff_m: 0.1,
         noisy_variants: 2,
         noise: serde_json::Value::Null,
+        input_hand: "input".into(),
         seed: 0,
         objects: vec![ManifestObject {
             name: "ball".into(),
@@ -133,5 +134,6 @@ pub fn meta(config: &toch_net::NetConfig) -> toch_net::CheckpointMeta {
         canonical_centre: [0.0; 3],
         training: serde_json::Value::Null,
         metrics: serde_json::Value::Null,
+        input_hand: "input".into(),
     }
 }
