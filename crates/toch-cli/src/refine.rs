@@ -35,7 +35,10 @@ pub struct Args {
     pub points: usize,
     /// What turns the input's fields into the fields the hand is fitted to: `network`
     /// (the checkpoint), `consensus` (per-point robust temporal consensus, no learning)
-    /// or `none` (fit the fields as computed, a baseline).
+    /// or `none` (fit the fields as computed, a baseline). `network` is the default
+    /// because it is TOCH's method; the shipped checkpoint yields (almost) no
+    /// correspondences, which refine reports, so today the result is the temporal fit
+    /// (`--corr-weight 0`), the most accurate mode measured (docs/TRAINING.md).
     #[arg(long, default_value = "network", value_parser = ["network", "consensus", "none"])]
     pub denoiser: String,
     /// Which hand the fields are computed from: `input` (the tracked hand, as TOCH does)
