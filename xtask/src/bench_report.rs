@@ -149,6 +149,8 @@ pub struct Overrides {
     pub consensus_radius: Option<usize>,
     /// `--consensus-share`.
     pub consensus_share: Option<f64>,
+    /// `--weight NAME=VALUE`, in order.
+    pub weights: Vec<String>,
 }
 
 impl Overrides {
@@ -185,6 +187,10 @@ impl Overrides {
         }
         if let Some(m) = self.snap_mm {
             o.snap_m = Some(m as f32 * 1e-3);
+        }
+        for w in &self.weights {
+            o.fit.weights.assign(w)?;
+            flags += &format!(" --weight {w}");
         }
         let mut consensus = ConsensusConfig::default();
         if let Some(r) = self.consensus_radius {
@@ -334,6 +340,20 @@ pub fn run(
             FieldSource::TemporalFit => ", fields of the temporal fit",
         }
     );
+    // A perfect field deserves the trust the fitter's default gives one (refine's default
+    // withholds it from denoised fields), unless the user set it.
+    let mut oracle_fit = options.fit;
+    if !overrides
+        .weights
+        .iter()
+        .any(|w| w.trim_start().starts_with("observability"))
+    {
+        oracle_fit.weights.observability = toch_fit::FitWeights::default().observability;
+    }
+    let oracle_label = format!(
+        "fit to the ground-truth field (oracle; observability {:e})",
+        oracle_fit.weights.observability
+    );
     let methods = [
         "input (no refinement)",
         "temporal smoothing (±2 frames)",
@@ -341,7 +361,7 @@ pub fn run(
         "fit to the noisy field (no denoiser)",
         "consensus denoiser (no learning)",
         refine_label.as_str(),
-        "fit to the ground-truth field (oracle)",
+        oracle_label.as_str(),
     ];
     let mut table = vec![vec![Acc::default(); methods.len()]; rows.len()];
     let mut gt_acc = Acc::default();
@@ -371,7 +391,7 @@ pub fn run(
                     toch::refine(&noisy, mesh, &model, &ck, o, &device).map(|r| r.sequence)
                 };
                 let (oracle, _) =
-                    toch_fit::fit_sequence(&model, &truth_field, &noisy, &options.fit)?;
+                    toch_fit::fit_sequence(&model, &truth_field, &noisy, &oracle_fit)?;
                 let results = [
                     noisy.clone(),
                     toch::smooth_parameters(&noisy, 2),

@@ -124,6 +124,10 @@ enum Cmd {
         /// only).
         #[arg(long)]
         protocols: Option<String>,
+        /// A fitting weight of refine's, NAME=VALUE (`toch_fit::FitWeights::named`;
+        /// repeatable; printed only).
+        #[arg(long = "weight", value_name = "NAME=VALUE")]
+        weights: Vec<String>,
     },
     /// Score a checkpoint's denoised fields against ground-truth fields on synthetic
     /// sequences of the validation (or test) objects, for each stitching rule and
@@ -212,6 +216,7 @@ fn main() -> Result<()> {
             consensus_radius,
             consensus_share,
             protocols,
+            weights,
         } => bench_report::run(
             bench_report::sequence_range(first_sequence, sequences)?,
             &split,
@@ -226,6 +231,7 @@ fn main() -> Result<()> {
                 snap_mm,
                 consensus_radius,
                 consensus_share,
+                weights,
             },
             protocols.as_deref(),
         ),

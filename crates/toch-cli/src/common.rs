@@ -105,3 +105,90 @@ pub fn require_non_negative(values: &[(&str, f64)]) -> Result<()> {
     }
     Ok(())
 }
+
+/// The fitting objective's weights as a user sets them: a JSON file, then single
+/// assignments (`fit` and `refine` share these flags).
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct WeightArgs {
+    /// Fitting weights from a JSON object, `{"NAME": VALUE, …}`, over the defaults (names:
+    /// corr, pose_velocity, joint_accel, shape, pose, input_transl, input_pose,
+    /// penetration, corr_scale_m, observability; docs/BENCHMARKS.md explains each).
+    #[arg(long, value_name = "FILE.json")]
+    pub weights: Option<PathBuf>,
+    /// One fitting weight, NAME=VALUE (repeatable; applied after --weights and the
+    /// single-weight flags).
+    #[arg(long = "weight", value_name = "NAME=VALUE")]
+    pub weight: Vec<String>,
+}
+
+impl WeightArgs {
+    /// `base` with the file's weights, then `flags` (a dedicated flag's name and value,
+    /// when given), then the `--weight` assignments; every value checked.
+    pub fn resolve(
+        &self,
+        mut base: toch_fit::FitWeights,
+        flags: &[(&str, Option<f64>)],
+    ) -> Result<toch_fit::FitWeights> {
+        if let Some(path) = &self.weights {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("{}: cannot read the weights", path.display()))?;
+            let value: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("{}: not JSON", path.display()))?;
+            let Some(object) = value.as_object() else {
+                bail!(
+                    "{}: the weights must be a JSON object of NAME: number",
+                    path.display()
+                );
+            };
+            for (name, v) in object {
+                let Some(x) = v.as_f64() else {
+                    bail!(
+                        "{}: the fitting weight `{name}` must be a number, not {v}",
+                        path.display()
+                    );
+                };
+                base.set(name, x)
+                    .with_context(|| path.display().to_string())?;
+            }
+        }
+        for (name, value) in flags {
+            if let Some(v) = value {
+                base.set(name, *v)?;
+            }
+        }
+        for a in &self.weight {
+            base.assign(a).context("--weight")?;
+        }
+        Ok(base)
+    }
+}
+
+/// The weights as a JSON object by name (what the outputs record).
+pub fn weights_json(w: &toch_fit::FitWeights) -> serde_json::Value {
+    serde_json::Value::Object(
+        w.named()
+            .iter()
+            .map(|(k, v)| (k.to_string(), serde_json::json!(v)))
+            .collect(),
+    )
+}
+
+/// Name of the npz member in which `fit` and `refine` record how a sequence was made
+/// (JSON text: the fitting weights and the pipeline's settings; docs/FORMATS.md).
+pub const PROVENANCE_MEMBER: &str = "toch_provenance";
+
+/// Writes `seq` to `path` (atomically) with `provenance` in [`PROVENANCE_MEMBER`].
+pub fn write_sequence(
+    seq: &toch_field::Sequence,
+    path: &Path,
+    provenance: &serde_json::Value,
+) -> Result<()> {
+    let mut z = seq.to_npz()?;
+    z.insert(
+        PROVENANCE_MEMBER,
+        toch_formats::Array::from_text(&provenance.to_string()),
+    );
+    z.write(path)
+        .with_context(|| format!("{}: cannot write", path.display()))?;
+    Ok(())
+}

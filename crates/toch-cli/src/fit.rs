@@ -33,13 +33,15 @@ pub struct Args {
     /// error in millimetres (0: run every iteration of the caps).
     #[arg(long, default_value_t = 0.003)]
     pub tolerance_mm: f64,
-    /// Weight of the penetration penalty against the object (0: off, as in the official
-    /// code).
-    #[arg(long, default_value_t = 0.0)]
-    pub penetration_weight: f64,
+    /// Weight of the penetration penalty against the object (default 0: off, as in the
+    /// official code). The same as `--weight penetration=W`.
+    #[arg(long)]
+    pub penetration_weight: Option<f64>,
     /// Seed of the random start (without --init).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[command(flatten)]
+    pub fit_weights: crate::common::WeightArgs,
 }
 
 pub fn run(args: &Args) -> Result<()> {
@@ -48,8 +50,15 @@ pub fn run(args: &Args) -> Result<()> {
     }
     crate::common::require_non_negative(&[
         ("--tolerance-mm", args.tolerance_mm),
-        ("--penetration-weight", args.penetration_weight),
+        (
+            "--penetration-weight",
+            args.penetration_weight.unwrap_or(0.0),
+        ),
     ])?;
+    let weights = args.fit_weights.resolve(
+        FitWeights::default(),
+        &[("penetration", args.penetration_weight)],
+    )?;
     let field = TochField::read(&args.field)?;
     let side = if field.mirrored {
         Side::Left
@@ -91,14 +100,11 @@ pub fn run(args: &Args) -> Result<()> {
             tolerance_m: args.tolerance_mm * 1e-3,
         },
         init: start,
-        weights: FitWeights {
-            penetration: args.penetration_weight,
-            ..FitWeights::default()
-        },
+        weights,
         ..FitConfig::default()
     };
     // The object matters to the fit only through the penetration term.
-    let grid = if args.penetration_weight > 0.0 {
+    let grid = if config.weights.penetration > 0.0 {
         let (_, mesh) = crate::common::load_object(&args.object)?;
         Some(toch_fit::penetration_grid(&mesh).with_context(|| args.object.display().to_string())?)
     } else {
@@ -109,7 +115,22 @@ pub fn run(args: &Args) -> Result<()> {
             Some(p) => format!("{} with {}", args.field.display(), p.display()),
             None => args.field.display().to_string(),
         })?;
-    seq.write(&args.out)?;
+    let provenance = serde_json::json!({
+        "command": "fit",
+        "init": match config.init {
+            Init::Input => "input".to_string(),
+            Init::Random { seed } => format!("random (seed {seed})"),
+        },
+        "fit": {
+            "weights": crate::common::weights_json(&config.weights),
+            "stage1": format!("{:?}", report.stage1),
+            "stage2": format!("{:?}", report.stage2),
+            "corr_rmse_mm": report.corr_rmse_m * 1000.0,
+            "correspondences": report.correspondences,
+        },
+        "frames": seq.len(),
+    });
+    crate::common::write_sequence(&seq, &args.out, &provenance)?;
     eprintln!(
         "fit: {} correspondences, RMSE {:.3} mm; stage 1 {} iterations ({}), stage 2 {} iterations ({})",
         report.correspondences,

@@ -6,11 +6,10 @@ use anyhow::Result;
 use candle_core::Device;
 use toch::{Denoiser, FieldSource, RefineOptions, Refined, TochError};
 use toch_field::{ConsensusConfig, Sequence};
-use toch_fit::FitWeights;
 use toch_mano::{HandModel, LoadOptions};
 use toch_net::Checkpoint;
 
-use crate::common::load_object;
+use crate::common::{WeightArgs, load_object};
 
 /// Arguments of `toch-cli refine`.
 #[derive(clap::Args)]
@@ -58,23 +57,27 @@ pub struct Args {
     /// this many millimetres (off by default).
     #[arg(long)]
     pub snap_mm: Option<f32>,
-    /// Weight of the correspondence term (the official 20). It sets how closely the hand
-    /// follows the denoised field against the input and the motion priors: lower it
-    /// (0.1–2) for a checkpoint whose fields are no more accurate than the tracker (see
-    /// docs/TRAINING.md).
-    #[arg(long, default_value_t = FitWeights::default().corr)]
-    pub corr_weight: f64,
-    /// Weight of the data term to the input translation (0: off, as in the official code).
-    #[arg(long, default_value_t = FitWeights::default().input_transl)]
-    pub input_transl_weight: f64,
-    /// Weight of the data term to the input orientation and pose (0: off, as in the
+    /// Weight of the correspondence term (default: the official 20). It sets how closely
+    /// the hand follows the denoised field against the input and the motion priors:
+    /// lower it (0.1–2) for a checkpoint whose fields are no more accurate than the
+    /// tracker (see docs/TRAINING.md). The same as `--weight corr=W`.
+    #[arg(long)]
+    pub corr_weight: Option<f64>,
+    /// Weight of the data term to the input translation (default 0.05; 0: off, as in the
     /// official code).
-    #[arg(long, default_value_t = FitWeights::default().input_pose)]
-    pub input_pose_weight: f64,
-    /// Weight of the penetration penalty against the object (0: off, as in the official
-    /// code; ~1000 removes about 60 % of the deepest vertex's depth on synthetic grasps).
-    #[arg(long, default_value_t = 0.0)]
-    pub penetration_weight: f64,
+    #[arg(long)]
+    pub input_transl_weight: Option<f64>,
+    /// Weight of the data term to the input orientation and pose (default 0.005; 0: off,
+    /// as in the official code).
+    #[arg(long)]
+    pub input_pose_weight: Option<f64>,
+    /// Weight of the penetration penalty against the object (default 0: off, as in the
+    /// official code; ~1000 removes about 60 % of the deepest vertex's depth on
+    /// synthetic grasps).
+    #[arg(long)]
+    pub penetration_weight: Option<f64>,
+    #[command(flatten)]
+    pub fit_weights: WeightArgs,
     /// Drop correspondences whose target the input hand misses by more than this many
     /// millimetres before fitting (off by default, as in the official code): a guard
     /// against template points y a network got wrong (see docs/BENCHMARKS.md).
@@ -142,27 +145,27 @@ fn denoiser_words(options: &RefineOptions, source: FieldSource, transfer: bool) 
     }
 }
 
-fn summary(
+/// What refine (or transfer) did, as the JSON that `--json` prints and the output's
+/// provenance member records.
+fn report_json(
     r: &Refined,
     options: &RefineOptions,
     ck: &Checkpoint,
     transfer: bool,
-    json: bool,
-) -> Result<()> {
-    crate::common::log(|| format!("fit stage 1: {:?}", r.fit.stage1));
-    crate::common::log(|| format!("fit stage 2: {:?}", r.fit.stage2));
-    let frames = r.sequence.len();
+) -> serde_json::Value {
     let (input_c, _) = count_correspondences(&r.input_field);
     let (target_c, target_frames) = count_correspondences(&r.target_field);
     let field_source = options.resolved_field_source(ck);
-    let source = denoiser_words(options, field_source, transfer);
-    let rep = serde_json::json!({
+    serde_json::json!({
+        "command": if transfer { "transfer" } else { "refine" },
         "times_s": r.times,
         "denoiser": if transfer { "transfer" } else { options.denoiser.name() },
         "field_source": match field_source {
             FieldSource::Input => "input",
             FieldSource::TemporalFit => "temporal-fit",
         },
+        "checkpoint_input_hand": ck.meta.input_hand,
+        "points": options.num_points,
         "snap_mm": options.snap_m.map(|m| m as f64 * 1000.0),
         "correspondences": {
             "input_field": input_c,
@@ -170,14 +173,36 @@ fn summary(
             "fitted_field_frames": target_frames,
         },
         "fit": {
+            "weights": crate::common::weights_json(&options.fit.weights),
+            "gate_mm": options.fit.gate_m.map(|m| m * 1000.0),
+            "max_distance_mm": options.fit.max_distance_m.map(|m| m * 1000.0),
             "stage1": format!("{:?}", r.fit.stage1),
             "stage2": format!("{:?}", r.fit.stage2),
             "corr_rmse_mm": r.fit.corr_rmse_m * 1000.0,
             "correspondences": r.fit.correspondences,
             "gated": r.fit.gated,
         },
-        "frames": frames,
-    });
+        "frames": r.sequence.len(),
+    })
+}
+
+/// Writes the result with its provenance, then says what happened.
+fn finish(
+    r: &Refined,
+    options: &RefineOptions,
+    ck: &Checkpoint,
+    transfer: bool,
+    out: &Path,
+    json: bool,
+) -> Result<()> {
+    let rep = report_json(r, options, ck, transfer);
+    crate::common::write_sequence(&r.sequence, out, &rep)?;
+    crate::common::log(|| format!("fit stage 1: {:?}", r.fit.stage1));
+    crate::common::log(|| format!("fit stage 2: {:?}", r.fit.stage2));
+    let frames = r.sequence.len();
+    let (input_c, _) = count_correspondences(&r.input_field);
+    let (target_c, target_frames) = count_correspondences(&r.target_field);
+    let source = denoiser_words(options, options.resolved_field_source(ck), transfer);
     if target_c == 0 && options.denoiser != Denoiser::None {
         eprintln!(
             "warning: {source} produced no correspondences in any of the {frames} frames, so the \
@@ -225,14 +250,29 @@ fn blame(e: TochError, object: String, seq: &Path) -> anyhow::Error {
 
 pub fn run(args: &Args) -> Result<()> {
     crate::common::require_non_negative(&[
-        ("--corr-weight", args.corr_weight),
-        ("--input-transl-weight", args.input_transl_weight),
-        ("--input-pose-weight", args.input_pose_weight),
-        ("--penetration-weight", args.penetration_weight),
+        ("--corr-weight", args.corr_weight.unwrap_or(0.0)),
+        (
+            "--input-transl-weight",
+            args.input_transl_weight.unwrap_or(0.0),
+        ),
+        ("--input-pose-weight", args.input_pose_weight.unwrap_or(0.0)),
+        (
+            "--penetration-weight",
+            args.penetration_weight.unwrap_or(0.0),
+        ),
         ("--gate-mm", args.gate_mm.unwrap_or(0.0)),
         ("--max-distance-mm", args.max_distance_mm.unwrap_or(0.0)),
         ("--snap-mm", args.snap_mm.unwrap_or(0.0) as f64),
     ])?;
+    let weights = args.fit_weights.resolve(
+        RefineOptions::default().fit.weights,
+        &[
+            ("corr", args.corr_weight),
+            ("input_transl", args.input_transl_weight),
+            ("input_pose", args.input_pose_weight),
+            ("penetration", args.penetration_weight),
+        ],
+    )?;
     let seq = Sequence::read(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
     let (_, object) = load_object(&args.object)?;
@@ -255,10 +295,7 @@ pub fn run(args: &Args) -> Result<()> {
         snap_m: args.snap_mm.map(|m| m * 1e-3),
         ..RefineOptions::default()
     };
-    options.fit.weights.corr = args.corr_weight;
-    options.fit.weights.input_transl = args.input_transl_weight;
-    options.fit.weights.input_pose = args.input_pose_weight;
-    options.fit.weights.penetration = args.penetration_weight;
+    options.fit.weights = weights;
     options.fit.gate_m = args.gate_mm.map(|g| g * 1e-3);
     options.fit.max_distance_m = args.max_distance_mm.map(|m| m * 1e-3);
     if let Some(t) = args.threshold {
@@ -270,8 +307,7 @@ pub fn run(args: &Args) -> Result<()> {
     };
     let r = toch::refine(&seq, &object, &model, &ck, &options, &device)
         .map_err(|e| blame(e, args.object.display().to_string(), &args.seq))?;
-    r.sequence.write(&args.out)?;
-    summary(&r, &options, &ck, false, args.json)
+    finish(&r, &options, &ck, false, &args.out, args.json)
 }
 
 pub fn transfer(args: &TransferArgs) -> Result<()> {
@@ -291,6 +327,5 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
             );
             blame(e, objects, &args.seq)
         })?;
-    r.sequence.write(&args.out)?;
-    summary(&r, &options, &ck, true, false)
+    finish(&r, &options, &ck, true, &args.out, false)
 }

@@ -170,7 +170,7 @@ fn fit_window_impl(
             "the penetration term needs the object (fit_sequence_with_object)".into(),
         ));
     }
-    require_distance("the correspondence scale", config.weights.corr_scale_m)?;
+    config.weights.validate()?;
     if init.len() != corrs.len() {
         return Err(FitError::Mismatch(format!(
             "{} initial frames for {} field frames",
@@ -216,6 +216,7 @@ fn fit_window_impl(
     {
         objective = objective.with_anchor(input_vector(model, init, config.pose, s, fl)?);
     }
+    let objective = objective.with_observability(&x);
     let n_corr = objective.correspondences.iter().map(Vec::len).sum();
     // Stage 1: orientation and translation of every frame.
     let rigid: Vec<usize> = (0..corrs.len())

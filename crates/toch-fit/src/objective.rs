@@ -7,6 +7,8 @@ use rayon::prelude::*;
 use toch_geom::SdfGrid;
 use toch_mano::{Articulation, HandModel, HandParams, PoseMean};
 
+use crate::error::FitError;
+
 /// Term weights. [`FitWeights::official`] are the official code's
 /// (`reconstruct_grab_seq.py`), applied to the same **mean**-normalised terms, so they
 /// mean the same thing:
@@ -22,6 +24,10 @@ use toch_mano::{Articulation, HandModel, HandParams, PoseMean};
 /// sequences (gelatin box, can, banana; protocols T, R, B) with the shipped checkpoint:
 /// mean MPJPE 26.9 mm with the official weights, 5.6 mm with these; fitting the noisy
 /// fields without the network, 13.1 → 11.0 mm (docs/BENCHMARKS.md).
+///
+/// It also weights every other term by what the field observes
+/// ([`FitWeights::observability`], 1e5): on ground-truth fields from the official noise
+/// start, the contact frames' mean MPVPE goes from 2.4 to 0.8 mm (docs/BENCHMARKS.md).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FitWeights {
     /// Correspondence term (official 20).
@@ -50,6 +56,23 @@ pub struct FitWeights {
     /// for s ≪ σ² and at most σ², so a correspondence whose template point is wrong by
     /// several σ stops pulling while the right ones still do.
     pub corr_scale_m: f64,
+    /// Observability weighting λ (dimensionless; 0 = off, fixed weights as in the official
+    /// code; default 1e5). Every term that is not the correspondence term pulls a hand
+    /// the field sees away from the field: the data terms toward the noisy input, the
+    /// priors toward the flat hand and the mean shape, the temporal terms toward a
+    /// smoother motion than the true one. So each is scaled, per frame and parameter, by
+    /// `1 / (1 + λ·C/H)`: `H` is the term's own curvature there and `C` the
+    /// correspondences' Gauss–Newton curvature (from every correspondence, at the start).
+    /// For the input and pose terms the parameter is one of the frame's; for the pose
+    /// velocity the mean of its two frames; for the shape prior the shared β; for the
+    /// joint accelerations the frame's position, which `n` correspondences hold with
+    /// curvature `2n·corr/(3N)` (the least of the three frames the acceleration spans).
+    /// A parameter the field does not see (`C = 0`) keeps every term at full weight; one
+    /// that the correspondences hold λ times more strongly than a term does has that
+    /// term halved. The scales are fixed when the objective is built, so the objective
+    /// stays one smooth function. Trusting the field is right when the field is right:
+    /// keep it 0 for fields that are not (refine's default).
+    pub observability: f64,
 }
 
 impl Default for FitWeights {
@@ -57,12 +80,80 @@ impl Default for FitWeights {
         FitWeights {
             input_transl: 0.05,
             input_pose: 0.005,
+            observability: 1e5,
             ..FitWeights::official()
         }
     }
 }
 
 impl FitWeights {
+    /// Every weight by its name (the names of the JSON form and of the CLI's
+    /// `--weight NAME=VALUE`), in declaration order.
+    pub fn named(&self) -> [(&'static str, f64); 10] {
+        [
+            ("corr", self.corr),
+            ("pose_velocity", self.pose_velocity),
+            ("joint_accel", self.joint_accel),
+            ("shape", self.shape),
+            ("pose", self.pose),
+            ("input_transl", self.input_transl),
+            ("input_pose", self.input_pose),
+            ("penetration", self.penetration),
+            ("corr_scale_m", self.corr_scale_m),
+            ("observability", self.observability),
+        ]
+    }
+
+    /// Sets the weight called `name` (see [`FitWeights::named`]) after checking it.
+    pub fn set(&mut self, name: &str, value: f64) -> Result<(), FitError> {
+        check_weight(name, value)?;
+        let slot = match name {
+            "corr" => &mut self.corr,
+            "pose_velocity" => &mut self.pose_velocity,
+            "joint_accel" => &mut self.joint_accel,
+            "shape" => &mut self.shape,
+            "pose" => &mut self.pose,
+            "input_transl" => &mut self.input_transl,
+            "input_pose" => &mut self.input_pose,
+            "penetration" => &mut self.penetration,
+            "corr_scale_m" => &mut self.corr_scale_m,
+            "observability" => &mut self.observability,
+            _ => {
+                let known: Vec<&str> = self.named().iter().map(|(n, _)| *n).collect();
+                return Err(FitError::Mismatch(format!(
+                    "unknown fitting weight `{name}` (known: {})",
+                    known.join(", ")
+                )));
+            }
+        };
+        *slot = value;
+        Ok(())
+    }
+
+    /// Applies `NAME=VALUE` (as `--weight` takes it), checking both.
+    pub fn assign(&mut self, assignment: &str) -> Result<(), FitError> {
+        let (name, value) = assignment.split_once('=').ok_or_else(|| {
+            FitError::Mismatch(format!(
+                "a fitting weight is given as NAME=VALUE, not `{assignment}`"
+            ))
+        })?;
+        let name = name.trim();
+        let value: f64 = value.trim().parse().map_err(|_| {
+            FitError::Mismatch(format!(
+                "the fitting weight `{name}` must be a number, not `{}`",
+                value.trim()
+            ))
+        })?;
+        self.set(name, value)
+    }
+
+    /// Refuses a weight that is NaN, infinite or negative, naming it.
+    pub fn validate(&self) -> Result<(), FitError> {
+        self.named()
+            .iter()
+            .try_for_each(|(name, value)| check_weight(name, *value))
+    }
+
     /// The official objective alone: no data terms to the input, no penetration term.
     pub fn official() -> FitWeights {
         FitWeights {
@@ -75,7 +166,41 @@ impl FitWeights {
             input_pose: 0.0,
             penetration: 0.0,
             corr_scale_m: 0.0,
+            observability: 0.0,
         }
+    }
+}
+
+/// Per parameter, the information a curvature block `c` (n × n, row-major, symmetric
+/// positive semi-definite) carries about it when the others are free, regularised by the
+/// diagonal `d` (the other terms' curvatures): `1/[(C + D)⁻¹]_kk − d_k`, at least 0. It
+/// is at most `C_kk`, and small for a parameter whose effect others can mimic.
+fn marginal_information(c: &[f64], d: &[f64], n: usize) -> Vec<f64> {
+    use faer::linalg::solvers::DenseSolveCore;
+    let top = (0..n).map(|k| c[k * n + k] + d[k]).fold(0.0, f64::max);
+    // A floor keeps C + D invertible where nothing else curves a direction.
+    let dk: Vec<f64> = d.iter().map(|v| v.max(top * 1e-12).max(1e-300)).collect();
+    let a = faer::Mat::<f64>::from_fn(n, n, |p, q| c[p * n + q] + if p == q { dk[p] } else { 0.0 });
+    match a.llt(faer::Side::Lower) {
+        Ok(llt) => {
+            let inv = llt.inverse();
+            (0..n)
+                .map(|k| (1.0 / inv[(k, k)] - dk[k]).clamp(0.0, c[k * n + k]))
+                .collect()
+        }
+        // Only with non-finite input: the diagonal.
+        Err(_) => (0..n).map(|k| c[k * n + k]).collect(),
+    }
+}
+
+/// A weight must be finite and ≥ 0.
+fn check_weight(name: &str, value: f64) -> Result<(), FitError> {
+    if value.is_finite() && value >= 0.0 {
+        Ok(())
+    } else {
+        Err(FitError::Mismatch(format!(
+            "the fitting weight `{name}` must be a finite number ≥ 0, not {value}"
+        )))
     }
 }
 
@@ -119,6 +244,22 @@ pub struct Objective<'a> {
     /// The object's signed distance in the fitting frame, and whether that frame is the
     /// x-mirror of the grid's (left hands are fitted mirrored).
     object: Option<(&'a SdfGrid, bool)>,
+    /// Observability gains (see [`FitWeights::observability`]), `None` when off.
+    gains: Option<Gains>,
+}
+
+/// Per-parameter factors (the layout of `x`) of the terms the observability weighting
+/// scales, fixed when the objective is built so that it stays one smooth function.
+#[derive(Debug, Clone)]
+struct Gains {
+    /// Of the data term to the input (frame parameters; shape entries unused).
+    input: Vec<f64>,
+    /// Of the shape prior (shape entries) and the pose prior (pose entries).
+    prior: Vec<f64>,
+    /// Of the pose velocity between frame t and t + 1, at frame t's pose entries.
+    velocity: Vec<f64>,
+    /// Of the acceleration of joint k centred at frame t, at `t * joints + k`.
+    accel: Vec<f64>,
 }
 
 /// Per correspondence of one frame, the (vertex, weight) pairs its point is made of.
@@ -228,6 +369,7 @@ impl<'a> Objective<'a> {
             observed: Vec::new(),
             stencils: Vec::new(),
             object: None,
+            gains: None,
         };
         for frame in correspondences {
             let mut st = Stencils::new();
@@ -293,6 +435,119 @@ impl<'a> Objective<'a> {
     pub fn with_anchor(mut self, x0: Vec<f64>) -> Self {
         self.anchor = Some(x0);
         self
+    }
+
+    /// Fixes the observability gains ([`FitWeights::observability`]) from the
+    /// correspondences' Gauss–Newton curvature at `x0` (the start). Call it after the
+    /// anchor and after [`Objective::retain_within`]; with λ = 0 it does nothing.
+    pub fn with_observability(mut self, x0: &[f64]) -> Self {
+        let lambda = self.weights.observability;
+        self.gains = None;
+        if lambda <= 0.0 || !lambda.is_finite() {
+            return self;
+        }
+        let corr = self.gauss_newton_blocks(x0, false);
+        // Twice: the first round judges each parameter with the others held by their
+        // terms at full weight; but those terms are then released too, and a direction
+        // that several released parameters share (the palm's position, seen only through
+        // a thumb tip) is no longer held. The second round judges with the released
+        // terms, so such parameters keep their pull. (A third changes little: grasp
+        // sequences, contact-frame mean 0.91 mm with two rounds, 0.94 with four.)
+        for _ in 0..2 {
+            let full = self.gauss_newton_blocks(x0, true);
+            self.gains = Some(self.observability_gains(&corr, &full, lambda));
+        }
+        self
+    }
+
+    /// The gains for the correspondences' curvature `corr` and the whole objective's
+    /// `full` (at the current gains).
+    fn observability_gains(
+        &self,
+        corr: &HessianBlocks,
+        full: &HessianBlocks,
+        lambda: f64,
+    ) -> Gains {
+        let (s, fl) = (self.model.num_betas(), self.frame_len());
+        let sc = self.scales();
+        // 1 / (1 + λ C/H) for a term of curvature H (2 × its per-element factor).
+        let gain = |c: f64, term_scale: f64| {
+            if term_scale > 0.0 {
+                1.0 / (1.0 + lambda * c / (2.0 * term_scale))
+            } else {
+                1.0
+            }
+        };
+        let nj = self.model.num_joints();
+        let mut gains = Gains {
+            input: vec![1.0; self.len()],
+            prior: vec![1.0; self.len()],
+            velocity: vec![1.0; self.len()],
+            accel: vec![1.0; self.frames() * nj],
+        };
+        // What the correspondences tell about each parameter once the others are free to
+        // explain them too (the marginal information): a parameter whose effect another
+        // can mimic — the root's rotation and a finger's, seen through a few fingertip
+        // points — is not released by them.
+        let marginal_of = |c: &[f64], h: &[f64], n: usize| -> Vec<f64> {
+            let d: Vec<f64> = (0..n)
+                .map(|k| (h[k * n + k] - c[k * n + k]).max(0.0))
+                .collect();
+            marginal_information(c, &d, n)
+        };
+        let shape_c = marginal_of(&corr.shape, &full.shape, s);
+        for (g, c) in gains.prior[..s].iter_mut().zip(&shape_c) {
+            *g = gain(*c, sc.shape);
+        }
+        let info: Vec<Vec<f64>> = corr
+            .frames
+            .iter()
+            .zip(&full.frames)
+            .map(|(c, h)| marginal_of(c, h, fl))
+            .collect();
+        for (t, here) in info.iter().enumerate() {
+            let o = s + t * fl;
+            let next = info.get(t + 1);
+            for (k, c) in here.iter().enumerate() {
+                gains.input[o + k] = gain(*c, sc.input(k));
+                if k >= 6 {
+                    gains.prior[o + k] = gain(*c, sc.pose);
+                    if let Some(next) = next {
+                        gains.velocity[o + k] = gain(0.5 * (c + next[k]), sc.velocity);
+                    }
+                }
+            }
+        }
+        // A joint acceleration is released where the three frames it spans all have
+        // their position seen (the translation's information, per axis).
+        let seen: Vec<f64> = info.iter().map(|i| (i[3] + i[4] + i[5]) / 3.0).collect();
+        for t in 1..self.frames().saturating_sub(1) {
+            let c = seen[t - 1].min(seen[t]).min(seen[t + 1]);
+            gains.accel[t * nj..(t + 1) * nj].fill(gain(c, sc.accel));
+        }
+        gains
+    }
+
+    /// The factor of parameter `i` in the data term to the input.
+    fn input_gain(&self, i: usize) -> f64 {
+        self.gains.as_ref().map_or(1.0, |g| g.input[i])
+    }
+
+    /// The factor of the acceleration of joint `k` centred at frame `t`.
+    fn accel_gain(&self, t: usize, k: usize) -> f64 {
+        self.gains
+            .as_ref()
+            .map_or(1.0, |g| g.accel[t * self.model.num_joints() + k])
+    }
+
+    /// The factor of pose parameter `i` (frame t) in the velocity between t and t + 1.
+    fn velocity_gain(&self, i: usize) -> f64 {
+        self.gains.as_ref().map_or(1.0, |g| g.velocity[i])
+    }
+
+    /// The factor of parameter `i` in the shape or pose prior.
+    fn prior_gain(&self, i: usize) -> f64 {
+        self.gains.as_ref().map_or(1.0, |g| g.prior[i])
     }
 
     pub(crate) fn frames(&self) -> usize {
@@ -383,6 +638,12 @@ impl<'a> Objective<'a> {
     /// The Gauss-Newton blocks of the Hessian at `x` (data terms through the closed-form
     /// vertex and joint Jacobians, priors exactly), for block-Jacobi preconditioning.
     pub(crate) fn hessian_blocks(&self, x: &[f64]) -> HessianBlocks {
+        self.gauss_newton_blocks(x, true)
+    }
+
+    /// [`Objective::hessian_blocks`], or with `all_terms` false those of the
+    /// correspondence term alone (what the field observes).
+    fn gauss_newton_blocks(&self, x: &[f64], all_terms: bool) -> HessianBlocks {
         let (nt, s, fl, np) = (
             self.frames(),
             self.model.num_betas(),
@@ -391,12 +652,12 @@ impl<'a> Objective<'a> {
         );
         let nj = self.model.num_joints();
         let sc = self.scales();
-        let accel_terms = |t: usize| -> f64 {
+        let accel_terms = |t: usize, j: usize| -> f64 {
             // Frame t enters the accelerations centred at t − 1, t, t + 1 with
-            // coefficients 1, −2, 1: Σ coefficient².
+            // coefficients 1, −2, 1: Σ coefficient² × each one's gain.
             (t.saturating_sub(1)..=t + 1)
                 .filter(|&c| c >= 1 && c + 1 < nt)
-                .map(|c| if c == t { 4.0 } else { 1.0 })
+                .map(|c| if c == t { 4.0 } else { 1.0 } * self.accel_gain(c, j))
                 .sum()
         };
         // Adds w·colsᵀcols to `block` (n × n) over the first n columns, upper triangle.
@@ -415,7 +676,13 @@ impl<'a> Objective<'a> {
                 let mut shape = vec![0.0; s * s];
                 let state = self.frame_state(x, t);
                 let corrs = &self.correspondences[t];
-                let stride = corrs.len().div_ceil(PRECONDITIONER_POINTS).max(1);
+                // The observability needs every point: a finger seen by two of them may
+                // fall between the preconditioner's strided samples.
+                let stride = if all_terms {
+                    corrs.len().div_ceil(PRECONDITIONER_POINTS).max(1)
+                } else {
+                    1
+                };
                 let used = corrs.len().div_ceil(stride);
                 let g = 2.0 * sc.corr * corrs.len() as f64 / used.max(1) as f64;
                 // Vertex Jacobians, each computed once per frame.
@@ -442,9 +709,16 @@ impl<'a> Objective<'a> {
                     add_outer(&mut frame, fl, &cols, g);
                     add_outer(&mut shape, s, &cols[fl..], g);
                 }
-                let ka = accel_terms(t);
-                if ka > 0.0 {
+                if !all_terms {
+                    return (frame, shape);
+                }
+                let o = s + t * fl;
+                if nt >= 3 {
                     for j in 0..nj {
+                        let ka = accel_terms(t, j);
+                        if ka <= 0.0 {
+                            continue;
+                        }
                         let jac = state.joint_jacobian(self.model, j);
                         cols[..3].copy_from_slice(&jac.global_orient);
                         cols[3..6].copy_from_slice(&[DVec3::X, DVec3::Y, DVec3::Z]);
@@ -453,21 +727,29 @@ impl<'a> Objective<'a> {
                     }
                 }
                 for p in 0..np {
-                    let neighbours = (t > 0) as usize + (t + 1 < nt) as usize;
+                    let mut neighbours = 0.0;
+                    if t > 0 {
+                        neighbours += self.velocity_gain(o - fl + 6 + p);
+                    }
+                    if t + 1 < nt {
+                        neighbours += self.velocity_gain(o + 6 + p);
+                    }
                     frame[(6 + p) * fl + 6 + p] +=
-                        2.0 * sc.pose + 2.0 * sc.velocity * neighbours as f64;
+                        2.0 * sc.pose * self.prior_gain(o + 6 + p) + 2.0 * sc.velocity * neighbours;
                 }
                 if self.anchor.is_some() {
                     for k in 0..fl {
-                        frame[k * fl + k] += 2.0 * sc.input(k);
+                        frame[k * fl + k] += 2.0 * sc.input(k) * self.input_gain(o + k);
                     }
                 }
                 (frame, shape)
             })
             .collect();
         let mut shape = vec![0.0; s * s];
-        for k in 0..s {
-            shape[k * s + k] = 2.0 * sc.shape;
+        if all_terms {
+            for k in 0..s {
+                shape[k * s + k] = 2.0 * sc.shape * self.prior_gain(k);
+            }
         }
         let mut frames = Vec::with_capacity(nt);
         for (frame, sh) in per_frame {
@@ -547,8 +829,9 @@ impl<'a> Objective<'a> {
                 for k in 0..nj {
                     let a = states[t + 1].output.joints[k] - states[t].output.joints[k] * 2.0
                         + states[t - 1].output.joints[k];
-                    cost_acc += a.length_squared();
-                    let g = a * (2.0 * sc.accel);
+                    let ga = self.accel_gain(t, k);
+                    cost_acc += ga * a.length_squared();
+                    let g = a * (2.0 * sc.accel * ga);
                     joint_res[t + 1][k] += g;
                     joint_res[t][k] -= g * 2.0;
                     joint_res[t - 1][k] += g;
@@ -625,21 +908,24 @@ impl<'a> Objective<'a> {
         // Priors and pose velocity, directly on the parameters.
         let mut cost_shape = 0.0;
         for b in 0..s {
-            cost_shape += x[b] * x[b];
-            grad[b] += 2.0 * sc.shape * x[b];
+            let g = self.prior_gain(b);
+            cost_shape += g * x[b] * x[b];
+            grad[b] += 2.0 * sc.shape * g * x[b];
         }
         let (mut cost_pose, mut cost_vel) = (0.0, 0.0);
         for t in 0..nt {
             let o = s + t * fl + 6;
             for p in 0..np {
                 let v = x[o + p];
-                cost_pose += v * v;
-                grad[o + p] += 2.0 * sc.pose * v;
+                let g = self.prior_gain(o + p);
+                cost_pose += g * v * v;
+                grad[o + p] += 2.0 * sc.pose * g * v;
                 if t + 1 < nt {
                     let dv = x[o + fl + p] - v;
-                    cost_vel += dv * dv;
-                    grad[o + fl + p] += 2.0 * sc.velocity * dv;
-                    grad[o + p] -= 2.0 * sc.velocity * dv;
+                    let gv = self.velocity_gain(o + p);
+                    cost_vel += gv * dv * dv;
+                    grad[o + fl + p] += 2.0 * sc.velocity * gv * dv;
+                    grad[o + p] -= 2.0 * sc.velocity * gv * dv;
                 }
             }
         }
@@ -648,7 +934,7 @@ impl<'a> Objective<'a> {
             for t in 0..nt {
                 let o = s + t * fl;
                 for k in 0..fl {
-                    let w = sc.input(k);
+                    let w = sc.input(k) * self.input_gain(o + k);
                     let r = x[o + k] - x0[o + k];
                     cost_input += w * r * r;
                     grad[o + k] += 2.0 * w * r;

@@ -51,23 +51,116 @@ fn objective_gradient_matches_finite_differences() {
         } else {
             obj
         };
-        let g = obj.evaluate(&x).gradient;
-        let h = 1e-5;
-        for k in (0..x.len()).step_by(7) {
-            let f = |d: f64| {
-                let mut y = x.clone();
-                y[k] += d;
-                obj.evaluate(&y).cost
-            };
-            let fd = (8.0 * (f(h) - f(-h)) - (f(2.0 * h) - f(-2.0 * h))) / (12.0 * h);
-            let err = (fd - g[k]).abs() / fd.abs().max(g[k].abs()).max(1e-6);
-            assert!(
-                err < 1e-5,
-                "{pose:?} param {k}: analytic {} vs FD {fd}",
-                g[k]
-            );
-        }
+        assert_gradient_matches(&obj, &x, 7, &format!("{pose:?}"));
     }
+}
+
+/// Every `stride`-th entry of the objective's gradient at `x` against fourth-order
+/// central differences (relative error < 1e-5).
+fn assert_gradient_matches(obj: &Objective, x: &[f64], stride: usize, what: &str) {
+    let g = obj.evaluate(x).gradient;
+    let h = 1e-5;
+    for k in (0..x.len()).step_by(stride) {
+        let f = |d: f64| {
+            let mut y = x.to_vec();
+            y[k] += d;
+            obj.evaluate(&y).cost
+        };
+        let fd = (8.0 * (f(h) - f(-h)) - (f(2.0 * h) - f(-2.0 * h))) / (12.0 * h);
+        let err = (fd - g[k]).abs() / fd.abs().max(g[k].abs()).max(1e-6);
+        assert!(err < 1e-5, "{what} param {k}: analytic {} vs FD {fd}", g[k]);
+    }
+}
+
+/// The observability weighting keeps the objective one smooth function (its gradient
+/// still matches finite differences), changes nothing where the field sees nothing, and
+/// weakens the other terms where it does.
+#[test]
+fn observability_weighting_is_exact_and_only_acts_where_the_field_sees() {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let (apple, seq) = ground_truth(&model, 4);
+    let field = field_of(&apple, &seq, &model, 600);
+    let template = CanonicalTemplate::new(&model).unwrap();
+    let mut corrs = correspondences(&field, &template);
+    assert!(corrs.len() >= 3);
+    // One frame the field does not see, so the gains differ across frames.
+    corrs[1].clear();
+    let weights = |lambda: f64| FitWeights {
+        input_transl: 3.0,
+        input_pose: 0.5,
+        observability: lambda,
+        ..FitWeights::default()
+    };
+    fn objective<'a>(
+        model: &'a HandModel,
+        faces: &'a [[u32; 3]],
+        corrs: &'a [Vec<toch_fit::Correspondence>],
+        weights: FitWeights,
+        x0: &[f64],
+    ) -> Objective<'a> {
+        Objective::new(model, faces, corrs, weights, PoseParam::AxisAngle)
+            .with_anchor(x0.to_vec())
+            .with_observability(x0)
+    }
+    let n = Objective::new(
+        &model,
+        &template.faces,
+        &corrs,
+        weights(0.0),
+        PoseParam::AxisAngle,
+    )
+    .len();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let x0: Vec<f64> = (0..n).map(|_| rng.random_range(-0.2..0.2)).collect();
+    let x: Vec<f64> = x0.iter().map(|v| v * 0.8 + 0.02).collect();
+    let faces = &template.faces;
+    let obj = objective(&model, faces, &corrs, weights(100.0), &x0);
+    assert_gradient_matches(&obj, &x, 5, "observability");
+    // Seen frames: every term but the correspondences' weighs less, so the cost away
+    // from the input is lower than with fixed weights.
+    let fixed = objective(&model, faces, &corrs, weights(0.0), &x0);
+    assert!(obj.evaluate(&x).cost < fixed.evaluate(&x).cost);
+    // Nothing seen: the weighting is the identity.
+    let none: Vec<Vec<toch_fit::Correspondence>> = corrs.iter().map(|_| Vec::new()).collect();
+    let a = objective(&model, faces, &none, weights(100.0), &x0).evaluate(&x);
+    let b = objective(&model, faces, &none, weights(0.0), &x0).evaluate(&x);
+    assert_eq!(a.cost, b.cost);
+    assert_eq!(a.gradient, b.gradient);
+}
+
+/// Weights are refused by name: unknown names, NaN, infinities and negatives.
+#[test]
+fn weights_are_checked_by_name() {
+    let mut w = FitWeights::default();
+    w.assign("observability = 10").unwrap();
+    assert_eq!(w.observability, 10.0);
+    w.set("corr", 3.0).unwrap();
+    assert_eq!(w.corr, 3.0);
+    for (bad, says) in [
+        ("corrr=1", "unknown fitting weight `corrr`"),
+        ("pose=-1", "`pose` must be a finite number ≥ 0"),
+        ("shape=NaN", "`shape` must be a finite number ≥ 0"),
+        (
+            "joint_accel=inf",
+            "`joint_accel` must be a finite number ≥ 0",
+        ),
+        ("input_pose=abc", "`input_pose` must be a number"),
+        ("corr", "NAME=VALUE"),
+    ] {
+        let e = w.clone().assign(bad).unwrap_err().to_string();
+        assert!(e.contains(says), "{bad}: {e}");
+    }
+    assert_eq!(w.named().len(), 10);
+    let nan = FitWeights {
+        penetration: f64::NAN,
+        ..FitWeights::default()
+    };
+    assert!(
+        nan.validate()
+            .unwrap_err()
+            .to_string()
+            .contains("`penetration`")
+    );
 }
 
 /// The penetration term's gradient (through the sampled SDF's interpolant) against
@@ -282,13 +375,6 @@ fn left_hands_fit_as_the_mirror_of_right_hands() {
         .compute(&gt_l.hand_vertices_object_frame(&left).unwrap())
         .unwrap();
     assert!(field_l.mirrored && !field_r.mirrored);
-    let cfg = FitConfig {
-        weights: FitWeights {
-            penetration: 1000.0,
-            ..FitWeights::default()
-        },
-        ..FitConfig::default()
-    };
     // A margin that makes the x-span of the grid a whole number of cells, so the two
     // grids' nodes are mirror images of each other (otherwise their interpolations differ
     // by up to the interpolation error, ~0.1 mm in the fit).
@@ -300,39 +386,74 @@ fn left_hands_fit_as_the_mirror_of_right_hands() {
     let margin = (((extent / pitch).ceil() + 10.0) * pitch - extent) / 2.0;
     let grid_r = toch_geom::SdfGrid::new(&apple, pitch, margin).unwrap();
     let grid_l = toch_geom::SdfGrid::new(&mirror_mesh, pitch, margin).unwrap();
-    let (fit_r, _) =
-        toch_fit::fit_sequence_with_object(&right, &field_r, &start_r, &cfg, Some(&grid_r))
-            .unwrap();
-    let (fit_l, _) =
-        toch_fit::fit_sequence_with_object(&left, &field_l, &start_l, &cfg, Some(&grid_l)).unwrap();
-    // The term acts here: without it the right fit differs.
-    let plain = FitConfig::default();
-    let (fit_0, _) = fit_sequence(&right, &field_r, &start_r, &plain).unwrap();
-    let effect = fit_0
-        .hand_verts
-        .unwrap()
-        .iter()
-        .flatten()
-        .zip(fit_r.hand_verts.as_ref().unwrap().iter().flatten())
-        .map(|(a, b)| (*a - *b).length())
-        .fold(0.0, f64::max);
-    assert!(
-        effect > 1e-4,
-        "the penetration term moved the fit by {effect:e} m"
-    );
-    let (vr, vl) = (fit_r.hand_verts.unwrap(), fit_l.hand_verts.unwrap());
-    let mut worst = 0.0f64;
-    for (fr, fl) in vr.iter().zip(&vl) {
-        for (a, b) in fr.iter().zip(fl) {
-            worst = worst.max((DVec3::new(-a.x, a.y, a.z) - *b).length());
+    // Fixed weights with a strong penetration term, then the default objective
+    // (observability weighting on) with a light one. (With the weighting on, a weight of
+    // 1,000 leaves the trilinear term's kinks nearly alone against the correspondences, and
+    // the mirrored grids' f32 rounding then moves the fit by ~0.3 mm.)
+    let fixed = FitWeights {
+        observability: 0.0,
+        ..FitWeights::default()
+    };
+    for (weights, check_effect) in [
+        (
+            FitWeights {
+                penetration: 1000.0,
+                ..fixed
+            },
+            true,
+        ),
+        (
+            FitWeights {
+                penetration: 10.0,
+                ..FitWeights::default()
+            },
+            false,
+        ),
+    ] {
+        let cfg = FitConfig {
+            weights,
+            ..FitConfig::default()
+        };
+        let (fit_r, _) =
+            toch_fit::fit_sequence_with_object(&right, &field_r, &start_r, &cfg, Some(&grid_r))
+                .unwrap();
+        let (fit_l, _) =
+            toch_fit::fit_sequence_with_object(&left, &field_l, &start_l, &cfg, Some(&grid_l))
+                .unwrap();
+        if check_effect {
+            // The term acts here: without it the right fit differs.
+            let plain = FitConfig {
+                weights: fixed,
+                ..FitConfig::default()
+            };
+            let (fit_0, _) = fit_sequence(&right, &field_r, &start_r, &plain).unwrap();
+            let effect = fit_0
+                .hand_verts
+                .unwrap()
+                .iter()
+                .flatten()
+                .zip(fit_r.hand_verts.as_ref().unwrap().iter().flatten())
+                .map(|(a, b)| (*a - *b).length())
+                .fold(0.0, f64::max);
+            assert!(
+                effect > 1e-4,
+                "the penetration term moved the fit by {effect:e} m"
+            );
         }
+        let (vr, vl) = (fit_r.hand_verts.unwrap(), fit_l.hand_verts.unwrap());
+        let mut worst = 0.0f64;
+        for (fr, fl) in vr.iter().zip(&vl) {
+            for (a, b) in fr.iter().zip(fl) {
+                worst = worst.max((DVec3::new(-a.x, a.y, a.z) - *b).length());
+            }
+        }
+        // What remains is the f32 rounding of mirrored grid nodes.
+        eprintln!("left fit vs mirrored right fit: {worst:.2e} m");
+        assert!(
+            worst < 1e-5,
+            "left fit is {worst:e} m from the mirrored right fit"
+        );
     }
-    // What remains is the f32 rounding of mirrored grid nodes.
-    eprintln!("left fit vs mirrored right fit: {worst:.2e} m (term's effect {effect:.2e} m)");
-    assert!(
-        worst < 1e-5,
-        "left fit is {worst:e} m from the mirrored right fit"
-    );
 }
 
 /// Degenerate input: a window with no correspondences at all, and one whose

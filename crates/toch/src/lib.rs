@@ -65,7 +65,12 @@ pub struct RefineOptions {
     pub field: FieldConfig,
     /// Inference settings.
     pub infer: InferOptions,
-    /// Fitting settings (initialised from the input by default).
+    /// Fitting settings (initialised from the input by default). The default is the
+    /// fitter's with the observability weighting off
+    /// ([`toch_fit::FitWeights::observability`] 0): it trusts a field where the field sees
+    /// the hand, which pays for an exact field and costs for a denoised one that is wrong
+    /// in places (validation, protocol B: the consensus denoiser's fit 12.5 mm MPJPE with
+    /// it off, 17.2 mm at the fitter's default; docs/BENCHMARKS.md).
     pub fit: FitConfig,
     /// What turns the fields into the fields the hand is fitted to.
     pub denoiser: Denoiser,
@@ -144,7 +149,13 @@ impl Default for RefineOptions {
                 threshold: calibrated_threshold(6.0),
                 ..InferOptions::default()
             },
-            fit: FitConfig::default(),
+            fit: FitConfig {
+                weights: toch_fit::FitWeights {
+                    observability: 0.0,
+                    ..toch_fit::FitWeights::default()
+                },
+                ..FitConfig::default()
+            },
             denoiser: Denoiser::Network,
             field_source: None,
             snap_m: None,

@@ -130,17 +130,23 @@ fn field_then_fit_recovers_the_sequence() {
     let init = dir.path().join("init.npz");
     start.write(&init).unwrap();
     let out = dir.path().join("r.npz");
-    let o = toch(&[
-        "fit",
-        "--object",
-        apple.to_str().unwrap(),
-        "--field",
-        field.to_str().unwrap(),
-        "--init",
-        init.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    // `fit` of the field from the start into `out`, with `extra` flags.
+    let fit = |out: &Path, extra: &[&str]| {
+        let mut a = vec![
+            "fit",
+            "--object",
+            apple.to_str().unwrap(),
+            "--field",
+            field.to_str().unwrap(),
+            "--init",
+            init.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        a.extend_from_slice(extra);
+        toch(&a)
+    };
+    let o = fit(&out, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = Sequence::read(&out).unwrap();
     let v = r.hand_verts.as_ref().unwrap();
@@ -154,4 +160,58 @@ fn field_then_fit_recovers_the_sequence() {
         .sum::<f64>()
         / v[0].len() as f64;
     assert!(err < 2e-3, "MPVPE {err}");
+    // The output records the objective it was fitted with.
+    let provenance = |path: &Path| -> serde_json::Value {
+        let z = toch_formats::Npz::read(path).unwrap();
+        serde_json::from_str(&z.get("toch_provenance").unwrap().to_text().unwrap()).unwrap()
+    };
+    let meta = provenance(&out);
+    assert_eq!(meta["command"], "fit");
+    assert_eq!(
+        meta["fit"]["weights"]["observability"],
+        toch_fit::FitWeights::default().observability
+    );
+    // Weights from a file, then single assignments over it.
+    let weights = dir.path().join("w.json");
+    std::fs::write(&weights, r#"{"observability": 0, "corr": 10.0}"#).unwrap();
+    let out2 = dir.path().join("r2.npz");
+    let o = fit(
+        &out2,
+        &["--weights", weights.to_str().unwrap(), "--weight", "corr=5"],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let w = &provenance(&out2)["fit"]["weights"];
+    assert_eq!(w["observability"], 0.0);
+    assert_eq!(w["corr"], 5.0);
+    assert_eq!(w["shape"], toch_fit::FitWeights::default().shape);
+    // A different objective gives a different fit.
+    let r2 = Sequence::read(&out2).unwrap();
+    assert_ne!(r2.hand_verts, r.hand_verts);
+    // Bad weights are refused before any work, naming the weight; nothing is written.
+    for (bad_file, bad_arg, says) in [
+        (r#"{"corrr": 1}"#, None, "unknown fitting weight `corrr`"),
+        (r#"{"pose": -1}"#, None, "`pose` must be a finite number"),
+        (r#"{"shape": "big"}"#, None, "`shape` must be a number"),
+        (r#"[1, 2]"#, None, "JSON object"),
+        ("not json", None, "not JSON"),
+        (
+            "{}",
+            Some("observability=NaN"),
+            "`observability` must be a finite number",
+        ),
+    ] {
+        std::fs::write(&weights, bad_file).unwrap();
+        let out3 = dir.path().join("r3.npz");
+        let mut extra = vec!["--weights", weights.to_str().unwrap()];
+        if let Some(b) = bad_arg {
+            extra.extend(["--weight", b]);
+        }
+        let o = fit(&out3, &extra);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            !o.status.success() && err.contains(says),
+            "{bad_file}: {err}"
+        );
+        assert!(!out3.exists());
+    }
 }

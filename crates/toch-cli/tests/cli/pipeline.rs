@@ -158,6 +158,14 @@ fn synth_perturb_build_refine_eval_export() {
         stderr.contains("produced no correspondences"),
         "{stderr}"
     );
+    // The output records how it was made: the same report, fitting weights included
+    // (refine's default leaves the observability weighting off).
+    let z = toch_formats::Npz::read(d("refined_net.npz")).unwrap();
+    let recorded: serde_json::Value =
+        serde_json::from_str(&z.get("toch_provenance").unwrap().to_text().unwrap()).unwrap();
+    assert_eq!(recorded["command"], "refine");
+    assert_eq!(recorded["fit"]["weights"], report["fit"]["weights"]);
+    assert_eq!(recorded["fit"]["weights"]["observability"], 0.0);
     let (report, stderr) = denoise("consensus", "refined_consensus.npz");
     assert_eq!(report["denoiser"], "consensus");
     assert!(report["correspondences"]["fitted_field"].as_u64().unwrap() > 0);
