@@ -10,8 +10,8 @@ use anyhow::{Context, Result, bail};
 /// dev-dependencies included: a test must not reach upwards either). Planned crates are
 /// listed so the rule is fixed before they exist.
 pub const ALLOWED: &[(&str, &[&str])] = &[
-    ("toch-geom", &[]),
     ("toch-formats", &[]),
+    ("toch-geom", &["toch-formats"]),
     ("toch-mano", &["toch-geom", "toch-formats"]),
     ("toch-field", &["toch-geom", "toch-mano", "toch-formats"]),
     (

@@ -192,3 +192,11 @@ pub fn write_sequence(
         .with_context(|| format!("{}: cannot write", path.display()))?;
     Ok(())
 }
+
+/// Fails before any work when `path` cannot be written: a directory, socket or block
+/// device, or a folder that is missing or read-only (`toch_formats::check_writable`).
+pub fn check_output(path: &Path) -> Result<()> {
+    toch_formats::check_writable(path)
+        .with_context(|| "the output cannot be written".to_string())?;
+    Ok(())
+}

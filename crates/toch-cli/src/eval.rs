@@ -134,6 +134,9 @@ pub fn table(columns: &[(&str, &Report)]) -> String {
 }
 
 pub fn run(args: &Args) -> Result<()> {
+    if let Some(j) = &args.json {
+        crate::common::check_output(j)?;
+    }
     let pred = Sequence::read(&args.pred)?;
     let gt = Sequence::read(&args.gt)?;
     let model = HandModel::from_spec(&args.hand_model, Some(gt.side), LoadOptions::default())?;

@@ -36,6 +36,10 @@ pub struct Args {
 }
 
 pub fn run(args: &Args) -> Result<()> {
+    // The ply form writes a folder of files.
+    if args.format == "glb" {
+        crate::common::check_output(&args.out)?;
+    }
     let seq = Sequence::read(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
     let (_, object) = load_object(&args.object)?;

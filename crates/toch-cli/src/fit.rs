@@ -45,6 +45,7 @@ pub struct Args {
 }
 
 pub fn run(args: &Args) -> Result<()> {
+    crate::common::check_output(&args.out)?;
     if !args.object.exists() {
         bail!("{}: no such object mesh", args.object.display());
     }

@@ -31,6 +31,7 @@ pub struct Args {
 }
 
 pub fn run(args: &Args) -> Result<()> {
+    crate::common::check_output(&args.out)?;
     let side = args.side.as_deref().and_then(Side::parse);
     let model = HandModel::from_spec(&args.model, side, LoadOptions::default())?;
     let mean = if args.mean == "model" {

@@ -40,6 +40,7 @@ pub struct Args {
 }
 
 pub fn run(args: &Args) -> Result<()> {
+    crate::common::check_output(&args.out)?;
     let Some(protocol) = Protocol::parse(&args.protocol) else {
         bail!("--protocol must be T, R or B, not `{}`", args.protocol);
     };

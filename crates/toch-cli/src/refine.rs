@@ -249,6 +249,7 @@ fn blame(e: TochError, object: String, seq: &Path) -> anyhow::Error {
 }
 
 pub fn run(args: &Args) -> Result<()> {
+    crate::common::check_output(&args.out)?;
     crate::common::require_non_negative(&[
         ("--corr-weight", args.corr_weight.unwrap_or(0.0)),
         (
@@ -311,6 +312,7 @@ pub fn run(args: &Args) -> Result<()> {
 }
 
 pub fn transfer(args: &TransferArgs) -> Result<()> {
+    crate::common::check_output(&args.out)?;
     let seq = Sequence::read(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
     let (_, source) = load_object(&args.source_object)?;

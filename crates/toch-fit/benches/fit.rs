@@ -4,7 +4,8 @@
 //! (a one-thread rayon pool). Block-preconditioned L-BFGS (30 + 300 iterations, stopping
 //! at convergence) against the official Adam schedule (100 + 2,000 iterations) on the
 //! official objective and the same analytic gradients, then the default (L-BFGS with the
-//! weak data terms to the input); each one's final objective, correspondence RMSE, MPVPE
+//! weak data terms to the input and the observability weighting) and the same without
+//! the weighting; each one's final objective, correspondence RMSE, MPVPE
 //! and iteration counts are printed once.
 
 mod common;
@@ -38,6 +39,16 @@ fn bench(c: &mut Criterion) {
         ("lbfgs_official_objective", official),
         ("official_adam_100_2000", FitConfig::official_adam()),
         ("lbfgs_default", FitConfig::default()),
+        (
+            "lbfgs_default_fixed_weights",
+            FitConfig {
+                weights: FitWeights {
+                    observability: 0.0,
+                    ..FitWeights::default()
+                },
+                ..FitConfig::default()
+            },
+        ),
     ] {
         g.bench_function(label, |b| {
             b.iter(|| {

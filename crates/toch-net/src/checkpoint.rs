@@ -255,9 +255,12 @@ impl Checkpoint {
         if let Some(dir) = weights.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(io(dir))?;
         }
-        let tmp = weights.with_extension("safetensors.tmp");
-        self.vars.save(&tmp)?;
-        std::fs::rename(&tmp, &weights).map_err(io(&weights))?;
+        toch_formats::replace_file(&weights, |tmp| {
+            self.vars
+                .save(tmp)
+                .map_err(|e| std::io::Error::other(e.to_string()))
+        })
+        .map_err(|e| checkpoint_error(&weights.display().to_string())(e.to_string()))?;
         let text = serde_json::to_string_pretty(&self.meta)
             .map_err(|e| NetError::Invalid(e.to_string()))?;
         toch_formats::write_atomic(&json, text.as_bytes())

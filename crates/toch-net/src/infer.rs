@@ -58,11 +58,17 @@ pub fn inference_windows(frames: usize, window: usize, stride: usize) -> Vec<usi
 
 /// Checks that a field was computed like the checkpoint's training fields.
 pub fn check_compatible(ck: &Checkpoint, field: &TochField) -> Result<()> {
+    check_space(ck, &field.space, &field.model)
+}
+
+/// Checks that fields in canonical space `space`, computed with the hand model named
+/// `model`, are what the checkpoint was trained on: callers check this before computing
+/// any field, so that a wrong hand model fails at once.
+pub fn check_space(ck: &Checkpoint, space: &toch_field::CanonicalSpace, model: &str) -> Result<()> {
     let m = &ck.meta;
-    if !m.has_canonical_space(field.space.scale, field.space.centre.to_array()) {
+    if !m.has_canonical_space(space.scale, space.centre.to_array()) {
         return Err(NetError::Invalid(format!(
-            "the field's canonical space (hand model `{}`) is not the checkpoint's (trained on {}): use the hand model the checkpoint was trained with",
-            field.model,
+            "the field's canonical space (hand model `{model}`) is not the checkpoint's (trained on {}): use the hand model the checkpoint was trained with",
             m.hand_models.join(", ")
         )));
     }

@@ -364,16 +364,16 @@ fn save_resume_state(ck: &Checkpoint, opt: &Adam, log: &RunLog, out: &Path) -> R
     map.insert("log".to_string(), json_tensor(log)?);
     map.insert("meta".to_string(), json_tensor(&ck.meta)?);
     let path = out.join(RESUME_FILE);
-    let tmp = out.join(format!(".{RESUME_FILE}.{}.tmp", std::process::id()));
-    let io = |e: std::io::Error| NetError::Io {
-        path: path.display().to_string(),
-        source: e,
-    };
-    candle_core::safetensors::save(&map, &tmp)?;
-    std::fs::File::open(&tmp)
-        .and_then(|f| f.sync_all())
-        .map_err(io)?;
-    std::fs::rename(&tmp, &path).map_err(io)
+    toch_formats::replace_file(&path, |tmp| {
+        candle_core::safetensors::save(&map, tmp).map_err(|e| std::io::Error::other(e.to_string()))
+    })
+    .map_err(|e| match e {
+        toch_formats::FormatError::Io { error, .. } => NetError::Io {
+            path: path.display().to_string(),
+            source: error,
+        },
+        other => NetError::Invalid(other.to_string()),
+    })
 }
 
 /// Restores weights, optimiser and log from `out/resume.safetensors`; `None` when no epoch

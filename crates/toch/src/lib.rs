@@ -286,6 +286,10 @@ fn pipeline(
     seq.validate(Some(model))?;
     let points = ObjectPoints::sample(source, options.num_points, options.seed)?;
     let fc = FieldComputer::new(source, &points, model, options.field)?;
+    // A checkpoint for another hand model's canonical space fails before any field.
+    if target.is_some() || options.denoiser == Denoiser::Network {
+        toch_net::check_space(checkpoint, &fc.template().space, model.name())?;
+    }
     let input_field = fc.compute(&hands(seq, model)?)?;
     let prefit = match options.resolved_field_source(checkpoint) {
         FieldSource::Input => None,

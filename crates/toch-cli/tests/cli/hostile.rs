@@ -600,3 +600,78 @@ fn one_and_twenty_nine_frames_refine_to_finite_results() {
         assert!(verts.iter().flatten().all(|v| v.is_finite()), "{name}");
     }
 }
+
+/// Outputs are never renamed over what is not a regular file: a directory or a socket is
+/// refused (and left as it was) before any work, a character device is written in place,
+/// a missing folder is named at once, and the temporary files of dead runs are removed.
+#[test]
+fn outputs_that_are_not_regular_files_are_never_replaced() {
+    let f = setup();
+    let cube = fixture("077_rubiks_cube.ply").display().to_string();
+    let perturb = |out: &str| {
+        toch(&[
+            "perturb",
+            "--seq",
+            &f.p("gt.npz"),
+            "--out",
+            out,
+            "--protocol",
+            "B",
+        ])
+    };
+    let refuses = |o: std::process::Output, says: &str| {
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert!(!o.status.success() && err.contains(says), "{err}");
+    };
+    // A directory.
+    let dir = f.p("a_folder");
+    std::fs::create_dir(&dir).unwrap();
+    std::fs::write(Path::new(&dir).join("keep.txt"), b"mine").unwrap();
+    refuses(perturb(&dir), "is a directory");
+    for cmd in [
+        vec!["refine", "--object", &cube, "--seq", &f.p("gt.npz"), "--out", &dir],
+        vec!["export", "--object", &cube, "--seq", &f.p("gt.npz"), "--out", &dir],
+        vec!["field", "--object", &cube, "--seq", &f.p("gt.npz"), "--out", &dir],
+    ] {
+        refuses(toch(&cmd), "is a directory");
+    }
+    assert!(Path::new(&dir).is_dir());
+    assert_eq!(std::fs::read(Path::new(&dir).join("keep.txt")).unwrap(), b"mine");
+    // A missing folder, named before the work.
+    refuses(perturb(&f.p("missing/x.npz")), "does not exist");
+    refuses(
+        toch(&[
+            "refine",
+            "--object",
+            &cube,
+            "--seq",
+            &f.p("gt.npz"),
+            "--out",
+            &f.p("missing/r.npz"),
+        ]),
+        "does not exist",
+    );
+    // A socket.
+    #[cfg(unix)]
+    {
+        let sock = f.p("out.sock");
+        let _listener = std::os::unix::net::UnixListener::bind(&sock).unwrap();
+        refuses(perturb(&sock), "socket");
+        use std::os::unix::fs::FileTypeExt;
+        assert!(std::fs::symlink_metadata(&sock).unwrap().file_type().is_socket());
+        // A character device is written in place and stays one.
+        let o = perturb("/dev/null");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert!(std::fs::metadata("/dev/null").unwrap().file_type().is_char_device());
+    }
+    // A killed run's temporary file (its process is gone) is removed by the next write.
+    let out = f.p("noisy_out.npz");
+    let stale = f.p(".noisy_out.npz.999999999.tmp");
+    std::fs::write(&stale, vec![0u8; 2048]).unwrap();
+    let o = perturb(&out);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(Sequence::read(&out).is_ok());
+    if cfg!(target_os = "linux") {
+        assert!(!Path::new(&stale).exists());
+    }
+}

@@ -3,16 +3,17 @@
 //! Readers never panic on malformed input: every problem comes back as a
 //! [`GeomError`] that names the file and, where known, the element or line. Sizes read from
 //! a file are checked against the file's length before anything is allocated.
-//! Writers are atomic: they write a temporary file beside the target and rename it into
-//! place, so an interrupted write never leaves a partial file under the final name.
+//! Writers are atomic (`toch_formats::atomic`): they write a temporary file beside the
+//! target and rename it into place, so an interrupted write never leaves a partial file
+//! under the final name.
 
 mod obj;
 mod ply;
 mod stl;
 
 use std::fs;
-use std::io::{BufWriter, Write};
-use std::path::{Path, PathBuf};
+use std::io::Write;
+use std::path::Path;
 
 pub use obj::{read_obj, read_obj_bytes, write_obj};
 pub use ply::{PlyEncoding, read_ply, read_ply_bytes, write_ply};
@@ -79,41 +80,17 @@ pub(crate) fn read_file(path: &Path) -> Result<Vec<u8>> {
     fs::read(path).map_err(|e| GeomError::io(path, e))
 }
 
-/// Writes a file atomically: the bytes go to a temporary file in the same folder, which
-/// is flushed, synced and renamed over `path`. On error the temporary file is removed and
-/// `path` is untouched.
+/// Writes a file with `toch_formats::write_atomic_with`: atomically over a regular file
+/// (temporary file beside it, synced, renamed), in place on a FIFO or character device,
+/// never over a directory, socket or block device. On error `path` is untouched.
 pub fn write_atomic(
     path: &Path,
     write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
 ) -> Result<()> {
-    let tmp = temp_path_for(path);
-    let result = (|| {
-        let file = fs::File::create(&tmp)?;
-        let mut w = BufWriter::new(file);
-        write(&mut w)?;
-        let file = w.into_inner().map_err(|e| e.into_error())?;
-        file.sync_all()?;
-        fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = fs::remove_file(&tmp);
-        return Err(GeomError::io(path, e));
-    }
-    Ok(())
-}
-
-fn temp_path_for(path: &Path) -> PathBuf {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "out".into());
-    let unique = format!(
-        ".{name}.{}.{:?}.tmp",
-        std::process::id(),
-        std::thread::current().id()
-    )
-    .replace(['(', ')'], "");
-    path.with_file_name(unique)
+    toch_formats::write_atomic_with(path, write).map_err(|e| match e {
+        toch_formats::FormatError::Io { error, .. } => GeomError::io(path, error),
+        other => GeomError::io(path, std::io::Error::other(other.to_string())),
+    })
 }
 
 /// Turns a mesh-construction error into a parse error naming the file.
