@@ -309,6 +309,17 @@ pub(crate) struct HessianBlocks {
     pub(crate) frames: Vec<Vec<f64>>,
 }
 
+/// Which terms [`Objective::gauss_newton_blocks`] sums.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum BlockTerms {
+    /// Every term, the correspondences on a stride (the preconditioner).
+    All,
+    /// The correspondence term alone, every correspondence (what the field observes).
+    Correspondences,
+    /// Every term but the correspondences.
+    Others,
+}
+
 /// Correspondences per frame the preconditioner looks at (an even stride through the
 /// frame's list, reweighted to the full count): a preconditioner need not be exact, and
 /// this keeps its cost a small part of a fit.
@@ -446,7 +457,7 @@ impl<'a> Objective<'a> {
         if lambda <= 0.0 || !lambda.is_finite() {
             return self;
         }
-        let corr = self.gauss_newton_blocks(x0, false);
+        let corr = self.gauss_newton_blocks(x0, BlockTerms::Correspondences);
         // Twice: the first round judges each parameter with the others held by their
         // terms at full weight; but those terms are then released too, and a direction
         // that several released parameters share (the palm's position, seen only through
@@ -454,18 +465,18 @@ impl<'a> Objective<'a> {
         // terms, so such parameters keep their pull. (A third changes little: grasp
         // sequences, contact-frame mean 0.91 mm with two rounds, 0.94 with four.)
         for _ in 0..2 {
-            let full = self.gauss_newton_blocks(x0, true);
-            self.gains = Some(self.observability_gains(&corr, &full, lambda));
+            let others = self.gauss_newton_blocks(x0, BlockTerms::Others);
+            self.gains = Some(self.observability_gains(&corr, &others, lambda));
         }
         self
     }
 
-    /// The gains for the correspondences' curvature `corr` and the whole objective's
-    /// `full` (at the current gains).
+    /// The gains for the correspondences' curvature `corr` and the other terms' `others`
+    /// (at the current gains).
     fn observability_gains(
         &self,
         corr: &HessianBlocks,
-        full: &HessianBlocks,
+        others: &HessianBlocks,
         lambda: f64,
     ) -> Gains {
         let (s, fl) = (self.model.num_betas(), self.frame_len());
@@ -489,21 +500,19 @@ impl<'a> Objective<'a> {
         // explain them too (the marginal information): a parameter whose effect another
         // can mimic — the root's rotation and a finger's, seen through a few fingertip
         // points — is not released by them.
-        let marginal_of = |c: &[f64], h: &[f64], n: usize| -> Vec<f64> {
-            let d: Vec<f64> = (0..n)
-                .map(|k| (h[k * n + k] - c[k * n + k]).max(0.0))
-                .collect();
+        let marginal_of = |c: &[f64], o: &[f64], n: usize| -> Vec<f64> {
+            let d: Vec<f64> = (0..n).map(|k| o[k * n + k].max(0.0)).collect();
             marginal_information(c, &d, n)
         };
-        let shape_c = marginal_of(&corr.shape, &full.shape, s);
+        let shape_c = marginal_of(&corr.shape, &others.shape, s);
         for (g, c) in gains.prior[..s].iter_mut().zip(&shape_c) {
             *g = gain(*c, sc.shape);
         }
         let info: Vec<Vec<f64>> = corr
             .frames
             .iter()
-            .zip(&full.frames)
-            .map(|(c, h)| marginal_of(c, h, fl))
+            .zip(&others.frames)
+            .map(|(c, o)| marginal_of(c, o, fl))
             .collect();
         for (t, here) in info.iter().enumerate() {
             let o = s + t * fl;
@@ -638,12 +647,11 @@ impl<'a> Objective<'a> {
     /// The Gauss-Newton blocks of the Hessian at `x` (data terms through the closed-form
     /// vertex and joint Jacobians, priors exactly), for block-Jacobi preconditioning.
     pub(crate) fn hessian_blocks(&self, x: &[f64]) -> HessianBlocks {
-        self.gauss_newton_blocks(x, true)
+        self.gauss_newton_blocks(x, BlockTerms::All)
     }
 
-    /// [`Objective::hessian_blocks`], or with `all_terms` false those of the
-    /// correspondence term alone (what the field observes).
-    fn gauss_newton_blocks(&self, x: &[f64], all_terms: bool) -> HessianBlocks {
+    /// [`Objective::hessian_blocks`] of the chosen terms.
+    fn gauss_newton_blocks(&self, x: &[f64], terms: BlockTerms) -> HessianBlocks {
         let (nt, s, fl, np) = (
             self.frames(),
             self.model.num_betas(),
@@ -678,10 +686,13 @@ impl<'a> Objective<'a> {
                 let corrs = &self.correspondences[t];
                 // The observability needs every point: a finger seen by two of them may
                 // fall between the preconditioner's strided samples.
-                let stride = if all_terms {
-                    corrs.len().div_ceil(PRECONDITIONER_POINTS).max(1)
-                } else {
-                    1
+                let (stride, sampled) = match terms {
+                    BlockTerms::All => (
+                        corrs.len().div_ceil(PRECONDITIONER_POINTS).max(1),
+                        corrs.len(),
+                    ),
+                    BlockTerms::Correspondences => (1, corrs.len()),
+                    BlockTerms::Others => (1, 0),
                 };
                 let used = corrs.len().div_ceil(stride);
                 let g = 2.0 * sc.corr * corrs.len() as f64 / used.max(1) as f64;
@@ -690,7 +701,21 @@ impl<'a> Objective<'a> {
                     vec![None; self.model.num_vertices()];
                 // Columns ∂h/∂[orient | transl | pose | β] of one point.
                 let mut cols = vec![DVec3::ZERO; fl + s];
-                for pairs in self.stencils[t].iter().step_by(stride) {
+                // Every point's three rows of ∂h/∂[orient | transl | pose | β], for one
+                // AᵀA product (faer's kernels, sequential so the sums do not depend on
+                // the thread count).
+                let n_rows = 3 * self.stencils[t]
+                    .iter()
+                    .take(sampled)
+                    .step_by(stride)
+                    .count();
+                let mut a = faer::Mat::<f64>::zeros(n_rows, fl + s);
+                for (i, pairs) in self.stencils[t]
+                    .iter()
+                    .take(sampled)
+                    .step_by(stride)
+                    .enumerate()
+                {
                     cols.iter_mut().for_each(|col| *col = DVec3::ZERO);
                     cols[3..6].copy_from_slice(&[DVec3::X, DVec3::Y, DVec3::Z]);
                     for &(v, b) in pairs {
@@ -706,10 +731,34 @@ impl<'a> Objective<'a> {
                             cols[fl + k] += *col * b;
                         }
                     }
-                    add_outer(&mut frame, fl, &cols, g);
-                    add_outer(&mut shape, s, &cols[fl..], g);
+                    for (k, col) in cols.iter().enumerate() {
+                        a[(3 * i, k)] = col.x;
+                        a[(3 * i + 1, k)] = col.y;
+                        a[(3 * i + 2, k)] = col.z;
+                    }
                 }
-                if !all_terms {
+                if n_rows > 0 {
+                    let mut ata = faer::Mat::<f64>::zeros(fl + s, fl + s);
+                    faer::linalg::matmul::matmul(
+                        ata.as_mut(),
+                        faer::Accum::Replace,
+                        a.transpose(),
+                        a.as_ref(),
+                        g,
+                        faer::Par::Seq,
+                    );
+                    for p in 0..fl {
+                        for q in p..fl {
+                            frame[p * fl + q] += ata[(p, q)];
+                        }
+                    }
+                    for p in 0..s {
+                        for q in p..s {
+                            shape[p * s + q] += ata[(fl + p, fl + q)];
+                        }
+                    }
+                }
+                if terms == BlockTerms::Correspondences {
                     return (frame, shape);
                 }
                 let o = s + t * fl;
@@ -746,7 +795,7 @@ impl<'a> Objective<'a> {
             })
             .collect();
         let mut shape = vec![0.0; s * s];
-        if all_terms {
+        if terms != BlockTerms::Correspondences {
             for k in 0..s {
                 shape[k * s + k] = 2.0 * sc.shape * self.prior_gain(k);
             }

@@ -629,14 +629,41 @@ fn outputs_that_are_not_regular_files_are_never_replaced() {
     std::fs::write(Path::new(&dir).join("keep.txt"), b"mine").unwrap();
     refuses(perturb(&dir), "is a directory");
     for cmd in [
-        vec!["refine", "--object", &cube, "--seq", &f.p("gt.npz"), "--out", &dir],
-        vec!["export", "--object", &cube, "--seq", &f.p("gt.npz"), "--out", &dir],
-        vec!["field", "--object", &cube, "--seq", &f.p("gt.npz"), "--out", &dir],
+        vec![
+            "refine",
+            "--object",
+            &cube,
+            "--seq",
+            &f.p("gt.npz"),
+            "--out",
+            &dir,
+        ],
+        vec![
+            "export",
+            "--object",
+            &cube,
+            "--seq",
+            &f.p("gt.npz"),
+            "--out",
+            &dir,
+        ],
+        vec![
+            "field",
+            "--object",
+            &cube,
+            "--seq",
+            &f.p("gt.npz"),
+            "--out",
+            &dir,
+        ],
     ] {
         refuses(toch(&cmd), "is a directory");
     }
     assert!(Path::new(&dir).is_dir());
-    assert_eq!(std::fs::read(Path::new(&dir).join("keep.txt")).unwrap(), b"mine");
+    assert_eq!(
+        std::fs::read(Path::new(&dir).join("keep.txt")).unwrap(),
+        b"mine"
+    );
     // A missing folder, named before the work.
     refuses(perturb(&f.p("missing/x.npz")), "does not exist");
     refuses(
@@ -658,11 +685,21 @@ fn outputs_that_are_not_regular_files_are_never_replaced() {
         let _listener = std::os::unix::net::UnixListener::bind(&sock).unwrap();
         refuses(perturb(&sock), "socket");
         use std::os::unix::fs::FileTypeExt;
-        assert!(std::fs::symlink_metadata(&sock).unwrap().file_type().is_socket());
+        assert!(
+            std::fs::symlink_metadata(&sock)
+                .unwrap()
+                .file_type()
+                .is_socket()
+        );
         // A character device is written in place and stays one.
         let o = perturb("/dev/null");
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        assert!(std::fs::metadata("/dev/null").unwrap().file_type().is_char_device());
+        assert!(
+            std::fs::metadata("/dev/null")
+                .unwrap()
+                .file_type()
+                .is_char_device()
+        );
     }
     // A killed run's temporary file (its process is gone) is removed by the next write.
     let out = f.p("noisy_out.npz");
