@@ -27,7 +27,7 @@ use crate::error::FitError;
 ///
 /// It also weights every other term by what the field observes
 /// ([`FitWeights::observability`], 1e5): on ground-truth fields from the official noise
-/// start, the contact frames' mean MPVPE goes from 2.4 to 0.8 mm (docs/BENCHMARKS.md).
+/// start, the contact frames' mean MPVPE goes from 2.4 to 0.9 mm (docs/BENCHMARKS.md).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FitWeights {
     /// Correspondence term (official 20).
@@ -61,12 +61,14 @@ pub struct FitWeights {
     /// the field sees away from the field: the data terms toward the noisy input, the
     /// priors toward the flat hand and the mean shape, the temporal terms toward a
     /// smoother motion than the true one. So each is scaled, per frame and parameter, by
-    /// `1 / (1 + λ·C/H)`: `H` is the term's own curvature there and `C` the
-    /// correspondences' Gauss–Newton curvature (from every correspondence, at the start).
-    /// For the input and pose terms the parameter is one of the frame's; for the pose
-    /// velocity the mean of its two frames; for the shape prior the shared β; for the
-    /// joint accelerations the frame's position, which `n` correspondences hold with
-    /// curvature `2n·corr/(3N)` (the least of the three frames the acceleration spans).
+    /// `1 / (1 + λ·C/H)`: `H` is the term's own curvature there and `C` the information
+    /// the correspondences carry about the parameter with the others free (the marginal
+    /// `1/[(C_b + D)⁻¹]_kk − D_kk` of the frame's Gauss–Newton block `C_b` over every
+    /// correspondence at the start, `D` the other terms' curvature; computed twice, the
+    /// second time with `D` at the first round's gains). For the input and pose terms
+    /// the parameter is one of the frame's; for the pose velocity the mean of its two
+    /// frames; for the shape prior the shared β; for the joint accelerations the frame's
+    /// translation (the least of the three frames the acceleration spans).
     /// A parameter the field does not see (`C = 0`) keeps every term at full weight; one
     /// that the correspondences hold λ times more strongly than a term does has that
     /// term halved. The scales are fixed when the objective is built, so the objective
@@ -463,7 +465,7 @@ impl<'a> Objective<'a> {
         // that several released parameters share (the palm's position, seen only through
         // a thumb tip) is no longer held. The second round judges with the released
         // terms, so such parameters keep their pull. (A third changes little: grasp
-        // sequences, contact-frame mean 0.91 mm with two rounds, 0.94 with four.)
+        // sequences, contact-frame mean 0.91 mm with two rounds, 0.94 with four, as first measured.)
         for _ in 0..2 {
             let others = self.gauss_newton_blocks(x0, BlockTerms::Others);
             self.gains = Some(self.observability_gains(&corr, &others, lambda));

@@ -10,7 +10,7 @@
 //! correspondences alone bring the median to 0.34 mm, which meets the ≤ 1 mm target;
 //! frames that see only a few fingers stay worse (the unobserved fingers are free).
 //! The default objective weights every other term by what the field observes
-//! (2026-12-18): mean 0.91 mm, median 0.48 mm, against 2.42 / 2.06 mm with fixed
+//! (2026-12-18): mean 0.90 mm, median 0.41 mm, against 2.42 / 2.06 mm with fixed
 //! weights, and better on the frames that see little as well.
 //! Figures of every variant: the ignored `objective_ablation`, `observability_sweep`,
 //! `random_starts_basin` and `penetration_term_sweep` (docs/BENCHMARKS.md).
@@ -189,9 +189,10 @@ fn worst(v: impl IntoIterator<Item = f64>) -> f64 {
 /// contact frames (≥ 30 correspondences) ≤ 1 mm mean MPVPE, worst ≤ 3 mm among those
 /// the field sees every finger of (≥ 3 correspondences each), no contact frame worse
 /// than the fixed weights' 6.1 mm; the frames with fewer correspondences no worse than
-/// with the fixed weights. Measured (2026-12-18): 0.80 mm mean, 0.28 mm median, worst
-/// 4.9 mm (an approach frame that sees the palm and thumb only) and 2.1 mm where every
-/// finger is seen; the fixed weights: 2.42 mm mean, 6.0 mm worst.
+/// with the fixed weights. Measured (2026-12-18): 0.90 mm mean, 0.41 mm median, worst
+/// 5.1 mm (an approach frame that sees the palm and thumb only) and 0.88 mm where every
+/// finger is seen; frames with < 30 correspondences 3.35 mm mean, 4.7 mm worst. The
+/// fixed weights: 2.42 mm mean, 6.1 mm worst; 5.87 and 8.8 mm.
 #[test]
 fn default_weights_reach_a_millimetre_where_the_field_sees_the_hand() {
     let frames = all_frames(&FitConfig::default(), BOTH);
@@ -430,7 +431,7 @@ fn objective_ablation() {
 /// out to 2 cm in, its fingers curling and opening again over the 90 frames. The
 /// ground-truth field from the official noise start, with the default objective.
 /// Measured (2026-12-18): every frame has ≥ 30 correspondences and sees every finger;
-/// MPVPE mean 0.68 mm, worst 1.28 mm (fixed weights: 1.60 and 3.34 mm). Turned a
+/// MPVPE mean 0.68 mm, worst 1.23 mm (fixed weights: 1.60 and 3.34 mm). Turned a
 /// quarter about z, the same sweep sees the fingertips only and both stay near 2 mm (2.01
 /// against 2.17 mean): what the field does not see, no weighting recovers.
 #[test]
