@@ -72,6 +72,11 @@ pub struct BuildArgs {
     /// Hand model: `builtin` or a MANO file (the other side is loaded alongside).
     #[arg(long, default_value = "builtin")]
     pub hand_model: String,
+    /// Rebuild an --out folder that holds a dataset made with other settings (its
+    /// shards, object points and manifest are removed first); without it such a folder
+    /// is refused, naming the settings that differ.
+    #[arg(long)]
+    pub overwrite: bool,
 }
 
 pub fn run(args: &Args) -> Result<()> {
@@ -130,6 +135,7 @@ fn build(args: &BuildArgs) -> Result<()> {
         input_hand: args.field_source.clone(),
         noisy_variants: args.variants,
         seed: args.seed,
+        overwrite: args.overwrite,
         split,
         source: format!(
             "{} (sequences from {})",
@@ -156,7 +162,13 @@ fn build(args: &BuildArgs) -> Result<()> {
         &config,
         prefit,
         &|| bar.inc(1),
-    )?;
+    )
+    .map_err(|e| match e {
+        toch_data::DataError::SettingsDiffer { .. } => {
+            anyhow::anyhow!("{e} (a new --out folder, or --overwrite)")
+        }
+        other => other.into(),
+    })?;
     bar.finish_and_clear();
     for (split, c) in &manifest.counts {
         println!(

@@ -85,6 +85,10 @@ pub struct BuildConfig {
     pub split: SplitSpec,
     /// Provenance recorded in the manifest.
     pub source: String,
+    /// Rebuild an output folder that holds a dataset made with other settings (its
+    /// shards, object points, manifest and settings record are removed first). Without
+    /// it such a folder is refused ([`build_dataset_with`]).
+    pub overwrite: bool,
 }
 
 impl Default for BuildConfig {
@@ -100,8 +104,106 @@ impl Default for BuildConfig {
             field: FieldConfig::default(),
             split: SplitSpec::default(),
             source: "sequences".into(),
+            overwrite: false,
         }
     }
+}
+
+/// The file in a dataset folder that records the settings its shards were made with,
+/// written before the first shard, so that a resumed build can check them.
+pub const SETTINGS_FILE: &str = "build-settings.json";
+
+/// The settings that shape every shard: what a resumed build must share with the
+/// folder's (the names are the manifest's fields).
+fn shard_settings(
+    config: &BuildConfig,
+    right: &HandModel,
+    left: &HandModel,
+) -> Result<serde_json::Value> {
+    Ok(serde_json::json!({
+        "hand_models": [right.name(), left.name()],
+        "num_points": config.num_points,
+        "window": config.window,
+        "stride": config.stride,
+        "cutoff_m": config.field.cutoff_m,
+        "noisy_variants": config.noisy_variants,
+        "noise": serde_json::to_value(&config.noise).map_err(|e| DataError::Invalid(e.to_string()))?,
+        "input_hand": config.input_hand,
+        "seed": config.seed,
+    }))
+}
+
+/// What the folder `out` says its shards were made with: its settings record, or (for a
+/// folder from before the record) the same fields of its manifest; `None` for a folder
+/// with neither.
+fn recorded_settings(out: &Path, keys: &serde_json::Value) -> Result<Option<serde_json::Value>> {
+    for name in [SETTINGS_FILE, "manifest.json"] {
+        let path = out.join(name);
+        let text = match std::fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+            Err(e) => return Err(DataError::file(&path, e)),
+        };
+        let all: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| DataError::file(&path, format!("not a settings record ({e})")))?;
+        let picked: serde_json::Map<String, serde_json::Value> = keys
+            .as_object()
+            .into_iter()
+            .flatten()
+            .filter_map(|(k, _)| all.get(k).map(|v| (k.clone(), v.clone())))
+            .collect();
+        return Ok(Some(serde_json::Value::Object(picked)));
+    }
+    Ok(None)
+}
+
+/// Refuses to add shards to a folder whose shards were made with other settings, naming
+/// each setting that differs; with [`BuildConfig::overwrite`], clears the folder's
+/// dataset instead. Then records this build's settings.
+fn check_folder_settings(out: &Path, settings: &serde_json::Value, overwrite: bool) -> Result<()> {
+    if let Some(old) = recorded_settings(out, settings)? {
+        let differ: Vec<String> = settings
+            .as_object()
+            .into_iter()
+            .flatten()
+            .filter(|(k, v)| old.get(k.as_str()) != Some(v))
+            .map(|(k, v)| {
+                let was = old
+                    .get(k.as_str())
+                    .map_or("nothing".to_string(), |o| o.to_string());
+                format!("`{k}` {was} there, {v} now")
+            })
+            .collect();
+        if !differ.is_empty() {
+            if !overwrite {
+                return Err(DataError::SettingsDiffer {
+                    folder: out.display().to_string(),
+                    differences: differ.join("; "),
+                });
+            }
+            for dir in ["shards", "objects"] {
+                match std::fs::remove_dir_all(out.join(dir)) {
+                    Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                        return Err(DataError::file(&out.join(dir), e));
+                    }
+                    _ => {}
+                }
+            }
+            for file in [SETTINGS_FILE, "manifest.json"] {
+                match std::fs::remove_file(out.join(file)) {
+                    Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                        return Err(DataError::file(&out.join(file), e));
+                    }
+                    _ => {}
+                }
+            }
+        }
+    }
+    std::fs::create_dir_all(out).map_err(|e| DataError::file(out, e))?;
+    let text =
+        serde_json::to_string_pretty(settings).map_err(|e| DataError::Invalid(e.to_string()))?;
+    toch_formats::write_atomic(&out.join(SETTINGS_FILE), text.as_bytes())?;
+    Ok(())
 }
 
 /// An object mesh for the builder.
@@ -212,6 +314,7 @@ pub fn build_dataset_with(
     sequences
         .par_iter()
         .try_for_each(|p| Sequence::read(p).map(drop))?;
+    check_folder_settings(out, &shard_settings(config, right, left)?, config.overwrite)?;
     for split in ["train", "val", "test"] {
         std::fs::create_dir_all(out.join("shards").join(split))
             .map_err(|e| DataError::file(out, e))?;

@@ -14,6 +14,16 @@ pub enum DataError {
     /// Inputs that do not fit together or values out of range.
     #[error("{0}")]
     Invalid(String),
+    /// A dataset folder holds shards made with other settings (the message names each).
+    #[error(
+        "{folder}: holds a dataset made with other settings ({differences}); build into a new folder, or overwrite this one"
+    )]
+    SettingsDiffer {
+        /// The folder.
+        folder: String,
+        /// Each setting that differs, with both values.
+        differences: String,
+    },
     /// From the hand model.
     #[error(transparent)]
     Mano(#[from] toch_mano::ManoError),

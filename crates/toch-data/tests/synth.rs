@@ -172,6 +172,46 @@ fn shards_hold_the_fields_and_a_rebuild_resumes() {
             .unwrap(),
         stamp
     );
+    // Other settings into the same folder are refused, naming each one, and nothing is
+    // touched; so is a folder whose build was interrupted before its manifest.
+    let other = BuildConfig {
+        seed: 7,
+        window: 20,
+        ..config.clone()
+    };
+    for without_manifest in [false, true] {
+        if without_manifest {
+            std::fs::remove_file(out.join("manifest.json")).unwrap();
+        }
+        let e = build_dataset(&files, &objects, &right, &left, &out, &other, &|| {})
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("`seed` 0 there, 7 now") && e.contains("`window` 30 there, 20 now"),
+            "{e}"
+        );
+        assert!(!e.contains("noise"), "{e}");
+        let after = std::fs::metadata(out.join(&entry.file))
+            .unwrap()
+            .modified()
+            .unwrap();
+        assert_eq!(after, stamp);
+    }
+    // With `overwrite` the folder is rebuilt with the new settings.
+    let over = BuildConfig {
+        overwrite: true,
+        ..other.clone()
+    };
+    let m7 = build_dataset(&files, &objects, &right, &left, &out, &over, &|| {}).unwrap();
+    assert_eq!((m7.seed, m7.window), (7, 20));
+    assert_eq!(Manifest::read(&out).unwrap(), m7);
+    let rebuilt = FieldShard::read(out.join(&m7.shards[0].file)).unwrap();
+    assert_eq!(rebuilt.window, 20);
+    // And the same settings again resume it.
+    assert_eq!(
+        build_dataset(&files, &objects, &right, &left, &out, &other, &|| {}).unwrap(),
+        m7
+    );
 
     // A prefit that maps every perturbed sequence back to the clean one makes every noisy
     // variant the clean field: the noisy fields are computed from the prefit's hand.

@@ -113,6 +113,31 @@ fn synth_perturb_build_refine_eval_export() {
     let m = Manifest::read(d("ds")).unwrap();
     assert_eq!(m.shards.len(), 4);
     assert_eq!(m.num_points, 500);
+    // The same folder with another seed: refused, naming it and the way out.
+    let o = toch(&[
+        "dataset",
+        "build",
+        "--sequences",
+        &d("seq"),
+        "--objects",
+        &can,
+        "--out",
+        &d("ds"),
+        "--points",
+        "500",
+        "--variants",
+        "2",
+        "--test",
+        "none",
+        "--seed",
+        "5",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("`seed` 0 there, 5 now") && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(Manifest::read(d("ds")).unwrap(), m);
 
     toch_ok(&[
         "refine",
