@@ -145,8 +145,8 @@ fn denoiser_words(options: &RefineOptions, source: FieldSource, transfer: bool) 
     }
 }
 
-/// What refine (or transfer) did, as the JSON that `--json` prints and the output's
-/// provenance member records.
+/// What refine (or transfer) did, as the output's provenance member records it (and
+/// `--json` prints it, with the stage times added).
 fn report_json(
     r: &Refined,
     options: &RefineOptions,
@@ -158,7 +158,6 @@ fn report_json(
     let field_source = options.resolved_field_source(ck);
     serde_json::json!({
         "command": if transfer { "transfer" } else { "refine" },
-        "times_s": r.times,
         "denoiser": if transfer { "transfer" } else { options.denoiser.name() },
         "field_source": match field_source {
             FieldSource::Input => "input",
@@ -195,8 +194,11 @@ fn finish(
     out: &Path,
     json: bool,
 ) -> Result<()> {
-    let rep = report_json(r, options, ck, transfer);
+    let mut rep = report_json(r, options, ck, transfer);
+    // The file records how it was made, not how long that took: the same input gives
+    // the same bytes.
     crate::common::write_sequence(&r.sequence, out, &rep)?;
+    rep["times_s"] = serde_json::json!(r.times);
     crate::common::log(|| format!("fit stage 1: {:?}", r.fit.stage1));
     crate::common::log(|| format!("fit stage 2: {:?}", r.fit.stage2));
     let frames = r.sequence.len();
