@@ -202,20 +202,17 @@ impl Overrides {
         }
         consensus.validate()?;
         if let Some(d) = &self.denoiser {
-            o.denoiser = match d.as_str() {
-                "network" => Denoiser::Network,
-                "consensus" => Denoiser::Consensus(consensus),
-                "none" => Denoiser::None,
-                other => bail!("--denoiser must be network, consensus or none, not `{other}`"),
+            let Some(denoiser) = Denoiser::parse(d, consensus) else {
+                bail!("--denoiser must be network, consensus or none, not `{d}`");
             };
+            o.denoiser = denoiser;
             flags += &format!(" --denoiser {d}");
         }
         if let Some(f) = &self.field_source {
-            o.field_source = match f.as_str() {
-                "input" => Some(FieldSource::Input),
-                "temporal-fit" => Some(FieldSource::TemporalFit),
-                other => bail!("--field-source must be input or temporal-fit, not `{other}`"),
+            let Some(source) = FieldSource::parse(f) else {
+                bail!("--field-source must be input or temporal-fit, not `{f}`");
             };
+            o.field_source = Some(source);
             flags += &format!(" --field-source {f}");
         }
         Ok((o, flags))

@@ -159,10 +159,7 @@ fn report_json(
     serde_json::json!({
         "command": if transfer { "transfer" } else { "refine" },
         "denoiser": if transfer { "transfer" } else { options.denoiser.name() },
-        "field_source": match field_source {
-            FieldSource::Input => "input",
-            FieldSource::TemporalFit => "temporal-fit",
-        },
+        "field_source": field_source.name(),
         "checkpoint_input_hand": ck.meta.input_hand,
         "points": options.num_points,
         "snap_mm": options.snap_m.map(|m| m as f64 * 1000.0),
@@ -283,18 +280,16 @@ pub fn run(args: &Args) -> Result<()> {
     let ck = toch::load_checkpoint(args.checkpoint.as_deref(), &device)?;
     let mut options = RefineOptions {
         num_points: args.points,
-        denoiser: match args.denoiser.as_str() {
-            "consensus" => Denoiser::Consensus(ConsensusConfig {
+        // clap has checked the names against the same lists.
+        denoiser: Denoiser::parse(
+            &args.denoiser,
+            ConsensusConfig {
                 radius: args.consensus_radius,
                 min_share: args.consensus_share,
-            }),
-            "none" => Denoiser::None,
-            _ => Denoiser::Network,
-        },
-        field_source: args.field_source.as_deref().map(|f| match f {
-            "temporal-fit" => FieldSource::TemporalFit,
-            _ => FieldSource::Input,
-        }),
+            },
+        )
+        .unwrap_or(Denoiser::Network),
+        field_source: args.field_source.as_deref().and_then(FieldSource::parse),
         snap_m: args.snap_mm.map(|m| m * 1e-3),
         ..RefineOptions::default()
     };

@@ -104,6 +104,16 @@ impl Denoiser {
             Denoiser::None => "none",
         }
     }
+
+    /// The denoiser called `name` ([`Denoiser::name`]), the consensus one with `consensus`.
+    pub fn parse(name: &str, consensus: ConsensusConfig) -> Option<Denoiser> {
+        match name {
+            "network" => Some(Denoiser::Network),
+            "consensus" => Some(Denoiser::Consensus(consensus)),
+            "none" => Some(Denoiser::None),
+            _ => None,
+        }
+    }
 }
 
 /// Which hand the fields are computed from.
@@ -114,6 +124,23 @@ pub enum FieldSource {
     /// The temporal fit of the input: the same fitter with no correspondences, so the
     /// fields start from a hand whose frame-to-frame noise is already smoothed out.
     TemporalFit,
+}
+
+impl FieldSource {
+    /// Its name on the command line, in reports and in a checkpoint's `input_hand`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            FieldSource::Input => "input",
+            FieldSource::TemporalFit => "temporal-fit",
+        }
+    }
+
+    /// The field source called `name` ([`FieldSource::name`]).
+    pub fn parse(name: &str) -> Option<FieldSource> {
+        [FieldSource::Input, FieldSource::TemporalFit]
+            .into_iter()
+            .find(|f| f.name() == name)
+    }
 }
 
 /// The contact threshold on σ(logit) that corresponds to a calibrated probability of 0.5
@@ -131,7 +158,9 @@ impl RefineOptions {
     pub fn resolved_field_source(&self, checkpoint: &Checkpoint) -> FieldSource {
         match (self.field_source, self.denoiser) {
             (Some(f), _) => f,
-            (None, Denoiser::Network) if checkpoint.meta.input_hand == "temporal-fit" => {
+            (None, Denoiser::Network)
+                if checkpoint.meta.input_hand == FieldSource::TemporalFit.name() =>
+            {
                 FieldSource::TemporalFit
             }
             (None, _) => FieldSource::Input,
