@@ -7,6 +7,16 @@ use std::path::Path;
 
 use toch_formats::{AllowList, Npz};
 
+/// The decompressed bytes an archive may yield in a harness: far below libFuzzer's
+/// `-malloc_limit_mb=512`, so an archive that inflates beyond it must be refused by the
+/// cap, not by the fuzzer's allocator (the readers' cap is the same code with a larger
+/// limit).
+const MAX_NPZ_BYTES: u64 = 128 << 20;
+
+fn archive(data: &[u8]) -> Option<Npz> {
+    Npz::from_bytes_with(data, None, MAX_NPZ_BYTES).ok()
+}
+
 /// The pickle VM with the numpy allow-list, then the numpy-array decoder on its result.
 pub fn pickle(data: &[u8]) {
     if let Ok(v) = toch_formats::read_pickle(data, &AllowList::numpy()) {
@@ -28,7 +38,7 @@ pub fn npy(data: &[u8]) {
 
 /// A zip of `.npy` arrays and the conversion of each.
 pub fn npz(data: &[u8]) {
-    if let Ok(z) = Npz::from_bytes(data) {
+    if let Some(z) = archive(data) {
         for name in z.names() {
             if let Some(a) = z.get(name) {
                 let _ = a.to_f64();
@@ -70,7 +80,7 @@ pub fn obj(data: &[u8]) {
 
 /// The sequence, field and dataset-shard loaders (all `.npz`).
 pub fn sequence(data: &[u8]) {
-    if let Ok(z) = Npz::from_bytes(data) {
+    if let Some(z) = archive(data) {
         if let Ok(s) = toch_field::Sequence::from_npz(&z, "fuzz.npz") {
             let _ = s.validate(None);
         }
@@ -87,14 +97,14 @@ pub fn sequence(data: &[u8]) {
 pub fn mano(data: &[u8]) {
     let opts = toch_mano::LoadOptions::default();
     let _ = toch_mano::HandModel::from_pickle_bytes(data, "fuzz.pkl", None, opts);
-    if let Ok(z) = Npz::from_bytes(data) {
+    if let Some(z) = archive(data) {
         let _ = toch_mano::HandModel::from_npz(&z, "fuzz.npz", None, opts);
     }
 }
 
 /// A GRAB sequence archive (npz with pickled dictionaries inside).
 pub fn grab(data: &[u8]) {
-    if let Ok(z) = Npz::from_bytes(data) {
+    if let Some(z) = archive(data) {
         let _ = toch_data::grab::grab_sequence_from_npz(&z, "fuzz.npz");
     }
 }

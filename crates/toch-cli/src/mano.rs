@@ -39,7 +39,10 @@ pub fn run(args: &Args) -> Result<()> {
     } else {
         PoseMean::Flat
     };
-    let npz = Npz::read(&args.params)?;
+    let npz = Npz::read_members(
+        &args.params,
+        &["global_orient", "hand_pose", "betas", "transl"],
+    )?;
     let p = args.params.display();
     let widths = [
         ("global_orient", 3),

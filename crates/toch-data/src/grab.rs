@@ -196,9 +196,24 @@ fn vec3s(a: &Array, frames: usize, what: &str, name: &str) -> Result<Vec<DVec3>>
         .collect())
 }
 
-/// Reads one GRAB sequence file.
+/// The members of a GRAB sequence file that [`grab_sequence_from_npz`] uses; the others
+/// (the body, the table) are not read.
+pub const GRAB_MEMBERS: &[&str] = &[
+    "framerate",
+    "n_frames",
+    "sbj_id",
+    "gender",
+    "obj_name",
+    "motion_intent",
+    "rhand",
+    "lhand",
+    "object",
+    "contact",
+];
+
+/// Reads one GRAB sequence file (its [`GRAB_MEMBERS`] only).
 pub fn read_grab_sequence(path: &Path) -> Result<GrabSequence> {
-    let z = Npz::read(path).map_err(|e| DataError::file(path, e))?;
+    let z = Npz::read_members(path, GRAB_MEMBERS).map_err(|e| DataError::file(path, e))?;
     grab_sequence_from_npz(&z, &path.display().to_string())
 }
 

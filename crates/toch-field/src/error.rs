@@ -33,10 +33,19 @@ pub enum FieldError {
 /// Shorthand for results of this crate.
 pub type Result<T, E = FieldError> = std::result::Result<T, E>;
 
-/// Reads an `.npz`, naming the file in errors. Returns the archive and the name.
-pub(crate) fn read_npz(path: &std::path::Path) -> Result<(toch_formats::Npz, String)> {
+/// Reads an `.npz`, naming the file in errors. Returns the archive and the name. With
+/// `members`, only those are read (the layout's own; anything else in the file is left
+/// unread, so it costs no memory).
+pub(crate) fn read_npz(
+    path: &std::path::Path,
+    members: Option<&[&str]>,
+) -> Result<(toch_formats::Npz, String)> {
     let name = path.display().to_string();
-    let z = toch_formats::Npz::read(path).map_err(|e| FieldError::Format {
+    let z = match members {
+        Some(m) => toch_formats::Npz::read_members(path, m),
+        None => toch_formats::Npz::read(path),
+    }
+    .map_err(|e| FieldError::Format {
         path: name.clone(),
         source: e,
     })?;

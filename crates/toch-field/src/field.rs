@@ -177,9 +177,23 @@ impl TochField {
         write_npz(&self.to_npz()?, path.as_ref())
     }
 
-    /// Reads a field file.
+    /// The members of a field file (docs/FORMATS.md); any other member is not read.
+    pub const MEMBERS: &'static [&'static str] = &[
+        "points",
+        "normals",
+        "c",
+        "d",
+        "y",
+        "cutoff",
+        "canonical_scale",
+        "canonical_centre",
+        "model",
+        "mirrored",
+    ];
+
+    /// Reads a field file (its [`TochField::MEMBERS`] only).
     pub fn read(path: impl AsRef<Path>) -> Result<TochField> {
-        let (z, name) = read_npz(path.as_ref())?;
+        let (z, name) = read_npz(path.as_ref(), Some(Self::MEMBERS))?;
         TochField::from_npz(&z, &name)
     }
 

@@ -184,9 +184,26 @@ impl Sequence {
             .collect())
     }
 
-    /// Reads a sequence file.
+    /// The members of a sequence file that [`Sequence::from_npz`] reads (docs/FORMATS.md);
+    /// any other member of the file, such as `toch_provenance`, is not read.
+    pub const MEMBERS: &'static [&'static str] = &[
+        "hand_global_orient",
+        "hand_pose",
+        "hand_transl",
+        "hand_betas",
+        "is_left",
+        "obj_global_orient",
+        "obj_transl",
+        "fps",
+        "hand_verts",
+        "hand_joints",
+        "contact",
+        "object_name",
+    ];
+
+    /// Reads a sequence file (its [`Sequence::MEMBERS`] only).
     pub fn read(path: impl AsRef<Path>) -> Result<Sequence> {
-        let (npz, name) = read_npz(path.as_ref())?;
+        let (npz, name) = read_npz(path.as_ref(), Some(Self::MEMBERS))?;
         Self::from_npz(&npz, &name)
     }
 

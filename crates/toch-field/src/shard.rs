@@ -203,7 +203,7 @@ impl FieldShard {
 
     /// Reads and validates a shard.
     pub fn read(path: impl AsRef<Path>) -> Result<FieldShard> {
-        let (z, name) = read_npz(path.as_ref())?;
+        let (z, name) = read_npz(path.as_ref(), None)?;
         FieldShard::from_npz(&z, &name)
     }
 
@@ -313,7 +313,7 @@ impl ObjectPoints {
 
     /// Reads and validates a point set.
     pub fn read(path: impl AsRef<Path>) -> Result<ObjectPoints> {
-        let (z, name) = read_npz(path.as_ref())?;
+        let (z, name) = read_npz(path.as_ref(), None)?;
         let invalid = |m: String| FieldError::Invalid {
             path: name.clone(),
             message: m,

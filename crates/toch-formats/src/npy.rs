@@ -1,6 +1,8 @@
 //! `.npy` arrays: reading (any numeric dtype, either byte order, C or Fortran order,
 //! unicode and bytes strings, object arrays as raw pickles) and writing (little-endian, C).
 
+use std::io::Read;
+
 use crate::error::{FormatError, Result};
 
 /// Element type of an array. Numeric data is held little-endian after reading.
@@ -319,18 +321,28 @@ impl Array {
 
 /// Parses a `.npy` byte stream.
 pub fn read_npy(bytes: &[u8]) -> Result<Array> {
-    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+    read_npy_from(&mut &bytes[..], bytes.len() as u64)
+}
+
+/// Parses a `.npy` stream of at most `max_bytes` bytes from a reader, allocating only
+/// the final buffer: the header is read first, so the data goes straight into an array
+/// of exactly the declared size (nothing is held twice), and a header declaring more than
+/// `max_bytes` is refused before anything is allocated. Bytes after the data are not read.
+pub fn read_npy_from(reader: &mut impl Read, max_bytes: u64) -> Result<Array> {
+    let truncated = |what: &str| FormatError::malformed(format!("truncated .npy {what}"));
+    let mut lead = [0u8; 10];
+    if max_bytes < 10 || reader.read_exact(&mut lead).is_err() || &lead[..6] != b"\x93NUMPY" {
         return Err(FormatError::malformed("not an .npy stream (bad magic)"));
     }
-    let major = bytes[6];
-    let (header_len, start) = match major {
-        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10usize),
+    let (header_len, start) = match lead[6] {
+        1 => (u16::from_le_bytes([lead[8], lead[9]]) as u64, 10u64),
         2 | 3 => {
-            if bytes.len() < 12 {
-                return Err(FormatError::malformed("truncated .npy header"));
-            }
+            let mut more = [0u8; 2];
+            reader
+                .read_exact(&mut more)
+                .map_err(|_| truncated("header"))?;
             (
-                u32::from_le_bytes(bytes[8..12].try_into().unwrap()) as usize,
+                u32::from_le_bytes([lead[8], lead[9], more[0], more[1]]) as u64,
                 12,
             )
         }
@@ -340,21 +352,25 @@ pub fn read_npy(bytes: &[u8]) -> Result<Array> {
             )));
         }
     };
-    let end = start
-        .checked_add(header_len)
-        .filter(|e| *e <= bytes.len())
-        .ok_or_else(|| FormatError::malformed("truncated .npy header"))?;
-    let header = std::str::from_utf8(&bytes[start..end])
+    if start + header_len > max_bytes {
+        return Err(truncated("header"));
+    }
+    let mut header = vec![0u8; header_len as usize];
+    reader
+        .read_exact(&mut header)
+        .map_err(|_| truncated("header"))?;
+    let header = std::str::from_utf8(&header)
         .map_err(|_| FormatError::malformed(".npy header is not text"))?;
     let (descr, fortran, shape) = parse_header(header)?;
     let (dtype, big) = DType::parse(&descr)?;
-    let payload = &bytes[end..];
+    let available = max_bytes - start - header_len;
     if dtype == DType::Object {
-        return Ok(Array {
-            dtype,
-            shape,
-            data: payload.to_vec(),
-        });
+        let mut data = Vec::new();
+        reader
+            .take(available)
+            .read_to_end(&mut data)
+            .map_err(|e| FormatError::malformed(format!(".npy object data: {e}")))?;
+        return Ok(Array { dtype, shape, data });
     }
     let n = shape
         .iter()
@@ -371,13 +387,24 @@ pub fn read_npy(bytes: &[u8]) -> Result<Array> {
     let need = n
         .checked_mul(size)
         .ok_or_else(|| FormatError::malformed(format!("shape {shape:?} overflows")))?;
-    if payload.len() < need {
-        return Err(FormatError::malformed(format!(
-            "truncated .npy data: shape {shape:?} of {descr} needs {need} bytes, {} present",
-            payload.len()
-        )));
+    let short = |present: u64| {
+        FormatError::malformed(format!(
+            "truncated .npy data: shape {shape:?} of {descr} needs {need} bytes, {present} present"
+        ))
+    };
+    if need as u64 > available {
+        return Err(short(available));
     }
-    let mut data = payload[..need].to_vec();
+    let mut data = vec![0u8; need];
+    let mut filled = 0;
+    while filled < need {
+        match reader.read(&mut data[filled..]) {
+            Ok(0) => return Err(short(filled as u64)),
+            Ok(k) => filled += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(FormatError::malformed(format!(".npy data: {e}"))),
+        }
+    }
     let swap_unit = match dtype {
         DType::Unicode(_) => 4,
         DType::Bytes(_) | DType::Bool => 1,

@@ -712,3 +712,125 @@ fn outputs_that_are_not_regular_files_are_never_replaced() {
         assert!(!Path::new(&stale).exists());
     }
 }
+
+/// `src` with one more member, `unused`: `bytes` zeros (an `.npy` of u8), deflated fast.
+/// Written by streaming, so the test itself never holds the member.
+fn with_unused_member(src: &str, dst: &str, bytes: usize) {
+    use std::io::Write;
+    let z = Npz::read(src).unwrap();
+    let mut zip = zip::ZipWriter::new(std::fs::File::create(dst).unwrap());
+    let opts = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Deflated)
+        .compression_level(Some(1));
+    for name in z.names() {
+        zip.start_file(format!("{name}.npy"), opts).unwrap();
+        zip.write_all(&toch_formats::write_npy(z.get(name).unwrap()))
+            .unwrap();
+    }
+    zip.start_file("unused.npy", opts).unwrap();
+    // Format 1.0: magic, version, header length, the header padded to 64 bytes.
+    let dict = format!("{{'descr': '|u1', 'fortran_order': False, 'shape': ({bytes},), }}");
+    let header = format!("{dict:<width$}\n", width = 127 - 10);
+    let mut lead = b"\x93NUMPY\x01\x00".to_vec();
+    lead.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    lead.extend_from_slice(header.as_bytes());
+    zip.write_all(&lead).unwrap();
+    let chunk = vec![0u8; 1 << 20];
+    for _ in 0..bytes >> 20 {
+        zip.write_all(&chunk).unwrap();
+    }
+    zip.finish().unwrap();
+}
+
+/// Runs `toch-cli` with its address space capped at `limit_mib` (so an allocation of the
+/// unused member's size cannot succeed) and with `env` set.
+fn toch_capped(limit_mib: usize, env: &[(&str, &str)], args: &[&str]) -> std::process::Output {
+    let mut c = std::process::Command::new("sh");
+    c.arg("-c")
+        .arg(format!(
+            "ulimit -v {} && exec \"$0\" \"$@\"",
+            limit_mib << 10
+        ))
+        .arg(env!("CARGO_BIN_EXE_toch-cli"))
+        .args(args);
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    c.output().unwrap()
+}
+
+#[test]
+fn unused_archive_members_cost_no_memory_and_the_total_is_capped() {
+    let f = setup();
+    let cube = fixture("077_rubiks_cube.ply").display().to_string();
+    // 1.5 GiB of zeros in a ~1.5 MB file, beside a valid sequence.
+    with_unused_member(&f.p("gt.npz"), &f.p("bomb.npz"), 1536 << 20);
+    assert!(std::fs::metadata(f.p("bomb.npz")).unwrap().len() < 16 << 20);
+    assert!(Sequence::read(f.p("bomb.npz")).is_ok());
+    // Under a 768 MiB address space the commands pass: they read what they use and
+    // nothing else.
+    let runs: [&[&str]; 3] = [
+        &[
+            "field",
+            "--object",
+            &cube,
+            "--seq",
+            &f.p("bomb.npz"),
+            "--points",
+            "300",
+            "--out",
+            &f.p("bf.npz"),
+        ],
+        &[
+            "perturb",
+            "--seq",
+            &f.p("bomb.npz"),
+            "--out",
+            &f.p("bp.npz"),
+        ],
+        &[
+            "eval",
+            "--object",
+            &cube,
+            "--pred",
+            &f.p("bomb.npz"),
+            "--gt",
+            &f.p("bomb.npz"),
+        ],
+    ];
+    for a in runs {
+        let o = toch_capped(768, &[], a);
+        assert!(
+            o.status.success(),
+            "{a:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+    // (The member is twice the limit, so a reader that inflated it could not pass.)
+    // The cap on what is read, and its override, named in the message.
+    for (value, words) in [
+        (
+            "1000",
+            vec!["gt.npz", "TOCH_NPZ_MAX_BYTES", "limit of 1000"],
+        ),
+        ("lots", vec!["TOCH_NPZ_MAX_BYTES", "whole number"]),
+    ] {
+        let o = toch_capped(
+            768,
+            &[("TOCH_NPZ_MAX_BYTES", value)],
+            &["perturb", "--seq", &f.p("gt.npz"), "--out", &f.p("bq.npz")],
+        );
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{value}");
+        for w in words {
+            assert!(e.contains(w), "{value}: {e}");
+        }
+        assert!(!Path::new(&f.p("bq.npz")).exists());
+    }
+    let o = toch_capped(
+        768,
+        &[("TOCH_NPZ_MAX_BYTES", "100000000")],
+        &["perturb", "--seq", &f.p("gt.npz"), "--out", &f.p("bq.npz")],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
