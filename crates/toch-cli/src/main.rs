@@ -18,6 +18,12 @@ mod refine;
 mod synth;
 mod train;
 
+/// mimalloc instead of the system allocator: with glibc, the memory of a long refine's
+/// freed fields stayed resident (spread over per-thread arenas), so the peak RSS of a
+/// 4,000-frame refine was the sum of its stages' instead of the largest (docs/BENCHMARKS.md).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};

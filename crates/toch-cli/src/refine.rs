@@ -124,14 +124,6 @@ pub struct TransferArgs {
     pub hand_model: String,
 }
 
-/// Correspondences of a field: in all, and the frames that have at least one.
-fn count_correspondences(field: &toch_field::TochField) -> (usize, usize) {
-    field.c.iter().fold((0, 0), |(n, f), frame| {
-        let k = frame.iter().filter(|&&c| c).count();
-        (n + k, f + (k > 0) as usize)
-    })
-}
-
 /// What the fields the hand was fitted to came from, in words.
 fn denoiser_words(options: &RefineOptions, source: FieldSource, transfer: bool) -> String {
     let what = if transfer {
@@ -153,8 +145,11 @@ fn report_json(
     ck: &Checkpoint,
     transfer: bool,
 ) -> serde_json::Value {
-    let (input_c, _) = count_correspondences(&r.input_field);
-    let (target_c, target_frames) = count_correspondences(&r.target_field);
+    let input_c = r.input_correspondences.total;
+    let toch_field::CorrespondenceCounts {
+        total: target_c,
+        frames: target_frames,
+    } = r.target_field.correspondence_counts();
     let field_source = options.resolved_field_source(ck);
     serde_json::json!({
         "command": if transfer { "transfer" } else { "refine" },
@@ -184,14 +179,23 @@ fn report_json(
 
 /// Writes the result with its provenance, then says what happened.
 fn finish(
-    r: &Refined,
+    mut r: Refined,
     options: &RefineOptions,
     ck: &Checkpoint,
     transfer: bool,
     out: &Path,
     json: bool,
 ) -> Result<()> {
-    let mut rep = report_json(r, options, ck, transfer);
+    let mut rep = report_json(&r, options, ck, transfer);
+    let input_c = r.input_correspondences.total;
+    let toch_field::CorrespondenceCounts {
+        total: target_c,
+        frames: target_frames,
+    } = r.target_field.correspondence_counts();
+    // The field is counted; its memory (~34 kB per frame) is not held while the output is
+    // written.
+    let f = &mut r.target_field;
+    (f.c, f.d, f.y) = (Vec::new(), Vec::new(), Vec::new());
     // The file records how it was made, not how long that took: the same input gives
     // the same bytes.
     crate::common::write_sequence(&r.sequence, out, &rep)?;
@@ -199,8 +203,6 @@ fn finish(
     crate::common::log(|| format!("fit stage 1: {:?}", r.fit.stage1));
     crate::common::log(|| format!("fit stage 2: {:?}", r.fit.stage2));
     let frames = r.sequence.len();
-    let (input_c, _) = count_correspondences(&r.input_field);
-    let (target_c, target_frames) = count_correspondences(&r.target_field);
     let source = denoiser_words(options, options.resolved_field_source(ck), transfer);
     if target_c == 0 && options.denoiser != Denoiser::None {
         eprintln!(
@@ -305,7 +307,7 @@ pub fn run(args: &Args) -> Result<()> {
     };
     let r = toch::refine(&seq, &object, &model, &ck, &options, &device)
         .map_err(|e| blame(e, args.object.display().to_string(), &args.seq))?;
-    finish(&r, &options, &ck, false, &args.out, args.json)
+    finish(r, &options, &ck, false, &args.out, args.json)
 }
 
 pub fn transfer(args: &TransferArgs) -> Result<()> {
@@ -326,5 +328,5 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
             );
             blame(e, objects, &args.seq)
         })?;
-    finish(&r, &options, &ck, true, &args.out, false)
+    finish(r, &options, &ck, true, &args.out, false)
 }

@@ -87,6 +87,15 @@ impl ObjectPoints {
     }
 }
 
+/// Correspondences of a field: in all, and the frames that have at least one.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct CorrespondenceCounts {
+    /// Correspondences over every frame.
+    pub total: usize,
+    /// Frames with at least one.
+    pub frames: usize,
+}
+
 /// A TOCH field over T frames and N object points.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TochField {
@@ -120,6 +129,19 @@ impl TochField {
     /// Number of object points.
     pub fn num_points(&self) -> usize {
         self.points.len()
+    }
+
+    /// How many correspondences the field holds, and in how many frames.
+    pub fn correspondence_counts(&self) -> CorrespondenceCounts {
+        self.c
+            .iter()
+            .fold(CorrespondenceCounts::default(), |acc, frame| {
+                let k = frame.iter().filter(|&&c| c).count();
+                CorrespondenceCounts {
+                    total: acc.total + k,
+                    frames: acc.frames + (k > 0) as usize,
+                }
+            })
     }
 
     /// The fitting targets of frame `t`: `o + d·n` where `c` holds (the hand surface point

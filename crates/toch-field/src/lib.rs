@@ -24,7 +24,7 @@ mod shard;
 pub use canonical::{CanonicalSpace, CanonicalTemplate, TOCH_MANO_CENTRE, TOCH_MANO_SCALE};
 pub use consensus::{ConsensusConfig, temporal_consensus};
 pub use error::{FieldError, Result};
-pub use field::{FieldComputer, FieldConfig, ObjectPoints, TochField};
+pub use field::{CorrespondenceCounts, FieldComputer, FieldConfig, ObjectPoints, TochField};
 pub use sequence::Sequence;
 pub use shard::{
     DATASET_FORMAT, FieldShard, Manifest, ManifestObject, ManifestShard, SparseField, SplitCounts,

@@ -325,6 +325,9 @@ enum BlockTerms {
 /// Correspondences per frame the preconditioner looks at (an even stride through the
 /// frame's list, reweighted to the full count): a preconditioner need not be exact, and
 /// this keeps its cost a small part of a fit.
+/// Frames whose LBS states [`Objective::evaluate`] holds at once.
+const EVALUATE_BLOCK_FRAMES: usize = 256;
+
 const PRECONDITIONER_POINTS: usize = 96;
 
 /// Per-element factors of the mean-normalised terms.
@@ -857,6 +860,14 @@ impl<'a> Objective<'a> {
     /// Cost and gradient, from one forward pass per frame (frames in parallel; the
     /// reduction order is fixed, so the result does not depend on the thread count).
     pub fn evaluate(&self, x: &[f64]) -> Evaluation {
+        self.evaluate_in_blocks(x, EVALUATE_BLOCK_FRAMES)
+    }
+
+    /// [`Objective::evaluate`] with the LBS states of at most `block_frames` frames
+    /// alive at once (plus the four around each block that its accelerations reach). The
+    /// result does not depend on `block_frames`, to the bit; only the memory and the
+    /// parallelism of a block do.
+    pub fn evaluate_in_blocks(&self, x: &[f64], block_frames: usize) -> Evaluation {
         let (nt, s, fl, np) = (
             self.frames(),
             self.model.num_betas(),
@@ -867,80 +878,110 @@ impl<'a> Objective<'a> {
         let nv = self.model.num_vertices();
         let n_corr: usize = self.correspondences.iter().map(Vec::len).sum();
         let sc = self.scales();
-        let states: Vec<toch_mano::LbsState> = (0..nt)
-            .into_par_iter()
-            .map(|t| self.frame_state(x, t))
-            .collect();
-        // Joint accelerations and their residuals per frame.
-        let mut joint_res: Vec<Vec<DVec3>> = vec![vec![DVec3::ZERO; nj]; nt];
+        // The frames go in blocks, so that only a block's LBS states (~55 kB a frame) are
+        // alive at once, not the sequence's; each block also poses the two frames on
+        // either side that its joint accelerations reach. Sums run in the same order as
+        // over the whole sequence at once, so the result is the same to the bit.
+        let accel_centre = |c: usize| c >= 1 && c + 1 < nt;
         let mut cost_acc = 0.0;
-        if nt >= 3 {
-            #[allow(clippy::needless_range_loop)] // three frames are read at once
-            for t in 1..nt - 1 {
+        let mut per_frame: Vec<((f64, f64), f64, toch_mano::ParamGradient)> =
+            Vec::with_capacity(nt);
+        let block_frames = block_frames.max(1);
+        for a in (0..nt).step_by(block_frames) {
+            let b = (a + block_frames).min(nt);
+            let lo = a.saturating_sub(2);
+            let states: Vec<toch_mano::LbsState> = (lo..(b + 2).min(nt))
+                .into_par_iter()
+                .map(|t| self.frame_state(x, t))
+                .collect();
+            let state = |t: usize| &states[t - lo];
+            // Acceleration of the joints centred at c, times its gradient factor.
+            let accel_grad = |c: usize, k: usize| -> (DVec3, f64) {
+                let acc = state(c + 1).output.joints[k] - state(c).output.joints[k] * 2.0
+                    + state(c - 1).output.joints[k];
+                let ga = self.accel_gain(c, k);
+                (acc * (2.0 * sc.accel * ga), ga * acc.length_squared())
+            };
+            for c in (a..b).filter(|&c| accel_centre(c)) {
                 for k in 0..nj {
-                    let a = states[t + 1].output.joints[k] - states[t].output.joints[k] * 2.0
-                        + states[t - 1].output.joints[k];
-                    let ga = self.accel_gain(t, k);
-                    cost_acc += ga * a.length_squared();
-                    let g = a * (2.0 * sc.accel * ga);
-                    joint_res[t + 1][k] += g;
-                    joint_res[t][k] -= g * 2.0;
-                    joint_res[t - 1][k] += g;
+                    cost_acc += accel_grad(c, k).1;
                 }
             }
-        }
-        // Correspondences: residuals, scattered onto the vertices, then Jᵀr per frame.
-        let per_frame: Vec<((f64, f64), f64, toch_mano::ParamGradient)> = (0..nt)
-            .into_par_iter()
-            .map(|t| {
-                let verts = &states[t].output.vertices;
-                let mut vres = vec![DVec3::ZERO; nv];
-                let (mut sq, mut robust) = (0.0, 0.0);
-                let k = self.weights.corr_scale_m * self.weights.corr_scale_m;
-                for (c, pairs) in self.correspondences[t].iter().zip(self.stencils[t].iter()) {
-                    let h = posed_point(verts, pairs);
-                    let r = h - c.target.as_dvec3();
-                    let q = r.length_squared();
-                    sq += q;
-                    // ρ(q) and dρ/dq: Geman–McClure, or q itself.
-                    let (rho, drho) = if k > 0.0 {
-                        (k * q / (k + q), (k / (k + q)).powi(2))
-                    } else {
-                        (q, 1.0)
-                    };
-                    robust += rho;
-                    let g = r * (2.0 * sc.corr * drho);
-                    for &(v, b) in pairs {
-                        vres[v as usize] += g * b;
-                    }
-                }
-                // Penetration: d² for vertices at depth d < 0, gradient 2d∇d.
-                let mut pen = 0.0;
-                if let Some((grid, mirrored)) = self.object
-                    && sc.penetration > 0.0
-                {
-                    let flip = if mirrored {
-                        DVec3::new(-1.0, 1.0, 1.0)
-                    } else {
-                        DVec3::ONE
-                    };
-                    for (v, p) in verts.iter().enumerate() {
-                        if let Some((d, n)) = grid.sample((*p * flip).as_vec3())
-                            && d < 0.0
-                        {
-                            let d = d as f64;
-                            pen += d * d;
-                            vres[v] += n.as_dvec3() * flip * (2.0 * sc.penetration * d);
+            // Each frame's joint residual: the accelerations centred at t − 1, t and
+            // t + 1, added in that order.
+            let joint_res: Vec<Vec<DVec3>> = (a..b)
+                .map(|t| {
+                    (0..nj)
+                        .map(|k| {
+                            let mut r = DVec3::ZERO;
+                            if t >= 1 && accel_centre(t - 1) {
+                                r += accel_grad(t - 1, k).0;
+                            }
+                            if accel_centre(t) {
+                                r -= accel_grad(t, k).0 * 2.0;
+                            }
+                            if accel_centre(t + 1) {
+                                r += accel_grad(t + 1, k).0;
+                            }
+                            r
+                        })
+                        .collect()
+                })
+                .collect();
+            // Correspondences: residuals, scattered onto the vertices, then Jᵀr per frame.
+            let block: Vec<((f64, f64), f64, toch_mano::ParamGradient)> = (a..b)
+                .into_par_iter()
+                .map(|t| {
+                    let verts = &state(t).output.vertices;
+                    let mut vres = vec![DVec3::ZERO; nv];
+                    let (mut sq, mut robust) = (0.0, 0.0);
+                    let k = self.weights.corr_scale_m * self.weights.corr_scale_m;
+                    for (c, pairs) in self.correspondences[t].iter().zip(self.stencils[t].iter()) {
+                        let h = posed_point(verts, pairs);
+                        let r = h - c.target.as_dvec3();
+                        let q = r.length_squared();
+                        sq += q;
+                        // ρ(q) and dρ/dq: Geman–McClure, or q itself.
+                        let (rho, drho) = if k > 0.0 {
+                            (k * q / (k + q), (k / (k + q)).powi(2))
+                        } else {
+                            (q, 1.0)
+                        };
+                        robust += rho;
+                        let g = r * (2.0 * sc.corr * drho);
+                        for &(v, b) in pairs {
+                            vres[v as usize] += g * b;
                         }
                     }
-                }
-                (
-                    (sq, robust),
-                    pen,
-                    states[t].jtr(self.model, &vres, Some(&joint_res[t])),
-                )
-            })
-            .collect();
+                    // Penetration: d² for vertices at depth d < 0, gradient 2d∇d.
+                    let mut pen = 0.0;
+                    if let Some((grid, mirrored)) = self.object
+                        && sc.penetration > 0.0
+                    {
+                        let flip = if mirrored {
+                            DVec3::new(-1.0, 1.0, 1.0)
+                        } else {
+                            DVec3::ONE
+                        };
+                        for (v, p) in verts.iter().enumerate() {
+                            if let Some((d, n)) = grid.sample((*p * flip).as_vec3())
+                                && d < 0.0
+                            {
+                                let d = d as f64;
+                                pen += d * d;
+                                vres[v] += n.as_dvec3() * flip * (2.0 * sc.penetration * d);
+                            }
+                        }
+                    }
+                    (
+                        (sq, robust),
+                        pen,
+                        state(t).jtr(self.model, &vres, Some(&joint_res[t - a])),
+                    )
+                })
+                .collect();
+            per_frame.extend(block);
+        }
         let mut grad = vec![0.0; self.len()];
         let (mut cost_corr_sq, mut cost_corr) = (0.0, 0.0);
         let mut cost_pen = 0.0;

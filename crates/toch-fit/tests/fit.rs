@@ -55,6 +55,47 @@ fn objective_gradient_matches_finite_differences() {
     }
 }
 
+/// Evaluating in blocks of frames (to bound memory) changes nothing, to the bit: with
+/// every term on, over blocks that split the accelerations' reach in every way.
+#[test]
+fn evaluation_in_blocks_of_frames_is_exact() {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let (apple, seq) = ground_truth(&model, 9);
+    let field = field_of(&apple, &seq, &model, 400);
+    let template = CanonicalTemplate::new(&model).unwrap();
+    let corrs = correspondences(&field, &template);
+    let weights = FitWeights {
+        input_transl: 3.0,
+        input_pose: 0.5,
+        ..FitWeights::default()
+    };
+    let obj = Objective::new(
+        &model,
+        &template.faces,
+        &corrs,
+        weights,
+        PoseParam::AxisAngle,
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let x: Vec<f64> = (0..obj.len())
+        .map(|_| rng.random_range(-0.3..0.3))
+        .collect();
+    let obj = obj.with_anchor(x.iter().map(|v| v * 0.5 + 0.01).collect());
+    let whole = obj.evaluate_in_blocks(&x, usize::MAX);
+    assert!(whole.cost > 0.0 && whole.gradient.iter().any(|g| *g != 0.0));
+    for block in [1, 2, 3, 4, 8, 9] {
+        let e = obj.evaluate_in_blocks(&x, block);
+        assert_eq!(e.cost.to_bits(), whole.cost.to_bits(), "block {block}");
+        assert_eq!(
+            e.corr_mse.to_bits(),
+            whole.corr_mse.to_bits(),
+            "block {block}"
+        );
+        let bits = |g: &[f64]| g.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&e.gradient), bits(&whole.gradient), "block {block}");
+    }
+}
+
 /// Every `stride`-th entry of the objective's gradient at `x` against fourth-order
 /// central differences (relative error < 1e-5).
 fn assert_gradient_matches(obj: &Objective, x: &[f64], stride: usize, what: &str) {

@@ -149,6 +149,28 @@ impl Checkpoint {
         Ok(Checkpoint { model, vars, meta })
     }
 
+    /// The model over detached copies of the weights (the same storage, no copy), for
+    /// inference: nothing it computes records an autograd graph, so no layer keeps the
+    /// intermediates a backward pass would need. Built in microseconds; weights changed
+    /// later by training are seen by it, as they share storage.
+    pub fn inference_model(&self) -> Result<TemporalPointAE> {
+        let tensors: std::collections::HashMap<String, candle_core::Tensor> = self
+            .named_vars()?
+            .into_iter()
+            .map(|(name, var)| (name, var.as_tensor().detach()))
+            .collect();
+        let device = self.model_device()?;
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, &device);
+        Ok(TemporalPointAE::new(&self.meta.config, vb)?)
+    }
+
+    fn model_device(&self) -> Result<Device> {
+        Ok(self
+            .named_vars()?
+            .first()
+            .map_or(Device::Cpu, |(_, v)| v.device().clone()))
+    }
+
     /// The trainable variables with their names, sorted by name.
     pub fn named_vars(&self) -> Result<Vec<(String, candle_core::Var)>> {
         let data = self

@@ -121,18 +121,31 @@ pub fn transfer(
     let dst = NormalisedPoints::new(&target.points, &target.normals);
     let (ns, nt) = (src.points.len(), dst.points.len());
     let starts = inference_windows(frames, t, opts.stride.max(1));
-    let mut acc_p = vec![0.0f32; frames * nt];
-    let mut acc_y = vec![Vec3::ZERO; frames * nt];
-    let mut acc_d = vec![0.0f32; frames * nt];
-    let mut acc_w = vec![0.0f32; frames];
-    let mut owner = vec![f32::INFINITY; frames];
+    let model = ck.inference_model()?;
+    // Overlapping predictions are accumulated for the frames still open (from `lo`, the
+    // first frame a later window can reach); a frame is final, and leaves the
+    // accumulators, once no remaining window covers it. The buffers stay a window long
+    // whatever the sequence's length.
+    let mut acc = Stitcher::new(nt);
+    let mut out = TochField {
+        points: target.points.clone(),
+        normals: target.normals.clone(),
+        c: Vec::with_capacity(frames),
+        d: Vec::with_capacity(frames),
+        y: Vec::with_capacity(frames),
+        cutoff_m: source.cutoff_m,
+        space: source.space,
+        model: source.model.clone(),
+        mirrored: source.mirrored,
+    };
     let query: Vec<f32> = dst
         .points
         .iter()
         .zip(&dst.normals)
         .flat_map(|(p, n)| [p.x, p.y, p.z, n.x, n.y, n.z])
         .collect();
-    for chunk in starts.chunks(opts.batch.max(1)) {
+    let batch = opts.batch.max(1);
+    for (ci, chunk) in starts.chunks(batch).enumerate() {
         let b = chunk.len();
         let mut input = vec![0.0f32; b * t * ns * 11];
         // With a residual decoder each frame's query carries the field at its (own) points.
@@ -173,7 +186,7 @@ pub fn transfer(
                 .broadcast_as((b, t, nt, 6))?
                 .contiguous()?
         };
-        let pred = ck.model.forward(&input, &q)?;
+        let pred = model.infer(&input, &q)?;
         let prob: Vec<f32> = candle_nn::ops::sigmoid(&pred.c_logit)?
             .flatten_all()?
             .to_vec1()?;
@@ -186,54 +199,247 @@ pub fn transfer(
                     break;
                 }
                 let centre_dist = (ft as f32 + 0.5 - t as f32 / 2.0).abs();
+                let base = (bi * t + ft) * nt;
                 let w = match opts.stitch {
                     Stitch::Blend => (t as f32 / 2.0 - centre_dist).max(0.5),
                     Stitch::Owner => {
-                        if centre_dist >= owner[f] {
+                        if !acc.claim(f, centre_dist) {
                             continue;
-                        }
-                        owner[f] = centre_dist;
-                        acc_w[f] = 0.0;
-                        for i in 0..nt {
-                            acc_p[f * nt + i] = 0.0;
-                            acc_y[f * nt + i] = Vec3::ZERO;
-                            acc_d[f * nt + i] = 0.0;
                         }
                         1.0
                     }
                 };
-                acc_w[f] += w;
-                let base = (bi * t + ft) * nt;
-                for i in 0..nt {
-                    let k = base + i;
-                    acc_p[f * nt + i] += w * prob[k];
-                    acc_y[f * nt + i] += w * Vec3::new(y[3 * k], y[3 * k + 1], y[3 * k + 2]);
-                    acc_d[f * nt + i] += w * d[k] * 0.1;
+                acc.add(
+                    f,
+                    w,
+                    &prob[base..base + nt],
+                    &y[3 * base..3 * (base + nt)],
+                    &d[base..base + nt],
+                );
+            }
+        }
+        // Frames before the earliest window still to come are final.
+        let open_from = starts[((ci + 1) * batch).min(starts.len())..]
+            .iter()
+            .copied()
+            .min()
+            .unwrap_or(frames);
+        acc.finish_before(open_from.min(frames), opts.threshold, &mut out);
+    }
+    acc.finish_before(frames, opts.threshold, &mut out);
+    Ok(out)
+}
+
+/// Weighted sums of overlapping window predictions for the frames from `lo` on.
+struct Stitcher {
+    points: usize,
+    /// First frame still open.
+    lo: usize,
+    /// Per open frame: the weight sum and, for `Owner`, the claiming window's distance
+    /// from its centre.
+    weight: Vec<f32>,
+    owner: Vec<f32>,
+    /// Per open frame and point: Σ w·p, Σ w·y, Σ w·d (metres).
+    p: Vec<f32>,
+    y: Vec<Vec3>,
+    d: Vec<f32>,
+}
+
+impl Stitcher {
+    fn new(points: usize) -> Stitcher {
+        Stitcher {
+            points,
+            lo: 0,
+            weight: Vec::new(),
+            owner: Vec::new(),
+            p: Vec::new(),
+            y: Vec::new(),
+            d: Vec::new(),
+        }
+    }
+
+    /// The open slot of frame `f` (≥ `lo`), growing the buffers to reach it.
+    fn slot(&mut self, f: usize) -> usize {
+        let k = f - self.lo;
+        if k >= self.weight.len() {
+            let (n, more) = (self.points, k + 1 - self.weight.len());
+            self.weight.extend(std::iter::repeat_n(0.0, more));
+            self.owner.extend(std::iter::repeat_n(f32::INFINITY, more));
+            self.p.extend(std::iter::repeat_n(0.0, more * n));
+            self.y.extend(std::iter::repeat_n(Vec3::ZERO, more * n));
+            self.d.extend(std::iter::repeat_n(0.0, more * n));
+        }
+        k
+    }
+
+    /// `Owner`: whether the window at `centre_dist` from its centre takes frame `f` (it
+    /// is nearer than any before); if so the frame's sums restart.
+    fn claim(&mut self, f: usize, centre_dist: f32) -> bool {
+        let k = self.slot(f);
+        if centre_dist >= self.owner[k] {
+            return false;
+        }
+        self.owner[k] = centre_dist;
+        self.weight[k] = 0.0;
+        let n = self.points;
+        self.p[k * n..(k + 1) * n].fill(0.0);
+        self.y[k * n..(k + 1) * n].fill(Vec3::ZERO);
+        self.d[k * n..(k + 1) * n].fill(0.0);
+        true
+    }
+
+    /// Adds one window's prediction for frame `f` with weight `w`: probabilities,
+    /// y (3 per point) and d in decimetres.
+    fn add(&mut self, f: usize, w: f32, prob: &[f32], y: &[f32], d_dm: &[f32]) {
+        let k = self.slot(f);
+        let n = self.points;
+        self.weight[k] += w;
+        for i in 0..n {
+            self.p[k * n + i] += w * prob[i];
+            self.y[k * n + i] += w * Vec3::new(y[3 * i], y[3 * i + 1], y[3 * i + 2]);
+            self.d[k * n + i] += w * d_dm[i] * 0.1;
+        }
+    }
+
+    /// Closes the frames before `end`: each becomes a frame of `out` (c where the mean
+    /// probability exceeds `threshold`; y and d their weighted means there).
+    fn finish_before(&mut self, end: usize, threshold: f32, out: &mut TochField) {
+        let n = self.points;
+        let count = end.saturating_sub(self.lo);
+        for k in 0..count {
+            let w = self.weight.get(k).copied().unwrap_or(0.0).max(1e-12);
+            let (mut c, mut d, mut y) = (vec![false; n], vec![0.0; n], vec![Vec3::ZERO; n]);
+            if k < self.weight.len() {
+                for i in 0..n {
+                    let j = k * n + i;
+                    if self.p[j] / w > threshold {
+                        c[i] = true;
+                        d[i] = (self.d[j] / w).min(out.cutoff_m);
+                        y[i] = self.y[j] / w;
+                    }
+                }
+            }
+            out.c.push(c);
+            out.d.push(d);
+            out.y.push(y);
+        }
+        let drop = count.min(self.weight.len());
+        self.weight.drain(..drop);
+        self.owner.drain(..drop);
+        self.p.drain(..drop * n);
+        self.y.drain(..drop * n);
+        self.d.drain(..drop * n);
+        self.lo = self.lo.max(end);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The streaming stitcher against whole-sequence sums (the earlier implementation),
+    /// for both rules, several batch sizes and lengths: the same fields to the bit.
+    #[test]
+    fn streamed_stitching_is_the_whole_sequence_sum() {
+        let (t, n) = (30usize, 5usize);
+        for frames in [31usize, 95, 121] {
+            let starts = inference_windows(frames, t, 15);
+            // A made-up prediction per window, frame and point.
+            let value = |s: usize, ft: usize, i: usize, k: usize| -> f32 {
+                let h = (s * 7919 + ft * 104_729 + i * 1_299_709 + k * 15_485_863) % 10_007;
+                h as f32 / 10_007.0
+            };
+            for stitch in [Stitch::Blend, Stitch::Owner] {
+                // Reference: sums over the whole sequence.
+                let mut ref_w = vec![0.0f32; frames];
+                let mut owner = vec![f32::INFINITY; frames];
+                let mut ref_p = vec![0.0f32; frames * n];
+                let mut ref_d = vec![0.0f32; frames * n];
+                for &s in &starts {
+                    for ft in 0..t {
+                        let f = s + ft;
+                        if f >= frames {
+                            break;
+                        }
+                        let cd = (ft as f32 + 0.5 - t as f32 / 2.0).abs();
+                        let w = match stitch {
+                            Stitch::Blend => (t as f32 / 2.0 - cd).max(0.5),
+                            Stitch::Owner => {
+                                if cd >= owner[f] {
+                                    continue;
+                                }
+                                owner[f] = cd;
+                                ref_w[f] = 0.0;
+                                ref_p[f * n..(f + 1) * n].fill(0.0);
+                                ref_d[f * n..(f + 1) * n].fill(0.0);
+                                1.0
+                            }
+                        };
+                        ref_w[f] += w;
+                        for i in 0..n {
+                            ref_p[f * n + i] += w * value(s, ft, i, 0);
+                            ref_d[f * n + i] += w * value(s, ft, i, 1) * 0.1;
+                        }
+                    }
+                }
+                for batch in [1usize, 3, 4, 100] {
+                    let mut out = TochField {
+                        points: vec![Vec3::ZERO; n],
+                        normals: vec![Vec3::Z; n],
+                        c: vec![],
+                        d: vec![],
+                        y: vec![],
+                        cutoff_m: 1.0,
+                        space: toch_field::CanonicalSpace {
+                            scale: 1.0,
+                            centre: glam::DVec3::ZERO,
+                        },
+                        model: String::new(),
+                        mirrored: false,
+                    };
+                    let mut acc = Stitcher::new(n);
+                    for (ci, chunk) in starts.chunks(batch).enumerate() {
+                        for &s in chunk {
+                            for ft in 0..t {
+                                let f = s + ft;
+                                if f >= frames {
+                                    break;
+                                }
+                                let cd = (ft as f32 + 0.5 - t as f32 / 2.0).abs();
+                                let w = match stitch {
+                                    Stitch::Blend => (t as f32 / 2.0 - cd).max(0.5),
+                                    Stitch::Owner => {
+                                        if !acc.claim(f, cd) {
+                                            continue;
+                                        }
+                                        1.0
+                                    }
+                                };
+                                let p: Vec<f32> = (0..n).map(|i| value(s, ft, i, 0)).collect();
+                                let d: Vec<f32> = (0..n).map(|i| value(s, ft, i, 1)).collect();
+                                acc.add(f, w, &p, &vec![0.0; 3 * n], &d);
+                            }
+                        }
+                        let open = starts[((ci + 1) * batch).min(starts.len())..]
+                            .iter()
+                            .copied()
+                            .min()
+                            .unwrap_or(frames);
+                        acc.finish_before(open, 0.5, &mut out);
+                    }
+                    acc.finish_before(frames, 0.5, &mut out);
+                    assert_eq!(out.c.len(), frames, "{frames} {stitch:?} {batch}");
+                    for f in 0..frames {
+                        let w = ref_w[f].max(1e-12);
+                        for i in 0..n {
+                            let c = ref_p[f * n + i] / w > 0.5;
+                            assert_eq!(out.c[f][i], c, "{frames} {stitch:?} {batch} {f} {i}");
+                            let d = if c { ref_d[f * n + i] / w } else { 0.0 };
+                            assert_eq!(out.d[f][i].to_bits(), d.to_bits());
+                        }
+                    }
                 }
             }
         }
     }
-    let mut out = TochField {
-        points: target.points.clone(),
-        normals: target.normals.clone(),
-        c: vec![vec![false; nt]; frames],
-        d: vec![vec![0.0; nt]; frames],
-        y: vec![vec![Vec3::ZERO; nt]; frames],
-        cutoff_m: source.cutoff_m,
-        space: source.space,
-        model: source.model.clone(),
-        mirrored: source.mirrored,
-    };
-    for (f, w) in acc_w.iter().enumerate() {
-        let w = w.max(1e-12);
-        for i in 0..nt {
-            let k = f * nt + i;
-            if acc_p[k] / w > opts.threshold {
-                out.c[f][i] = true;
-                out.d[f][i] = (acc_d[k] / w).min(source.cutoff_m);
-                out.y[f][i] = acc_y[k] / w;
-            }
-        }
-    }
-    Ok(out)
 }

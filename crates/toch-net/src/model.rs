@@ -87,14 +87,24 @@ impl TemporalPointAE {
 
     /// Per-frame latents `z = W · BiGRU(PointNet(x))`: `(B, T, N, 11)` → `(B, T, latent)`.
     pub fn encode(&self, input: &Tensor) -> Result<Tensor> {
+        self.encode_in_passes(input, usize::MAX)
+    }
+
+    /// [`TemporalPointAE::encode`] with the per-frame PointNet run on at most
+    /// `frames_per_pass` frames at a time. The PointNet sees one frame at a time, so the
+    /// result is the same to the bit; only the size of the live activations changes.
+    fn encode_in_passes(&self, input: &Tensor, frames_per_pass: usize) -> Result<Tensor> {
         let (b, t, n, c) = input.dims4()?;
-        let mut h = input.reshape((b * t, n, c))?;
-        // Every block ends in its ReLU (see `PointNetBlock`).
-        for block in &self.enc[..3] {
-            h = block.forward(&h)?;
-        }
-        let g = self.enc[3].forward(&h)?; // (B·T, a3)
-        let g = g.reshape((b, t, ()))?;
+        let frames = input.reshape((b * t, n, c))?;
+        let g = in_passes(b * t, frames_per_pass, |start, len| {
+            let mut h = frames.narrow(0, start, len)?;
+            // Every block ends in its ReLU (see `PointNetBlock`).
+            for block in &self.enc[..3] {
+                h = block.forward(&h)?;
+            }
+            Ok(vec![self.enc[3].forward(&h)?]) // (frames, a3)
+        })?;
+        let g = g[0].reshape((b, t, ()))?;
         self.fc_latent.forward(&self.enc_rnn.forward(&g)?)
     }
 
@@ -102,16 +112,43 @@ impl TemporalPointAE {
     /// normal, then with [`NetConfig::query_field`] the input field there, `c, y, d`
     /// (metres) (`Q` = [`NetConfig::query_dim`]).
     pub fn decode(&self, z: &Tensor, query: &Tensor) -> Result<Prediction> {
+        self.decode_in_passes(z, query, usize::MAX)
+    }
+
+    /// [`TemporalPointAE::decode`] with the per-point layers run on at most
+    /// `frames_per_pass` frames at a time (the same result to the bit).
+    fn decode_in_passes(
+        &self,
+        z: &Tensor,
+        query: &Tensor,
+        frames_per_pass: usize,
+    ) -> Result<Prediction> {
         let (b, t, n, _) = query.dims4()?;
         let r = self.dec_rnn.forward(z)?; // (B, T, 2Hd)
         let hd = r.dim(2)?;
-        // [GRU state broadcast to every point | query position and normal (| field)]
+        let r = r.reshape((b * t, hd))?;
         let q = query.reshape((b * t, n, self.config.query_dim()))?;
-        let mut h = self.dec[0].forward_parts(Some(&r.reshape((b * t, hd))?), &[&q])?;
+        let out = in_passes(b * t, frames_per_pass, |start, len| {
+            let (c, y, d) =
+                self.decode_frames(&r.narrow(0, start, len)?, &q.narrow(0, start, len)?)?;
+            Ok(vec![c, y, d])
+        })?;
+        Ok(Prediction {
+            c_logit: out[0].reshape((b, t, n))?,
+            y: out[1].reshape((b, t, n, 3))?,
+            d_dm: out[2].reshape((b, t, n))?,
+        })
+    }
+
+    /// The per-point part of the decoder on F frames: the GRU state `(F, 2Hd)` and the
+    /// queries `(F, N, Q)` → the contact logit `(F, N, 1)`, y `(F, N, 3)` and d `(F, N, 1)`.
+    fn decode_frames(&self, r: &Tensor, q: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        // [GRU state broadcast to every point | query position and normal (| field)]
+        let mut h = self.dec[0].forward_parts(Some(r), &[q])?;
         for block in &self.dec[1..] {
             h = block.forward(&h)?;
         }
-        let c_logit = self.dec_mask.forward(&h)?; // (B·T, N, 1)
+        let c_logit = self.dec_mask.forward(&h)?; // (F, N, 1)
         // The y and d heads see the contact probability: [h | σ(c)].
         let p = candle_nn::ops::sigmoid(&c_logit)?;
         let h = self.dec_block3.forward_parts(None, &[&h, &p])?;
@@ -127,15 +164,50 @@ impl TemporalPointAE {
             y = (y.broadcast_mul(&keep)? + y_in.broadcast_mul(&c_in)?)?;
             d_dm = (d_dm.broadcast_mul(&keep)? + d_in.broadcast_mul(&c_in)?)?;
         }
-        Ok(Prediction {
-            c_logit: c_logit.reshape((b, t, n))?,
-            y: y.reshape((b, t, n, 3))?,
-            d_dm: d_dm.reshape((b, t, n))?,
-        })
+        Ok((c_logit, y, d_dm))
     }
 
     /// Encode the noisy fields, decode on the query points.
     pub fn forward(&self, input: &Tensor, query: &Tensor) -> Result<Prediction> {
         self.decode(&self.encode(input)?, query)
     }
+
+    /// [`TemporalPointAE::forward`] for inference: the same result to the bit, with the
+    /// per-frame layers run on about [`INFER_POINTS_PER_PASS`] points at a time, so that
+    /// the live activations stay a few megabytes whatever the batch (a batch of four
+    /// 30-frame windows of 2,000 points held ~250 MB per layer at once).
+    pub fn infer(&self, input: &Tensor, query: &Tensor) -> Result<Prediction> {
+        let n = input.dim(2)?.max(query.dim(2)?).max(1);
+        let frames_per_pass = (INFER_POINTS_PER_PASS / n).max(1);
+        let z = self.encode_in_passes(input, frames_per_pass)?;
+        self.decode_in_passes(&z, query, frames_per_pass)
+    }
+}
+
+/// Points (frames × points per frame) per pass of the per-frame layers in
+/// [`TemporalPointAE::infer`].
+pub const INFER_POINTS_PER_PASS: usize = 16 * 1024;
+
+/// Runs `f(start, len)` over `frames` in passes of at most `per_pass` frames and
+/// concatenates each of its outputs along the first axis (no copy for a single pass).
+fn in_passes(
+    frames: usize,
+    per_pass: usize,
+    f: impl Fn(usize, usize) -> Result<Vec<Tensor>>,
+) -> Result<Vec<Tensor>> {
+    let per_pass = per_pass.clamp(1, frames.max(1));
+    if per_pass >= frames {
+        return f(0, frames);
+    }
+    let mut parts: Vec<Vec<Tensor>> = Vec::new();
+    for start in (0..frames).step_by(per_pass) {
+        let len = per_pass.min(frames - start);
+        for (k, t) in f(start, len)?.into_iter().enumerate() {
+            if parts.len() <= k {
+                parts.push(Vec::new());
+            }
+            parts[k].push(t);
+        }
+    }
+    parts.iter().map(|p| Tensor::cat(p, 0)).collect()
 }

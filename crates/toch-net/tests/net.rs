@@ -473,3 +473,37 @@ fn residual_model_corrects_the_input_field() {
         .to_string();
     assert!(e.contains("cannot decode on another object"), "{e}");
 }
+
+/// Inference runs the per-frame layers in passes of ~16 k points; the result must be the
+/// one-pass forward's to the bit, for the paper's decoder and the residual one.
+#[test]
+fn inference_in_passes_is_the_forward_to_the_bit() {
+    for query_field in [false, true] {
+        let mut config = NetConfig::tiny();
+        config.query_field = query_field;
+        let ck = Checkpoint::init(&config, common::meta(&config), 3, &cpu()).unwrap();
+        // 2 windows × 30 frames × 1,000 points: 16 frames per pass, 4 passes.
+        let n = 1000;
+        assert!(toch_net::INFER_POINTS_PER_PASS / n < 2 * 30);
+        let x = Tensor::rand(0f32, 1f32, (2, 30, n, 11), &cpu()).unwrap();
+        let q = Tensor::rand(0f32, 1f32, (2, 30, n, config.query_dim()), &cpu()).unwrap();
+        let one = ck.model.forward(&x, &q).unwrap();
+        let passes = ck.model.infer(&x, &q).unwrap();
+        let bits = |t: &Tensor| -> Vec<u32> {
+            t.flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        assert_eq!(
+            bits(&one.c_logit),
+            bits(&passes.c_logit),
+            "c, {query_field}"
+        );
+        assert_eq!(bits(&one.y), bits(&passes.y), "y, {query_field}");
+        assert_eq!(bits(&one.d_dm), bits(&passes.d_dm), "d, {query_field}");
+    }
+}

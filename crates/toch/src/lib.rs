@@ -15,8 +15,8 @@ use std::time::Instant;
 
 use candle_core::Device;
 use toch_field::{
-    ConsensusConfig, FieldComputer, FieldConfig, ObjectPoints, Sequence, TochField,
-    temporal_consensus,
+    ConsensusConfig, CorrespondenceCounts, FieldComputer, FieldConfig, ObjectPoints, Sequence,
+    TochField, temporal_consensus,
 };
 use toch_fit::{FitConfig, FitReport, fit_sequence_with_object};
 use toch_geom::{Mesh, MeshReport};
@@ -210,8 +210,9 @@ pub struct StageTimes {
 pub struct Refined {
     /// The refined sequence (world frame, with `hand_verts` and `hand_joints`).
     pub sequence: Sequence,
-    /// Fields of the input.
-    pub input_field: TochField,
+    /// Correspondences in the fields of the input (the fields themselves are freed before
+    /// the fit: at 2,000 points they take ~34 kB a frame).
+    pub input_correspondences: CorrespondenceCounts,
     /// Fields the hand was fitted to (denoised, or the input's when not denoising).
     pub target_field: TochField,
     /// What the fitter did.
@@ -324,10 +325,13 @@ fn pipeline(
         FieldSource::Input => None,
         FieldSource::TemporalFit => Some(temporal_fit(model, seq, &options.fit)?),
     };
-    let source_field = match &prefit {
-        Some(p) => fc.compute(&hands(p, model)?)?,
-        None => input_field.clone(),
+    // The input's own field is not copied when it is the source (a field is ~34 kB per
+    // frame at 2,000 points).
+    let prefit_field = match &prefit {
+        Some(p) => Some(fc.compute(&hands(p, model)?)?),
+        None => None,
     };
+    let source_field = prefit_field.as_ref().unwrap_or(&input_field);
     let field_s = start.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let mut target_field = match (target, options.denoiser) {
@@ -339,17 +343,20 @@ fn pipeline(
             } else {
                 tgt
             };
-            toch_net::transfer(checkpoint, &source_field, &tgt, &options.infer, device)?
+            toch_net::transfer(checkpoint, source_field, &tgt, &options.infer, device)?
         }
         (None, Denoiser::Network) => {
-            toch_net::denoise(checkpoint, &source_field, &options.infer, device)?
+            toch_net::denoise(checkpoint, source_field, &options.infer, device)?
         }
-        (None, Denoiser::Consensus(cfg)) => temporal_consensus(&source_field, &cfg)?,
+        (None, Denoiser::Consensus(cfg)) => temporal_consensus(source_field, &cfg)?,
         (None, Denoiser::None) => source_field.clone(),
     };
     if let Some(m) = options.snap_m {
         snap_contacts(&mut target_field, m);
     }
+    let input_correspondences = input_field.correspondence_counts();
+    drop(prefit_field);
+    drop(input_field);
     let network_s = t1.elapsed().as_secs_f64();
     let t2 = Instant::now();
     // The penetration term (off by default) needs the object the hand is fitted to.
@@ -364,7 +371,7 @@ fn pipeline(
         fit_sequence_with_object(model, &target_field, seq, &options.fit, grid.as_ref())?;
     Ok(Refined {
         sequence,
-        input_field,
+        input_correspondences,
         target_field,
         fit,
         times: StageTimes {

@@ -109,8 +109,21 @@ fn awkward_rotations_and_far_hands_give_finite_output() {
             let what = format!("{side:?} at {offset}");
             let r = refine(&seq, &object, &model, &ck, &options(), &device).unwrap();
             assert_finite(&r.sequence, &what);
+            // The input's own field, as refine computed it before freeing it.
+            let points = toch_field::ObjectPoints::sample(&object, 300, 0).unwrap();
+            let fc = toch_field::FieldComputer::new(
+                &object,
+                &points,
+                &model,
+                toch_field::FieldConfig::default(),
+            )
+            .unwrap();
+            let input = fc
+                .compute(&seq.hand_vertices_object_frame(&model).unwrap())
+                .unwrap();
             assert!(
-                r.input_field.d.iter().flatten().all(|d| d.is_finite()),
+                input.d.iter().flatten().all(|d| d.is_finite())
+                    && r.target_field.d.iter().flatten().all(|d| d.is_finite()),
                 "{what}"
             );
             let report = evaluate(&eval_object, &r.sequence, &seq, &model, &config).unwrap();

@@ -51,7 +51,8 @@ fn refine_runs_on_both_sides_and_keeps_the_sequence_shape() {
         let r = refine(&noisy, &can, &model, &ck, &options(), &device).unwrap();
         assert_eq!(r.sequence.len(), noisy.len());
         assert_eq!(r.sequence.side, side);
-        assert_eq!(r.input_field.mirrored, side == Side::Left);
+        assert_eq!(r.target_field.mirrored, side == Side::Left);
+        assert!(r.input_correspondences.total > 0 && r.input_correspondences.frames > 0);
         assert_eq!(r.target_field.num_points(), 400);
         let verts = r.sequence.hand_verts.as_ref().unwrap();
         assert!(verts.iter().flatten().all(|v| v.is_finite()));
