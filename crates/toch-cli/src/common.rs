@@ -13,6 +13,25 @@ pub fn set_verbose(on: bool) {
     VERBOSE.store(on, std::sync::atomic::Ordering::Relaxed);
 }
 
+static FORCE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Turns `--force` (accept physically implausible sequences) on or off.
+pub fn set_force(on: bool) {
+    FORCE.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// Reads a sequence the way every command does: the file's structure and values are
+/// checked on reading ([`toch_field::Sequence::read`]), then its plausibility
+/// ([`toch_field::Sequence::check_physical`]) unless `--force` is given.
+pub fn read_sequence(path: &Path) -> Result<toch_field::Sequence> {
+    let seq = toch_field::Sequence::read(path)?;
+    if !FORCE.load(std::sync::atomic::Ordering::Relaxed) {
+        seq.check_physical()
+            .with_context(|| format!("{} (pass --force to use it anyway)", path.display()))?;
+    }
+    Ok(seq)
+}
+
 /// Prints a log line to stderr under `-v`.
 pub fn log(message: impl FnOnce() -> String) {
     if VERBOSE.load(std::sync::atomic::Ordering::Relaxed) {

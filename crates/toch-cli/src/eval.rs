@@ -4,7 +4,6 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use toch_eval::{EvalConfig, EvalObject, PreparedTruth, Report};
-use toch_field::Sequence;
 use toch_mano::{HandModel, LoadOptions};
 
 use crate::common::load_object;
@@ -137,8 +136,8 @@ pub fn run(args: &Args) -> Result<()> {
     if let Some(j) = &args.json {
         crate::common::check_output(j)?;
     }
-    let pred = Sequence::read(&args.pred)?;
-    let gt = Sequence::read(&args.gt)?;
+    let pred = crate::common::read_sequence(&args.pred)?;
+    let gt = crate::common::read_sequence(&args.gt)?;
     let model = HandModel::from_spec(&args.hand_model, Some(gt.side), LoadOptions::default())?;
     let (_, mesh) = load_object(&args.object)?;
     let config = EvalConfig::default();

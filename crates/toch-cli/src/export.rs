@@ -40,7 +40,7 @@ pub fn run(args: &Args) -> Result<()> {
     if args.format == "glb" {
         crate::common::check_output(&args.out)?;
     }
-    let seq = Sequence::read(&args.seq)?;
+    let seq = crate::common::read_sequence(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
     let (_, object) = load_object(&args.object)?;
     if args.format == "ply" {

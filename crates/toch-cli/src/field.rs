@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use toch_field::{FieldComputer, FieldConfig, ObjectPoints, Sequence};
+use toch_field::{FieldComputer, FieldConfig, ObjectPoints};
 use toch_geom::{clean, read_mesh};
 use toch_mano::{HandModel, LoadOptions};
 
@@ -35,7 +35,7 @@ pub struct Args {
 
 pub fn run(args: &Args) -> Result<()> {
     crate::common::check_output(&args.out)?;
-    let seq = Sequence::read(&args.seq)?;
+    let seq = crate::common::read_sequence(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
     let raw = read_mesh(&args.object)?;
     let (object, _) = clean(&raw)

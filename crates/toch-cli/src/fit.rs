@@ -68,7 +68,7 @@ pub fn run(args: &Args) -> Result<()> {
     };
     let model = HandModel::from_spec(&args.hand_model, Some(side), LoadOptions::default())?;
     let (init, start) = match &args.init {
-        Some(p) => (Sequence::read(p)?, Init::Input),
+        Some(p) => (crate::common::read_sequence(p)?, Init::Input),
         None => {
             let t = field.num_frames();
             let z = glam::DVec3::ZERO;

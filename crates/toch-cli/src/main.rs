@@ -35,6 +35,11 @@ struct Cli {
     /// Log details of each stage (solver reports, timings) to stderr.
     #[arg(short, long, global = true)]
     verbose: bool,
+    /// Accept input sequences with values outside a human hand's range (shape
+    /// coefficients beyond ±10 σ); they are refused otherwise, as a likely unit or
+    /// format error.
+    #[arg(long, global = true)]
+    force: bool,
     #[command(subcommand)]
     command: Command,
 }
@@ -72,6 +77,7 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     common::set_verbose(cli.verbose);
+    common::set_force(cli.force);
     let result = match cli.command {
         Command::Inspect(args) => inspect::run(&args),
         Command::Mano(args) => mano::run(&args),

@@ -4,7 +4,6 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result, bail};
 use toch_data::perturb::{NoiseMode, PerturbConfig, Protocol, perturb};
-use toch_field::Sequence;
 use toch_mano::{HandModel, LoadOptions};
 
 /// Arguments of `toch-cli perturb`.
@@ -44,7 +43,7 @@ pub fn run(args: &Args) -> Result<()> {
     let Some(protocol) = Protocol::parse(&args.protocol) else {
         bail!("--protocol must be T, R or B, not `{}`", args.protocol);
     };
-    let seq = Sequence::read(&args.seq)?;
+    let seq = crate::common::read_sequence(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
     let mut config = PerturbConfig::protocol(protocol, args.level);
     if args.correlated {

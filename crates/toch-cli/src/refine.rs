@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Result;
 use candle_core::Device;
 use toch::{Denoiser, FieldSource, RefineOptions, Refined, TochError};
-use toch_field::{ConsensusConfig, Sequence};
+use toch_field::ConsensusConfig;
 use toch_mano::{HandModel, LoadOptions};
 use toch_net::Checkpoint;
 
@@ -275,7 +275,7 @@ pub fn run(args: &Args) -> Result<()> {
             ("penetration", args.penetration_weight),
         ],
     )?;
-    let seq = Sequence::read(&args.seq)?;
+    let seq = crate::common::read_sequence(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
     let (_, object) = load_object(&args.object)?;
     let device = Device::Cpu;
@@ -312,7 +312,7 @@ pub fn run(args: &Args) -> Result<()> {
 
 pub fn transfer(args: &TransferArgs) -> Result<()> {
     crate::common::check_output(&args.out)?;
-    let seq = Sequence::read(&args.seq)?;
+    let seq = crate::common::read_sequence(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
     let (_, source) = load_object(&args.source_object)?;
     let (_, target) = load_object(&args.target_object)?;

@@ -195,8 +195,11 @@ pub const APPROACH_BAND_MM: (f64, f64) = (5.0, 30.0);
 /// Per-frame point lists.
 pub type Frames = Vec<Vec<DVec3>>;
 
-/// Hand vertices and joints (with fingertips) of every frame in the object frame.
+/// Hand vertices and joints (with fingertips) of every frame in the object frame. The
+/// sequence is checked against the model first (a `hand_verts` of another model's size is
+/// an error naming it, not a broken mesh later).
 pub fn object_frame_hand(seq: &Sequence, model: &HandModel) -> Result<(Frames, Frames)> {
+    seq.validate(Some(model))?;
     let params: Vec<_> = (0..seq.len()).map(|f| seq.hand_params(f)).collect();
     let outs = model.forward_batch(&params)?;
     let mut verts = Vec::with_capacity(seq.len());

@@ -11,6 +11,9 @@ use toch_mano::{Articulation, HandModel, HandParams, PoseMean, Side};
 
 use crate::error::{FieldError, Result, read_npz, write_npz};
 
+/// The largest |β| (in σ of the shape space) [`Sequence::check_physical`] accepts.
+pub const MAX_ABS_BETA: f64 = 10.0;
+
 /// A hand-object interaction sequence.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sequence {
@@ -74,23 +77,52 @@ impl Sequence {
         if !(self.fps.is_finite() && self.fps > 0.0) {
             return Err(mismatch(format!("fps must be positive, got {}", self.fps)));
         }
-        let finite = self
-            .hand_global_orient
-            .iter()
-            .chain(&self.hand_transl)
-            .chain(&self.obj_global_orient)
-            .chain(&self.obj_transl)
-            .all(|v| v.is_finite())
-            && self
-                .hand_pose
+        // NaN and infinities, named by key and frame.
+        fn bad_frame(key: &str, mut frames: impl Iterator<Item = bool>) -> Result<()> {
+            match frames.position(|ok| !ok) {
+                Some(f) => Err(FieldError::Mismatch(format!(
+                    "frame {f}: `{key}` holds NaN or infinite values"
+                ))),
+                None => Ok(()),
+            }
+        }
+        for (key, v) in [
+            ("hand_global_orient", &self.hand_global_orient),
+            ("hand_transl", &self.hand_transl),
+            ("obj_global_orient", &self.obj_global_orient),
+            ("obj_transl", &self.obj_transl),
+        ] {
+            bad_frame(key, v.iter().map(|x| x.is_finite()))?;
+        }
+        bad_frame(
+            "hand_pose",
+            self.hand_pose
                 .iter()
-                .flatten()
-                .chain(&self.hand_betas)
-                .all(|x| x.is_finite());
-        if !finite {
-            return Err(mismatch(
-                "the sequence contains NaN or infinite values".into(),
-            ));
+                .map(|p| p.iter().all(|x| x.is_finite())),
+        )?;
+        if !self.hand_betas.iter().all(|x| x.is_finite()) {
+            return Err(mismatch("`hand_betas` holds NaN or infinite values".into()));
+        }
+        // The optional posed points: one list per frame, the same size in every frame.
+        for (key, points) in [
+            ("hand_verts", &self.hand_verts),
+            ("hand_joints", &self.hand_joints),
+        ] {
+            let Some(points) = points else { continue };
+            if points.len() != t {
+                return Err(mismatch(format!(
+                    "`{key}` has {} frames, the sequence {t}",
+                    points.len()
+                )));
+            }
+            let n = points[0].len();
+            if let Some(f) = points.iter().position(|p| p.len() != n) {
+                return Err(mismatch(format!(
+                    "frame {f}: `{key}` has {} points, frame 0 has {n}",
+                    points[f].len()
+                )));
+            }
+            bad_frame(key, points.iter().map(|p| p.iter().all(|x| x.is_finite())))?;
         }
         if let Some(m) = model {
             if let Some((f, p)) = self
@@ -100,14 +132,14 @@ impl Sequence {
                 .find(|(_, p)| p.len() != m.articulated_len())
             {
                 return Err(mismatch(format!(
-                    "frame {f}: hand_pose has {} values, the hand model needs {}",
+                    "frame {f}: `hand_pose` has {} values, the hand model needs {}",
                     p.len(),
                     m.articulated_len()
                 )));
             }
             if self.hand_betas.len() > m.num_betas() {
                 return Err(mismatch(format!(
-                    "hand_betas has {} values, the hand model has {}",
+                    "`hand_betas` has {} values, the hand model has {}",
                     self.hand_betas.len(),
                     m.num_betas()
                 )));
@@ -116,11 +148,44 @@ impl Sequence {
                 && let Some(frame) = v.iter().find(|f| f.len() != m.num_vertices())
             {
                 return Err(mismatch(format!(
-                    "hand_verts has {} vertices per frame, the hand model has {}",
+                    "`hand_verts` has shape (T, {}, 3), the hand model `{}` has {} vertices: \
+                     expected (T, {}, 3)",
                     frame.len(),
+                    m.name(),
+                    m.num_vertices(),
                     m.num_vertices()
                 )));
             }
+            let nj = m.num_joints();
+            if let Some(j) = &self.hand_joints
+                && let Some(frame) = j.iter().find(|f| f.len() != nj && f.len() != nj + 5)
+            {
+                return Err(mismatch(format!(
+                    "`hand_joints` has shape (T, {}, 3), expected (T, {nj}, 3) or, with the \
+                     fingertips, (T, {}, 3) for the hand model `{}`",
+                    frame.len(),
+                    nj + 5,
+                    m.name()
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Values no hand has: shape coefficients beyond ±[`MAX_ABS_BETA`] σ (a hand several
+    /// times any human's size, or a unit error). [`Sequence::validate`] checks structure;
+    /// this checks plausibility, and callers may let a user override it (`--force`).
+    pub fn check_physical(&self) -> Result<()> {
+        if let Some((k, b)) = self
+            .hand_betas
+            .iter()
+            .enumerate()
+            .find(|(_, b)| b.abs() > MAX_ABS_BETA)
+        {
+            return Err(FieldError::Mismatch(format!(
+                "`hand_betas`[{k}] = {b} is beyond ±{MAX_ABS_BETA} σ of the shape space: no human \
+                 hand is that far from the mean"
+            )));
         }
         Ok(())
     }
@@ -284,9 +349,27 @@ impl Sequence {
             hand_global_orient: vec3s("hand_global_orient")?,
             hand_pose: rows("hand_pose", None)?,
             hand_transl: vec3s("hand_transl")?,
-            hand_betas: betas
-                .to_f64()
-                .map_err(|e| invalid(format!("`hand_betas`: {e}")))?,
+            hand_betas: {
+                let v = betas
+                    .to_f64()
+                    .map_err(|e| invalid(format!("`hand_betas`: {e}")))?;
+                // One shape for the whole sequence: (B,) or (1, B); per-frame rows (T, B)
+                // are accepted when they are all the same, as smplx users often save them.
+                match betas.shape.as_slice() {
+                    [_] => v,
+                    [1, _] => v,
+                    [rows, b] if *b > 0 && v.chunks_exact(*b).all(|r| r == &v[..*b]) => {
+                        let _ = rows;
+                        v[..*b].to_vec()
+                    }
+                    s => {
+                        return Err(invalid(format!(
+                            "`hand_betas` has shape {s:?}, expected (B,): one set of shape \
+                             coefficients for the sequence (rows of a (T, B) array differ)"
+                        )));
+                    }
+                }
+            },
             side,
             obj_global_orient: vec3s("obj_global_orient")?,
             obj_transl: vec3s("obj_transl")?,

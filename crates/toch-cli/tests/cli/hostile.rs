@@ -109,6 +109,37 @@ fn setup() -> Files {
         "hand_transl",
         Array::from_f64(&[frames, 3], &transl).unwrap(),
     );
+    // Validation: per-frame betas that differ, a hand_verts of another size, NaN in the
+    // optional hand_joints, betas no hand has.
+    let rows: Vec<f64> = (0..frames * 10).map(|i| (i % 7) as f64 * 0.1).collect();
+    with_array(
+        &f.p("gt.npz"),
+        &f.p("betas_rows.npz"),
+        "hand_betas",
+        Array::from_f64(&[frames, 10], &rows).unwrap(),
+    );
+    with_array(
+        &f.p("gt.npz"),
+        &f.p("verts_shape.npz"),
+        "hand_verts",
+        Array::from_f64(&[frames, 10, 3], &vec![0.01; frames * 30]).unwrap(),
+    );
+    let mut joints = vec![0.02; frames * 21 * 3];
+    joints[2 * 63 + 5] = f64::NAN;
+    with_array(
+        &f.p("gt.npz"),
+        &f.p("nan_joints.npz"),
+        "hand_joints",
+        Array::from_f64(&[frames, 21, 3], &joints).unwrap(),
+    );
+    let mut betas = vec![0.0; 10];
+    betas[3] = 1e6;
+    with_array(
+        &f.p("gt.npz"),
+        &f.p("big_betas.npz"),
+        "hand_betas",
+        Array::from_f64(&[10], &betas).unwrap(),
+    );
     let field = TochField::read(f.p("field.npz")).unwrap();
     let n = field.num_points();
     let mut d: Vec<f32> = field.d.iter().flatten().copied().collect();
@@ -298,6 +329,36 @@ fn every_command_refuses_broken_input_cleanly() {
                 &p("left.npz"),
             ]),
             vec!["left.npz", "left"],
+        ),
+        (
+            args(&["perturb", "--seq", &p("betas_rows.npz")]),
+            vec!["betas_rows.npz", "`hand_betas`", "expected (B,)"],
+        ),
+        (
+            args(&[
+                "eval",
+                "--object",
+                &cube,
+                "--pred",
+                &p("verts_shape.npz"),
+                "--gt",
+                &p("gt.npz"),
+                "--json",
+                "OUT",
+            ]),
+            vec!["verts_shape.npz", "`hand_verts`", "(T, 10, 3)"],
+        ),
+        (
+            args(&["field", "--object", &cube, "--seq", &p("nan_joints.npz")]),
+            vec!["nan_joints.npz", "frame 2", "`hand_joints`", "NaN"],
+        ),
+        (
+            args(&["refine", "--object", &cube, "--seq", &p("big_betas.npz")]),
+            vec!["big_betas.npz", "`hand_betas`", "--force"],
+        ),
+        (
+            args(&["perturb", "--seq", &p("big_betas.npz")]),
+            vec!["big_betas.npz", "1000000", "--force"],
         ),
         (
             args(&["perturb", "--seq", &p("cut_seq.npz")]),
@@ -833,4 +894,42 @@ fn unused_archive_members_cost_no_memory_and_the_total_is_capped() {
         &["perturb", "--seq", &f.p("gt.npz"), "--out", &f.p("bq.npz")],
     );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn force_accepts_implausible_values_and_equal_beta_rows_are_one_shape() {
+    let f = setup();
+    // `--force` is the escape hatch for the physical range (structure is still checked).
+    let o = toch(&[
+        "perturb",
+        "--force",
+        "--seq",
+        &f.p("big_betas.npz"),
+        "--out",
+        &f.p("p.npz"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(Sequence::read(f.p("p.npz")).unwrap().hand_betas[3], 1e6);
+    let o = toch(&[
+        "perturb",
+        "--force",
+        "--seq",
+        &f.p("nan_joints.npz"),
+        "--out",
+        &f.p("q.npz"),
+    ]);
+    assert!(!o.status.success());
+    // Per-frame betas that are all the same are the sequence's betas.
+    let gt = Sequence::read(f.p("gt.npz")).unwrap();
+    let rows: Vec<f64> = (0..gt.len()).flat_map(|_| gt.hand_betas.clone()).collect();
+    with_array(
+        &f.p("gt.npz"),
+        &f.p("same_rows.npz"),
+        "hand_betas",
+        Array::from_f64(&[gt.len(), gt.hand_betas.len()], &rows).unwrap(),
+    );
+    assert_eq!(
+        Sequence::read(f.p("same_rows.npz")).unwrap().hand_betas,
+        gt.hand_betas
+    );
 }
