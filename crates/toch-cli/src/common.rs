@@ -32,6 +32,60 @@ pub fn read_sequence(path: &Path) -> Result<toch_field::Sequence> {
     Ok(seq)
 }
 
+/// An error and its causes on one line, each said once: a cause whose text the line
+/// already holds (a context that repeats the path and the OS error of the error it wraps)
+/// is left out, and so is a part repeated right after itself (a path named by two layers).
+pub fn error_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string().replace(['\n', '\r'], " ");
+        if line.contains(&text) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+    }
+    // Layers that each name the file: `a.npz: a.npz: is a directory` says it once.
+    let mut parts: Vec<&str> = line.split(": ").collect();
+    parts.dedup();
+    parts.join(": ")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_error_line_says_each_cause_once() {
+        let os = std::io::Error::new(std::io::ErrorKind::IsADirectory, "Is a directory");
+        let e = anyhow::Error::new(os)
+            .context("/x/synth: Is a directory")
+            .context("/x/synth: /x/synth: Is a directory");
+        assert_eq!(error_line(&e), "/x/synth: Is a directory");
+        let e = anyhow::anyhow!("no faces").context("mesh.ply");
+        assert_eq!(error_line(&e), "mesh.ply: no faces");
+    }
+
+    #[test]
+    fn sizes_outside_hand_held_objects_name_the_likely_unit() {
+        assert!(size_warning(glam::Vec3::new(0.1, 0.05, 0.2)).is_none());
+        let mm = size_warning(glam::Vec3::new(160.0, 80.0, 60.0)).unwrap();
+        assert!(
+            mm.contains("160.0 m") && mm.contains("millimetres") && mm.contains("16.0 cm"),
+            "{mm}"
+        );
+        let cm = size_warning(glam::Vec3::new(3.0, 1.0, 1.0)).unwrap();
+        assert!(cm.contains("centimetres") && cm.contains("3.0 cm"), "{cm}");
+        let tiny = size_warning(glam::Vec3::new(0.001, 0.001, 0.002)).unwrap();
+        assert!(
+            tiny.contains("smaller") && tiny.contains("2.00 mm"),
+            "{tiny}"
+        );
+    }
+}
+
 /// Prints a log line to stderr under `-v`.
 pub fn log(message: impl FnOnce() -> String) {
     if VERBOSE.load(std::sync::atomic::Ordering::Relaxed) {
@@ -83,8 +137,30 @@ pub fn mesh_files(paths: &[PathBuf]) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// Reads and cleans an object mesh (the four-step cleaning of `toch_geom::clean`).
-pub fn load_object(path: &Path) -> Result<(String, Mesh)> {
+/// What a command does with its object mesh.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ObjectUse {
+    /// Signed distances, rays from inside, volumes: the mesh must be closed.
+    Compute,
+    /// Drawing only (`export`): an open mesh is drawn as it is.
+    Display,
+}
+
+/// Reads an object mesh the way every command does, returning its name (the file stem)
+/// and the cleaned mesh:
+/// - a folder, a missing file or an unknown format is an error naming the path
+///   ([`toch_geom::read_mesh`]);
+/// - for [`ObjectUse::Compute`], a mesh that is open after cleaning is refused, with what
+///   to do about it (every command that computes with the object: one policy);
+/// - when `seq` names its object (`object_name`), a mesh of another name is refused
+///   unless `--force`;
+/// - a mesh whose size is outside that of hand-held objects gets a warning naming the
+///   likely unit.
+pub fn load_object(
+    path: &Path,
+    usage: ObjectUse,
+    seq: Option<&toch_field::Sequence>,
+) -> Result<(String, Mesh)> {
     let raw = read_mesh(path)?;
     let (mesh, _) =
         clean(&raw).with_context(|| format!("{}: no face survives cleaning", path.display()))?;
@@ -92,7 +168,68 @@ pub fn load_object(path: &Path) -> Result<(String, Mesh)> {
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "object".into());
+    let report = toch_geom::MeshReport::of(&mesh);
+    if usage == ObjectUse::Compute
+        && let Some(reason) = report.open_reason()
+    {
+        bail!(
+            "{}: the mesh is not closed after cleaning ({reason}), so inside and outside are \
+             undefined: close its holes (MeshLab: Filters > Remeshing > Close Holes; Blender: \
+             Select > All by Trait > Non Manifold, then Face > Fill; trimesh: \
+             `mesh.fill_holes()`) and pass the closed mesh (`toch-cli inspect` shows what is open)",
+            path.display()
+        );
+    }
+    if let Some(recorded) = seq.and_then(|s| s.object_name.as_deref())
+        && recorded != name
+        && !FORCE.load(std::sync::atomic::Ordering::Relaxed)
+    {
+        bail!(
+            "{}: the sequence was recorded with the object `{recorded}`, not `{name}`: pass \
+             `{recorded}`'s mesh, or --force if this file is that object under another name",
+            path.display()
+        );
+    }
+    if let Some(warning) = size_warning(report.extents()) {
+        eprintln!("warning: {}: {warning}", path.display());
+    }
     Ok((name, mesh))
+}
+
+/// A warning when a mesh's largest side (metres) is outside the range of hand-held
+/// objects (5 mm to 2 m), with the unit it was likely written in.
+pub fn size_warning(extents_m: glam::Vec3) -> Option<String> {
+    let side = extents_m.max_element() as f64;
+    if (0.005..=2.0).contains(&side) {
+        return None;
+    }
+    let plausible = |m: f64| (0.01..=1.0).contains(&m);
+    let hint = if side > 2.0 {
+        [
+            ("millimetres", 1e-3, "0.001"),
+            ("centimetres", 1e-2, "0.01"),
+        ]
+        .iter()
+        .find(|(_, k, _)| plausible(side * k))
+        .map(|(unit, k, by)| {
+            format!(
+                ": if it is in {unit}, it is {:.1} cm across (scale it by {by} to metres)",
+                side * k * 100.0
+            )
+        })
+        .unwrap_or_default()
+    } else {
+        String::new()
+    };
+    Some(format!(
+        "the mesh is {} across, {} than a hand-held object (lengths are read as metres){hint}",
+        if side >= 1.0 {
+            format!("{side:.1} m")
+        } else {
+            format!("{:.2} mm", side * 1000.0)
+        },
+        if side > 2.0 { "larger" } else { "smaller" }
+    ))
 }
 
 /// Sequence files (`.npz`) in a folder and its subfolders (e.g. `sequences/<split>/` as

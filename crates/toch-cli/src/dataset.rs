@@ -7,7 +7,7 @@ use toch_data::dataset::{BuildConfig, DatasetObject, Prefit, SplitSpec, build_da
 use toch_data::perturb::PerturbConfig;
 use toch_mano::{HandModel, LoadOptions, Side};
 
-use crate::common::{load_object, mesh_files, npz_files, progress};
+use crate::common::{ObjectUse, load_object, mesh_files, npz_files, progress};
 
 /// Arguments of `toch-cli dataset`.
 #[derive(clap::Args)]
@@ -97,7 +97,7 @@ fn build(args: &BuildArgs) -> Result<()> {
     let objects = mesh_files(&args.objects)?
         .iter()
         .map(|f| {
-            let (name, mesh) = load_object(f)?;
+            let (name, mesh) = load_object(f, ObjectUse::Compute, None)?;
             Ok(DatasetObject {
                 name,
                 mesh,

@@ -11,7 +11,7 @@ use toch_data::perturb::{PerturbConfig, Protocol, perturb};
 use toch_eval::{EvalConfig, EvalObject, PreparedTruth};
 use toch_mano::{HandModel, Side};
 
-use crate::common::load_object;
+use crate::common::{ObjectUse, load_object};
 use crate::plot::{Panel, write_png};
 
 /// Arguments of `toch-cli demo`.
@@ -40,7 +40,7 @@ pub fn run(args: &Args) -> Result<()> {
         bail!("{}: not found (pass --object MESH)", object_path.display());
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}", args.out.display()))?;
-    let (name, mesh) = load_object(&object_path)?;
+    let (name, mesh) = load_object(&object_path, ObjectUse::Compute, None)?;
     let model = HandModel::builtin(Side::Right)?;
     eprintln!("1/4 synthesising a grasp sequence on {name} (built-in hand)…");
     let grasp_object = GraspObject::new(&name, mesh.clone(), 0)?;

@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 use toch_eval::{EvalConfig, EvalObject, PreparedTruth, Report};
 use toch_mano::{HandModel, LoadOptions};
 
-use crate::common::load_object;
+use crate::common::{ObjectUse, load_object};
 
 /// Arguments of `toch-cli eval`.
 #[derive(clap::Args)]
@@ -118,12 +118,28 @@ pub fn table(columns: &[(&str, &Report)]) -> String {
         s += &format!("{name:>12}");
     }
     s.push('\n');
+    let mut any_none = false;
     for (label, f) in &rows {
         s += &format!("{label:<52}");
         for (_, r) in columns {
-            s += &format!("{:>12.3}", f(r));
+            // An IoU over no contact at all is not a score: neither hand touches.
+            let none = label.contains("contact IoU")
+                && if label.starts_with("contact frames") {
+                    r.contact_frames.contact_union_points == 0
+                } else {
+                    r.all.contact_union_points == 0
+                };
+            if none {
+                any_none = true;
+                s += &format!("{:>12}", "n/a");
+            } else {
+                s += &format!("{:>12.3}", f(r));
+            }
         }
         s.push('\n');
+    }
+    if any_none {
+        s += "n/a: neither hand touches the object in those frames, so there is no contact to compare\n";
     }
     s += &format!(
         "frames: {} (contact {}, approach {})\n",
@@ -139,7 +155,7 @@ pub fn run(args: &Args) -> Result<()> {
     let pred = crate::common::read_sequence(&args.pred)?;
     let gt = crate::common::read_sequence(&args.gt)?;
     let model = HandModel::from_spec(&args.hand_model, Some(gt.side), LoadOptions::default())?;
-    let (_, mesh) = load_object(&args.object)?;
+    let (_, mesh) = load_object(&args.object, ObjectUse::Compute, Some(&gt))?;
     let config = EvalConfig::default();
     let object =
         EvalObject::new(&mesh, &config).with_context(|| args.object.display().to_string())?;

@@ -13,7 +13,7 @@ use toch_field::Sequence;
 use toch_geom::{Mesh, io::write_mesh};
 use toch_mano::{HandModel, LoadOptions};
 
-use crate::common::load_object;
+use crate::common::{ObjectUse, load_object};
 
 /// Arguments of `toch-cli export`.
 #[derive(clap::Args)]
@@ -42,7 +42,7 @@ pub fn run(args: &Args) -> Result<()> {
     }
     let seq = crate::common::read_sequence(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
-    let (_, object) = load_object(&args.object)?;
+    let (_, object) = load_object(&args.object, ObjectUse::Display, Some(&seq))?;
     if args.format == "ply" {
         std::fs::create_dir_all(&args.out).with_context(|| format!("{}", args.out.display()))?;
         let hands = world_hands(&seq, &model)?;

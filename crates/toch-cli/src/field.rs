@@ -4,7 +4,6 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use toch_field::{FieldComputer, FieldConfig, ObjectPoints};
-use toch_geom::{clean, read_mesh};
 use toch_mano::{HandModel, LoadOptions};
 
 /// Arguments of `field`.
@@ -37,9 +36,8 @@ pub fn run(args: &Args) -> Result<()> {
     crate::common::check_output(&args.out)?;
     let seq = crate::common::read_sequence(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
-    let raw = read_mesh(&args.object)?;
-    let (object, _) = clean(&raw)
-        .with_context(|| format!("{}: no face survives cleaning", args.object.display()))?;
+    let (_, object) =
+        crate::common::load_object(&args.object, crate::common::ObjectUse::Compute, Some(&seq))?;
     let points = ObjectPoints::sample(&object, args.points, args.seed)
         .with_context(|| format!("{}: cannot sample object points", args.object.display()))?;
     let config = FieldConfig {

@@ -106,7 +106,8 @@ pub fn run(args: &Args) -> Result<()> {
     };
     // The object matters to the fit only through the penetration term.
     let grid = if config.weights.penetration > 0.0 {
-        let (_, mesh) = crate::common::load_object(&args.object)?;
+        let (_, mesh) =
+            crate::common::load_object(&args.object, crate::common::ObjectUse::Compute, None)?;
         Some(toch_fit::penetration_grid(&mesh).with_context(|| args.object.display().to_string())?)
     } else {
         None

@@ -63,11 +63,15 @@ fn print_table(path: &std::path::Path, r: &MeshReport, stats: Option<CleanStats>
         r.area_m2,
         r.area_m2 * 1e4
     );
-    println!(
-        "  volume            {:.9} m³ ({:.2} cm³)",
-        r.volume_m3,
-        r.volume_m3 * 1e6
-    );
+    if r.watertight {
+        println!(
+            "  volume            {:.9} m³ ({:.2} cm³)",
+            r.volume_m3,
+            r.volume_m3 * 1e6
+        );
+    } else {
+        println!("  volume            undefined (the mesh is not closed)");
+    }
     println!(
         "  bbox min          [{:.5}, {:.5}, {:.5}] m",
         r.bbox_min[0], r.bbox_min[1], r.bbox_min[2]

@@ -35,9 +35,10 @@ struct Cli {
     /// Log details of each stage (solver reports, timings) to stderr.
     #[arg(short, long, global = true)]
     verbose: bool,
-    /// Accept input sequences with values outside a human hand's range (shape
-    /// coefficients beyond ±10 σ); they are refused otherwise, as a likely unit or
-    /// format error.
+    /// Accept input that looks wrong and is refused otherwise: sequences with values
+    /// outside a human hand's range (shape coefficients beyond ±10 σ, a likely unit or
+    /// format error), and an object mesh whose file name is not the sequence's
+    /// `object_name`.
     #[arg(long, global = true)]
     force: bool,
     #[command(subcommand)]
@@ -96,10 +97,7 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            // One line: the error and its causes.
-            let chain: Vec<String> = e.chain().map(|c| c.to_string()).collect();
-            let line = chain.join(": ").replace(['\n', '\r'], " ");
-            eprintln!("error: {line}");
+            eprintln!("error: {}", common::error_line(&e));
             ExitCode::FAILURE
         }
     }

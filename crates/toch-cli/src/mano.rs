@@ -41,9 +41,27 @@ pub fn run(args: &Args) -> Result<()> {
     };
     let npz = Npz::read_members(
         &args.params,
-        &["global_orient", "hand_pose", "betas", "transl"],
+        &[
+            "global_orient",
+            "hand_pose",
+            "betas",
+            "transl",
+            "hand_global_orient",
+            "hand_transl",
+        ],
     )?;
     let p = args.params.display();
+    // An interaction sequence shares `hand_pose` with this layout but keeps its
+    // orientation, translation and shape under other names: posing it from `hand_pose`
+    // alone would silently drop them.
+    if npz.get("hand_global_orient").is_some() || npz.get("hand_transl").is_some() {
+        bail!(
+            "{p} is an interaction sequence (it has `hand_global_orient` / `hand_transl`), \
+             not hand-model parameters (`global_orient`, `hand_pose`, `betas`, `transl`): \
+             to get its posed hand use `toch-cli export --format ply` (meshes per frame), \
+             or `refine`/`fit`, whose outputs hold `hand_verts` and `hand_joints`"
+        );
+    }
     let widths = [
         ("global_orient", 3),
         ("hand_pose", model.articulated_len()),

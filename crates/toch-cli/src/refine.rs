@@ -9,7 +9,7 @@ use toch_field::ConsensusConfig;
 use toch_mano::{HandModel, LoadOptions};
 use toch_net::Checkpoint;
 
-use crate::common::{WeightArgs, load_object};
+use crate::common::{ObjectUse, WeightArgs, load_object};
 
 /// Arguments of `toch-cli refine`.
 #[derive(clap::Args)]
@@ -277,7 +277,7 @@ pub fn run(args: &Args) -> Result<()> {
     )?;
     let seq = crate::common::read_sequence(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
-    let (_, object) = load_object(&args.object)?;
+    let (_, object) = load_object(&args.object, ObjectUse::Compute, Some(&seq))?;
     let device = Device::Cpu;
     let ck = toch::load_checkpoint(args.checkpoint.as_deref(), &device)?;
     let mut options = RefineOptions {
@@ -314,8 +314,8 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
     crate::common::check_output(&args.out)?;
     let seq = crate::common::read_sequence(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
-    let (_, source) = load_object(&args.source_object)?;
-    let (_, target) = load_object(&args.target_object)?;
+    let (_, source) = load_object(&args.source_object, ObjectUse::Compute, Some(&seq))?;
+    let (_, target) = load_object(&args.target_object, ObjectUse::Compute, None)?;
     let device = Device::Cpu;
     let ck = toch::load_checkpoint(args.checkpoint.as_deref(), &device)?;
     let options = RefineOptions::default();

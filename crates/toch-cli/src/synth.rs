@@ -7,7 +7,7 @@ use toch_data::grasp::GraspObject;
 use toch_data::motion::{MotionConfig, QualityReport, synthesize_set};
 use toch_mano::{HandModel, LoadOptions, Side};
 
-use crate::common::{load_object, mesh_files, progress};
+use crate::common::{ObjectUse, load_object, mesh_files, progress};
 
 /// Arguments of `toch-cli synth`.
 #[derive(clap::Args)]
@@ -59,7 +59,7 @@ pub fn run(args: &Args) -> Result<()> {
     let objects = files
         .iter()
         .map(|f| {
-            let (name, mesh) = load_object(f)?;
+            let (name, mesh) = load_object(f, ObjectUse::Compute, None)?;
             GraspObject::new(&name, mesh, 0).with_context(|| format!("{}", f.display()))
         })
         .collect::<Result<Vec<_>>>()?;

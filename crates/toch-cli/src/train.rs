@@ -94,6 +94,14 @@ pub fn run(args: &Args) -> Result<()> {
     let loading = std::time::Instant::now();
     let train_set = FieldDataset::open(&args.data, "train")?;
     let val_set = FieldDataset::open(&args.data, "val").ok();
+    if val_set.is_none() {
+        eprintln!(
+            "warning: {} has no validation clips (shards/val), so `best` is chosen by the \
+             training loss, which says nothing about held-out sequences; build the dataset \
+             with a validation split to choose by validation loss",
+            args.data.display()
+        );
+    }
     eprintln!(
         "loaded the dataset in {:.1} s",
         loading.elapsed().as_secs_f64()
@@ -190,7 +198,12 @@ pub fn run(args: &Args) -> Result<()> {
     }
     if let Some((epoch, loss)) = log.best {
         println!(
-            "best: epoch {epoch}, loss {loss:.4} -> {}",
+            "best: epoch {epoch}, {} loss {loss:.4} -> {}",
+            if val_set.is_some() {
+                "validation"
+            } else {
+                "training"
+            },
             args.out.join("best.json").display()
         );
     }

@@ -138,8 +138,12 @@ pub struct Summary {
     /// `iv_solid` at the second pitch (if any), cm³.
     pub iv2_cm3: f64,
     /// `contact_iou` (object points within the threshold; frames where either is in
-    /// contact), %.
+    /// contact), %. 100 when neither hand touches the object in these frames
+    /// ([`Summary::contact_union_points`] is then 0, and tables print it as n/a).
     pub contact_iou_pct: f64,
+    /// Object points in contact with either hand, summed over the frames: the IoU's
+    /// denominator (0: no contact to compare).
+    pub contact_union_points: usize,
     /// `pd_mean_all`, mm.
     pub pd_mean_mm: f64,
     /// `pd_max_surface` (mean over frames of the per-frame max), mm.
@@ -534,6 +538,7 @@ impl<'a> PreparedTruth<'a> {
                 } else {
                     100.0 * ci as f64 / cu as f64
                 },
+                contact_union_points: cu,
                 pd_mean_mm: m(&|f| pvals[f].pd_mean_mm),
                 pd_max_mm: m(&|f| pvals[f].pd_max_mm),
                 min_distance_mm: m(&|f| pvals[f].min_distance_mm),

@@ -331,6 +331,34 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["left.npz", "left"],
         ),
         (
+            // A mesh that is not the sequence's object (its `object_name`).
+            args(&[
+                "field",
+                "--object",
+                &fixture("013_apple.ply").display().to_string(),
+                "--seq",
+                &p("gt.npz"),
+            ]),
+            vec!["013_apple.ply", "`077_rubiks_cube`", "--force"],
+        ),
+        (
+            // Open meshes: one policy in every command that computes with the object.
+            args(&["field", "--object", &p("open.ply"), "--seq", &p("gt.npz")]),
+            vec!["open.ply", "not closed", "Close Holes"],
+        ),
+        (
+            args(&["synth", "--objects", &p("open.ply"), "--out", "OUT"]),
+            vec!["open.ply", "not closed", "Close Holes"],
+        ),
+        (
+            args(&["inspect", f.dir.path().to_str().unwrap()]),
+            vec!["is a folder, not a mesh file"],
+        ),
+        (
+            args(&["mano", "--params", &p("gt.npz")]),
+            vec!["gt.npz", "interaction sequence", "export"],
+        ),
+        (
             args(&["perturb", "--seq", &p("betas_rows.npz")]),
             vec!["betas_rows.npz", "`hand_betas`", "expected (B,)"],
         ),
@@ -932,4 +960,86 @@ fn force_accepts_implausible_values_and_equal_beta_rows_are_one_shape() {
         Sequence::read(f.p("same_rows.npz")).unwrap().hand_betas,
         gt.hand_betas
     );
+}
+
+#[test]
+fn warnings_and_overrides_say_what_happened() {
+    let f = setup();
+    let apple = fixture("013_apple.ply").display().to_string();
+    // `--force` accepts a mesh under another name.
+    let o = toch(&[
+        "field",
+        "--force",
+        "--object",
+        &apple,
+        "--seq",
+        &f.p("gt.npz"),
+        "--points",
+        "200",
+        "--out",
+        &f.p("fa.npz"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // A mesh in millimetres is used, with a warning naming the likely unit.
+    let cube = toch_geom::read_mesh(fixture("077_rubiks_cube.ply")).unwrap();
+    let big = Mesh::new(
+        cube.vertices().iter().map(|v| *v * 1000.0).collect(),
+        cube.faces().to_vec(),
+    )
+    .unwrap();
+    std::fs::create_dir(f.p("mm")).unwrap();
+    let mm = f.dir.path().join("mm/077_rubiks_cube.ply");
+    write_ply(&mm, &big, PlyEncoding::BinaryLittleEndian, &[]).unwrap();
+    let o = toch(&[
+        "field",
+        "--object",
+        mm.to_str().unwrap(),
+        "--seq",
+        &f.p("gt.npz"),
+        "--points",
+        "200",
+        "--out",
+        &f.p("fm.npz"),
+    ]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{e}");
+    assert!(
+        e.contains("warning") && e.contains("millimetres") && e.contains("0.001"),
+        "{e}"
+    );
+    // An open mesh can still be exported (drawing needs no inside), and `inspect` says
+    // its volume is undefined.
+    let o = toch(&[
+        "export",
+        "--object",
+        &f.p("open.ply"),
+        "--seq",
+        &f.p("gt.npz"),
+        "--force",
+        "--out",
+        &f.p("open.glb"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = toch_ok(&["inspect", &f.p("open.ply")]);
+    assert!(out.contains("volume            undefined"), "{out}");
+    // No contact in either sequence: the contact IoU is not a score.
+    let mut far = Sequence::read(f.p("gt.npz")).unwrap();
+    for t in &mut far.hand_transl {
+        t.z += 1.0;
+    }
+    far.contact = None;
+    far.write(f.p("far.npz")).unwrap();
+    let cube_path = fixture("077_rubiks_cube.ply").display().to_string();
+    let out = toch_ok(&[
+        "eval",
+        "--object",
+        &cube_path,
+        "--pred",
+        &f.p("far.npz"),
+        "--gt",
+        &f.p("far.npz"),
+    ]);
+    let iou = out.lines().find(|l| l.starts_with("contact IoU")).unwrap();
+    assert!(iou.contains("n/a") && !iou.contains("100.000"), "{out}");
+    assert!(out.contains("neither hand touches"), "{out}");
 }

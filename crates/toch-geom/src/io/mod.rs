@@ -56,6 +56,12 @@ impl MeshFormat {
 /// [`crate::clean`] to repair scans.
 pub fn read_mesh(path: impl AsRef<Path>) -> Result<Mesh> {
     let path = path.as_ref();
+    if path.is_dir() {
+        return Err(GeomError::Parse {
+            path: path.to_path_buf(),
+            message: "is a folder, not a mesh file (.ply, .obj or .stl)".into(),
+        });
+    }
     match MeshFormat::from_path(path)? {
         MeshFormat::Ply => read_ply(path),
         MeshFormat::Stl => read_stl(path),
