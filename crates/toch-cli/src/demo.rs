@@ -113,13 +113,25 @@ pub fn run(args: &Args) -> Result<()> {
         .with_posed_hand(&model)?
         .write(args.out.join("input.npz"))?;
     refined.sequence.write(args.out.join("refined.npz"))?;
-    for (file, seq) in [
-        ("ground_truth.glb", &gt),
-        ("input.glb", &noisy),
-        ("refined.glb", &refined.sequence),
-    ] {
-        crate::export::write_glb(&args.out.join(file), &mesh, seq, &model)?;
+    let shown = [
+        ("ground_truth", &gt),
+        ("input", &noisy),
+        ("refined", &refined.sequence),
+    ];
+    let options = crate::export::GlbOptions::default();
+    for (name, seq) in shown {
+        crate::export::write_glb(
+            &args.out.join(format!("{name}.glb")),
+            &mesh,
+            &[(name.to_string(), seq)],
+            &model,
+            &options,
+        )?;
     }
+    // All three on one object, each hand in its own colour.
+    let all: Vec<(String, &toch_field::Sequence)> =
+        shown.iter().map(|(n, s)| (n.to_string(), *s)).collect();
+    crate::export::write_glb(&args.out.join("compare.glb"), &mesh, &all, &model, &options)?;
     let report = serde_json::json!({
         "object": name, "seed": args.seed, "frames": gt.len(),
         "ground_truth": r_gt, "input": r_in, "smoothed": r_sm, "refined": r_out, "times_s": refined.times,

@@ -4,6 +4,7 @@
 mod common;
 
 mod determinism;
+mod export;
 mod field;
 mod hostile;
 mod inspect;

@@ -229,7 +229,9 @@ fn synth_perturb_build_refine_eval_export() {
     assert_eq!(&glb[..4], b"glTF");
     let doc = gltf::Gltf::from_slice(&glb).expect("a valid glTF binary");
     assert_eq!(doc.animations().count(), 1);
-    assert_eq!(doc.meshes().count(), 1 + seq.len());
+    // The object and one skinned hand (tests/cli/export.rs checks the skin).
+    assert_eq!(doc.meshes().count(), 2);
+    assert_eq!(doc.skins().count(), 1);
     toch_ok(&[
         "export",
         "--object",
