@@ -381,11 +381,11 @@ fn skinned_hand(
             DVec3::new(p[3 * (j - 1)], p[3 * (j - 1) + 1], p[3 * (j - 1) + 2])
         }
     };
-    for j in 0..nj {
+    for (j, &node) in joint_nodes.iter().enumerate() {
         let rot: Vec<f32> = (0..frames)
             .flat_map(|f| quat(DQuat::from_scaled_axis(pose_of(f, j))))
             .collect();
-        g.animate(joint_nodes[j], "rotation", time_acc, &rot, "VEC4", "LINEAR");
+        g.animate(node, "rotation", time_acc, &rot, "VEC4", "LINEAR");
     }
     let root_tr: Vec<f32> = (0..frames)
         .flat_map(|f| (rj[0] + seq.hand_transl[f]).as_vec3().to_array())
