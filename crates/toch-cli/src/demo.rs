@@ -12,7 +12,7 @@ use toch_eval::{EvalConfig, EvalObject, PreparedTruth};
 use toch_mano::{HandModel, Side};
 
 use crate::common::{ObjectUse, load_object};
-use crate::plot::{Panel, write_png};
+use crate::plot::{Panel, Series, write_png};
 
 /// Arguments of `toch-cli demo`.
 #[derive(clap::Args)]
@@ -140,35 +140,59 @@ pub fn run(args: &Args) -> Result<()> {
         &args.out.join("report.json"),
         serde_json::to_string_pretty(&report)?.as_bytes(),
     )?;
-    let (red, blue, grey) = ([220, 40, 40], [30, 90, 220], [150, 150, 150]);
+    // The ground truth last and widest, so that it is on top.
+    let line = |label: &str, colour: [u8; 3], width: u32, values: &[f64]| Series {
+        label: label.into(),
+        colour,
+        width,
+        values: values.to_vec(),
+    };
+    let (red, orange, blue, grey) = ([215, 45, 40], [240, 150, 30], [30, 90, 220], [90, 90, 90]);
+    let three = |f: &dyn Fn(&toch_eval::Report) -> Vec<f64>| {
+        vec![
+            line("input (noisy)", red, 2, &f(&r_in)),
+            line("smoothed (±2 frames)", orange, 2, &f(&r_sm)),
+            line("refined", blue, 2, &f(&r_out)),
+        ]
+    };
+    // Contact IoU is undefined where neither hand touches: a gap, not 100 %.
+    let iou = |r: &toch_eval::Report| -> Vec<f64> {
+        r.per_frame_contact_iou_pct
+            .iter()
+            .zip(&r.per_frame_contact_union_points)
+            .map(|(v, u)| if *u == 0 { f64::NAN } else { *v })
+            .collect()
+    };
+    let mut pen = three(&|r| r.per_frame_pd_max_mm.clone());
+    pen.push(line("ground truth", grey, 3, &r_gt.per_frame_pd_max_mm));
     write_png(
         &args.out.join("per_frame.png"),
+        &format!(
+            "{name}, {} frames, protocol B: the input, a moving average and refine, per frame",
+            gt.len()
+        ),
         &[
             Panel {
-                series: vec![
-                    (red, r_in.per_frame_mpjpe_mm.clone()),
-                    (blue, r_out.per_frame_mpjpe_mm.clone()),
-                ],
+                title: "Joint error (MPJPE, unaligned; lower is better)".into(),
+                y_label: "MPJPE [mm]".into(),
+                series: three(&|r| r.per_frame_mpjpe_mm.clone()),
             },
             Panel {
-                series: vec![
-                    (red, r_in.per_frame_contact_iou_pct.clone()),
-                    (blue, r_out.per_frame_contact_iou_pct.clone()),
-                ],
+                title: "Contact IoU against the ground truth, ±2 mm (higher is better; gaps: no contact)".into(),
+                y_label: "contact IoU [%]".into(),
+                series: three(&iou),
             },
             Panel {
-                series: vec![
-                    (grey, r_gt.per_frame_pd_max_mm.clone()),
-                    (red, r_in.per_frame_pd_max_mm.clone()),
-                    (blue, r_out.per_frame_pd_max_mm.clone()),
-                ],
+                title: "Deepest hand vertex inside the object (lower is better)".into(),
+                y_label: "max penetration [mm]".into(),
+                series: pen,
             },
         ],
-        900,
-        220,
+        1000,
+        300,
     )?;
     println!(
-        "wrote {}: ground_truth/input/refined .npz and .glb, report.json, per_frame.png (top: MPJPE mm, middle: contact IoU %, bottom: max penetration mm; red input, blue refined, grey ground truth)",
+        "wrote {}: ground_truth/input/refined .npz and .glb, report.json, per_frame.png (per-frame MPJPE, contact IoU and penetration of the input, a moving average and refine)",
         args.out.display()
     );
     Ok(())

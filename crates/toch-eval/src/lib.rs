@@ -179,8 +179,11 @@ pub struct Report {
     pub temporal: Temporal,
     /// Per-frame MPJPE (unaligned), mm.
     pub per_frame_mpjpe_mm: Vec<f64>,
-    /// Per-frame contact IoU, % (NaN-free: frames with no contact on either side are 100).
+    /// Per-frame contact IoU, % (NaN-free: frames with no contact on either side are 100;
+    /// [`Report::per_frame_contact_union_points`] says which those are).
     pub per_frame_contact_iou_pct: Vec<f64>,
+    /// Per frame, the object points in contact with either hand (0: nothing to compare).
+    pub per_frame_contact_union_points: Vec<usize>,
     /// Per-frame penetration (max), mm.
     pub per_frame_pd_max_mm: Vec<f64>,
     /// Snapping check: over the ground-truth frames whose hand is 5–30 mm from the object
@@ -489,20 +492,21 @@ impl<'a> PreparedTruth<'a> {
         temporal.contact_sliding_mm = sliding(object, &pv, config.contact_m);
         let t = gt.len();
         let mpjpe: Vec<f64> = (0..t).map(|f| mean_dist(&pj[f], &gj[f])).collect();
-        let iou: Vec<f64> = (0..t)
+        let (iou, union): (Vec<f64>, Vec<usize>) = (0..t)
             .map(|f| {
                 let (mut i, mut u) = (0usize, 0usize);
                 for (a, b) in pvals[f].contact.iter().zip(&gvals[f].contact) {
                     i += (*a && *b) as usize;
                     u += (*a || *b) as usize;
                 }
-                if u == 0 {
+                let iou = if u == 0 {
                     100.0
                 } else {
                     100.0 * i as f64 / u as f64
-                }
+                };
+                (iou, u)
             })
-            .collect();
+            .unzip();
         let summarise = |frames: &[usize]| -> Summary {
             let n = frames.len().max(1) as f64;
             let m = |g: &dyn Fn(usize) -> f64| frames.iter().map(|&f| g(f)).sum::<f64>() / n;
@@ -564,6 +568,7 @@ impl<'a> PreparedTruth<'a> {
             temporal,
             per_frame_mpjpe_mm: mpjpe,
             per_frame_contact_iou_pct: iou,
+            per_frame_contact_union_points: union,
             per_frame_pd_max_mm: pvals.iter().map(|v| v.pd_max_mm).collect(),
             approach_distance_error_mm,
             approach_distance_frames: band.len(),
