@@ -86,6 +86,15 @@ mod tests {
     }
 }
 
+/// Says on stderr which stage a long command has reached: on a terminal (as the progress
+/// bars, so that scripts reading stderr see only errors and warnings) or under `-v`.
+pub fn stage(message: impl FnOnce() -> String) {
+    use std::io::IsTerminal;
+    if std::io::stderr().is_terminal() || VERBOSE.load(std::sync::atomic::Ordering::Relaxed) {
+        eprintln!("{}", message());
+    }
+}
+
 /// Prints a log line to stderr under `-v`.
 pub fn log(message: impl FnOnce() -> String) {
     if VERBOSE.load(std::sync::atomic::Ordering::Relaxed) {
@@ -330,6 +339,44 @@ pub fn weights_json(w: &toch_fit::FitWeights) -> serde_json::Value {
             .map(|(k, v)| (k.to_string(), serde_json::json!(v)))
             .collect(),
     )
+}
+
+/// Version of the layout of every JSON this CLI writes (reports, `--json`, provenance):
+/// raised when a key changes meaning or goes away.
+pub const JSON_SCHEMA_VERSION: u32 = 1;
+
+/// The head of every JSON document this CLI writes: the schema version, the command and
+/// its input files by role (`object`, `seq`, …), followed by `body`'s keys.
+pub fn json_document(
+    command: &str,
+    inputs: &[(&str, &Path)],
+    body: serde_json::Value,
+) -> serde_json::Value {
+    let mut doc = serde_json::Map::new();
+    doc.insert("schema_version".into(), JSON_SCHEMA_VERSION.into());
+    doc.insert("command".into(), command.into());
+    doc.insert(
+        "inputs".into(),
+        serde_json::Value::Object(
+            inputs
+                .iter()
+                .map(|(role, p)| (role.to_string(), p.display().to_string().into()))
+                .collect(),
+        ),
+    );
+    match body {
+        serde_json::Value::Object(m) => doc.extend(m),
+        other => {
+            doc.insert("result".into(), other);
+        }
+    }
+    serde_json::Value::Object(doc)
+}
+
+/// An `f32` setting as JSON shows it: its shortest decimal (0.05, not the
+/// 0.05000000074505806 of its widening to `f64`).
+pub fn json_f32(x: f32) -> f64 {
+    format!("{x}").parse().unwrap_or(x as f64)
 }
 
 /// Name of the npz member in which `fit` and `refine` record how a sequence was made

@@ -20,8 +20,8 @@ pub struct Args {
     /// Output folder.
     #[arg(long, default_value = "toch-demo")]
     pub out: PathBuf,
-    /// Object mesh (default: the mustard bottle fixture, a test-split object the shipped
-    /// model never saw).
+    /// Object mesh [default: the source tree's fixtures/objects/006_mustard_bottle.ply, a
+    /// test-split object the shipped model never saw].
     #[arg(long)]
     pub object: Option<PathBuf>,
     /// Seed of the synthetic sequence and its noise.
@@ -132,10 +132,15 @@ pub fn run(args: &Args) -> Result<()> {
     let all: Vec<(String, &toch_field::Sequence)> =
         shown.iter().map(|(n, s)| (n.to_string(), *s)).collect();
     crate::export::write_glb(&args.out.join("compare.glb"), &mesh, &all, &model, &options)?;
-    let report = serde_json::json!({
-        "object": name, "seed": args.seed, "frames": gt.len(),
-        "ground_truth": r_gt, "input": r_in, "smoothed": r_sm, "refined": r_out, "times_s": refined.times,
-    });
+    let report = crate::common::json_document(
+        "demo",
+        &[("object", &object_path)],
+        serde_json::json!({
+            "object": name, "seed": args.seed.to_string(), "frames": gt.len(),
+            "ground_truth": r_gt, "input": r_in, "smoothed": r_sm, "refined": r_out,
+            "times_s": refined.times,
+        }),
+    );
     toch_formats::write_atomic(
         &args.out.join("report.json"),
         serde_json::to_string_pretty(&report)?.as_bytes(),

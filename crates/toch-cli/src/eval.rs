@@ -20,9 +20,12 @@ pub struct Args {
     /// Ground-truth sequence.
     #[arg(long)]
     pub gt: PathBuf,
-    /// Also write the full report (per-frame values included) as JSON here.
+    /// Print the full report (per-frame values included) as JSON instead of the table.
     #[arg(long)]
-    pub json: Option<PathBuf>,
+    pub json: bool,
+    /// Also write the full report as JSON to this file (the table is still printed).
+    #[arg(long)]
+    pub report: Option<PathBuf>,
     /// Hand model: `builtin` or a MANO file.
     #[arg(long, default_value = "builtin")]
     pub hand_model: String,
@@ -149,7 +152,7 @@ pub fn table(columns: &[(&str, &Report)]) -> String {
 }
 
 pub fn run(args: &Args) -> Result<()> {
-    if let Some(j) = &args.json {
+    if let Some(j) = &args.report {
         crate::common::check_output(j)?;
     }
     let pred = crate::common::read_sequence(&args.pred)?;
@@ -159,21 +162,38 @@ pub fn run(args: &Args) -> Result<()> {
     let config = EvalConfig::default();
     let object =
         EvalObject::new(&mesh, &config).with_context(|| args.object.display().to_string())?;
+    crate::common::stage(|| {
+        format!(
+            "eval 1/2: the ground truth's contacts and penetration ({} frames)…",
+            gt.len()
+        )
+    });
     let truth = PreparedTruth::new(&object, &gt, &model, &config)
         .with_context(|| args.gt.display().to_string())?;
+    crate::common::stage(|| "eval 2/2: scoring the prediction…".to_string());
     let report = truth
         .score(&pred)
         .with_context(|| format!("{} against {}", args.pred.display(), args.gt.display()))?;
     let gt_report = truth.score(&gt)?;
-    print!(
-        "{}",
-        table(&[("ground truth", &gt_report), ("prediction", &report)])
+    let doc = crate::common::json_document(
+        "eval",
+        &[
+            ("object", &args.object),
+            ("pred", &args.pred),
+            ("gt", &args.gt),
+        ],
+        serde_json::json!({ "prediction": report, "ground_truth": gt_report }),
     );
-    if let Some(path) = &args.json {
-        let text = serde_json::to_string_pretty(
-            &serde_json::json!({ "prediction": report, "ground_truth": gt_report }),
-        )?;
-        toch_formats::write_atomic(path, text.as_bytes())?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+    } else {
+        print!(
+            "{}",
+            table(&[("ground truth", &gt_report), ("prediction", &report)])
+        );
+    }
+    if let Some(path) = &args.report {
+        toch_formats::write_atomic(path, serde_json::to_string_pretty(&doc)?.as_bytes())?;
     }
     Ok(())
 }

@@ -24,9 +24,9 @@ pub struct Args {
     /// Seed for sampling the object points.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Correspondences farther than this are dropped (metres).
-    #[arg(long, default_value_t = 0.1)]
-    pub cutoff: f32,
+    /// Correspondences farther than this many millimetres are dropped.
+    #[arg(long, default_value_t = 100.0)]
+    pub cutoff_mm: f32,
     /// Hand model: `builtin` or a MANO .pkl/.npz (mirrored if it is for the other side).
     #[arg(long, default_value = "builtin")]
     pub hand_model: String,
@@ -41,7 +41,7 @@ pub fn run(args: &Args) -> Result<()> {
     let points = ObjectPoints::sample(&object, args.points, args.seed)
         .with_context(|| format!("{}: cannot sample object points", args.object.display()))?;
     let config = FieldConfig {
-        cutoff_m: args.cutoff,
+        cutoff_m: args.cutoff_mm / 1000.0,
         ..FieldConfig::default()
     };
     let fc = FieldComputer::new(&object, &points, &model, config)?;

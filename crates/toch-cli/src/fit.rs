@@ -117,21 +117,31 @@ pub fn run(args: &Args) -> Result<()> {
             Some(p) => format!("{} with {}", args.field.display(), p.display()),
             None => args.field.display().to_string(),
         })?;
-    let provenance = serde_json::json!({
-        "command": "fit",
-        "init": match config.init {
-            Init::Input => "input".to_string(),
-            Init::Random { seed } => format!("random (seed {seed})"),
-        },
-        "fit": {
-            "weights": crate::common::weights_json(&config.weights),
-            "stage1": format!("{:?}", report.stage1),
-            "stage2": format!("{:?}", report.stage2),
-            "corr_rmse_mm": report.corr_rmse_m * 1000.0,
-            "correspondences": report.correspondences,
-        },
-        "frames": seq.len(),
-    });
+    let mut inputs: Vec<(&str, &std::path::Path)> = vec![
+        ("field", args.field.as_path()),
+        ("object", args.object.as_path()),
+    ];
+    if let Some(p) = &args.init {
+        inputs.push(("init", p.as_path()));
+    }
+    let provenance = crate::common::json_document(
+        "fit",
+        &inputs,
+        serde_json::json!({
+            "init": match config.init {
+                Init::Input => "input".to_string(),
+                Init::Random { seed } => format!("random (seed {seed})"),
+            },
+            "fit": {
+                "weights": crate::common::weights_json(&config.weights),
+                "stage1": report.stage1,
+                "stage2": report.stage2,
+                "corr_rmse_mm": report.corr_rmse_m * 1000.0,
+                "correspondences": report.correspondences,
+            },
+            "frames": seq.len(),
+        }),
+    );
     crate::common::write_sequence(&seq, &args.out, &provenance)?;
     eprintln!(
         "fit: {} correspondences, RMSE {:.3} mm; stage 1 {} iterations ({}), stage 2 {} iterations ({})",

@@ -34,7 +34,8 @@ pub fn run(args: &Args) -> Result<()> {
         if let (Some(obj), Some(s)) = (value.as_object_mut(), stats) {
             obj.insert("cleaning".into(), serde_json::to_value(s)?);
         }
-        println!("{}", serde_json::to_string(&value)?);
+        let doc = crate::common::json_document("inspect", &[("mesh", &args.mesh)], value);
+        println!("{}", serde_json::to_string(&doc)?);
     } else {
         print_table(&args.mesh, &report, stats);
     }

@@ -10,8 +10,13 @@ use toch_mano::{Articulation, HandModel, HandParams, LoadOptions, PoseMean, Side
 /// Arguments of `mano`.
 #[derive(clap::Args)]
 pub struct Args {
-    /// Hand model: `builtin` (the open WebXR hand) or a MANO `.pkl` / `.npz` file.
-    #[arg(long, default_value = "builtin")]
+    /// Hand model: `builtin` (the open WebXR hand) or a MANO `.pkl` / `.npz` file
+    /// (`--model` is an alias).
+    #[arg(
+        long = "hand-model",
+        visible_alias = "model",
+        default_value = "builtin"
+    )]
     pub model: String,
     /// Which hand. A model of the other side is mirrored.
     #[arg(long, value_parser = ["right", "left"])]

@@ -55,5 +55,18 @@ pub fn run(args: &Args) -> Result<()> {
     let noisy = perturb(&seq, &model, &config, args.seed)
         .with_context(|| format!("{}", args.seq.display()))?;
     noisy.write(&args.out)?;
+    println!(
+        "wrote {}: {} frames, protocol {}{}{}, seed {}",
+        args.out.display(),
+        noisy.len(),
+        args.protocol,
+        args.level.map_or(String::new(), |l| format!(" at σ {l}")),
+        if args.correlated {
+            ", correlated"
+        } else {
+            ", i.i.d."
+        },
+        args.seed
+    );
     Ok(())
 }

@@ -88,9 +88,9 @@ pub struct Args {
     /// most reliable near contact (see docs/BENCHMARKS.md).
     #[arg(long)]
     pub max_distance_mm: Option<f64>,
-    /// σ(logit) above which a denoised point is a correspondence (default 6/7, a
-    /// calibrated 0.5 for the official positive weight 6; the official code used 0.5).
-    #[arg(long)]
+    /// σ(logit) above which a denoised point is a correspondence (the official code used
+    /// 0.5) [default: 6/7 ≈ 0.857, a calibrated 0.5 for the official positive weight 6].
+    #[arg(long, value_name = "P")]
     pub threshold: Option<f32>,
     /// How overlapping windows are combined: `blend` (triangular weights) or `owner`
     /// (each frame from the window whose centre is nearest, as the official script).
@@ -144,6 +144,7 @@ fn report_json(
     options: &RefineOptions,
     ck: &Checkpoint,
     transfer: bool,
+    inputs: &[(&str, &Path)],
 ) -> serde_json::Value {
     let input_c = r.input_correspondences.total;
     let toch_field::CorrespondenceCounts {
@@ -151,30 +152,34 @@ fn report_json(
         frames: target_frames,
     } = r.target_field.correspondence_counts();
     let field_source = options.resolved_field_source(ck);
-    serde_json::json!({
-        "command": if transfer { "transfer" } else { "refine" },
-        "denoiser": if transfer { "transfer" } else { options.denoiser.name() },
-        "field_source": field_source.name(),
-        "checkpoint_input_hand": ck.meta.input_hand,
-        "points": options.num_points,
-        "snap_mm": options.snap_m.map(|m| m as f64 * 1000.0),
-        "correspondences": {
-            "input_field": input_c,
-            "fitted_field": target_c,
-            "fitted_field_frames": target_frames,
-        },
-        "fit": {
-            "weights": crate::common::weights_json(&options.fit.weights),
-            "gate_mm": options.fit.gate_m.map(|m| m * 1000.0),
-            "max_distance_mm": options.fit.max_distance_m.map(|m| m * 1000.0),
-            "stage1": format!("{:?}", r.fit.stage1),
-            "stage2": format!("{:?}", r.fit.stage2),
-            "corr_rmse_mm": r.fit.corr_rmse_m * 1000.0,
-            "correspondences": r.fit.correspondences,
-            "gated": r.fit.gated,
-        },
-        "frames": r.sequence.len(),
-    })
+    let command = if transfer { "transfer" } else { "refine" };
+    crate::common::json_document(
+        command,
+        inputs,
+        serde_json::json!({
+            "denoiser": if transfer { "transfer" } else { options.denoiser.name() },
+            "field_source": field_source.name(),
+            "checkpoint_input_hand": ck.meta.input_hand,
+            "points": options.num_points,
+            "snap_mm": options.snap_m.map(|m| (crate::common::json_f32(m) * 1e6).round() / 1e3),
+            "correspondences": {
+                "input_field": input_c,
+                "fitted_field": target_c,
+                "fitted_field_frames": target_frames,
+            },
+            "fit": {
+                "weights": crate::common::weights_json(&options.fit.weights),
+                "gate_mm": options.fit.gate_m.map(|m| m * 1000.0),
+                "max_distance_mm": options.fit.max_distance_m.map(|m| m * 1000.0),
+                "stage1": r.fit.stage1,
+                "stage2": r.fit.stage2,
+                "corr_rmse_mm": r.fit.corr_rmse_m * 1000.0,
+                "correspondences": r.fit.correspondences,
+                "gated": r.fit.gated,
+            },
+            "frames": r.sequence.len(),
+        }),
+    )
 }
 
 /// Writes the result with its provenance, then says what happened.
@@ -183,10 +188,11 @@ fn finish(
     options: &RefineOptions,
     ck: &Checkpoint,
     transfer: bool,
+    inputs: &[(&str, &Path)],
     out: &Path,
     json: bool,
 ) -> Result<()> {
-    let mut rep = report_json(&r, options, ck, transfer);
+    let mut rep = report_json(&r, options, ck, transfer, inputs);
     let input_c = r.input_correspondences.total;
     let toch_field::CorrespondenceCounts {
         total: target_c,
@@ -305,9 +311,22 @@ pub fn run(args: &Args) -> Result<()> {
         "owner" => toch_net::Stitch::Owner,
         _ => toch_net::Stitch::Blend,
     };
-    let r = toch::refine(&seq, &object, &model, &ck, &options, &device)
+    let frames = seq.len();
+    let stages = |stage: toch::Stage| {
+        let k = stage as usize + 1;
+        crate::common::stage(|| format!("refine {k}/3: {} ({frames} frames)…", stage.describe()));
+    };
+    let r = toch::refine_with_progress(&seq, &object, &model, &ck, &options, &device, &stages)
         .map_err(|e| blame(e, args.object.display().to_string(), &args.seq))?;
-    finish(r, &options, &ck, false, &args.out, args.json)
+    finish(
+        r,
+        &options,
+        &ck,
+        false,
+        &[("object", &args.object), ("seq", &args.seq)],
+        &args.out,
+        args.json,
+    )
 }
 
 pub fn transfer(args: &TransferArgs) -> Result<()> {
@@ -328,5 +347,17 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
             );
             blame(e, objects, &args.seq)
         })?;
-    finish(r, &options, &ck, true, &args.out, false)
+    finish(
+        r,
+        &options,
+        &ck,
+        true,
+        &[
+            ("source_object", &args.source_object),
+            ("target_object", &args.target_object),
+            ("seq", &args.seq),
+        ],
+        &args.out,
+        false,
+    )
 }

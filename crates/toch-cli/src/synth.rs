@@ -103,7 +103,13 @@ pub fn run(args: &Args) -> Result<()> {
         }
         reports.push(report);
     }
-    let json = serde_json::to_string_pretty(&reports)?;
+    let inputs: Vec<(&str, &std::path::Path)> =
+        files.iter().map(|f| ("object", f.as_path())).collect();
+    let json = serde_json::to_string_pretty(&crate::common::json_document(
+        "synth",
+        &inputs,
+        serde_json::json!({ "seed": args.seed.to_string(), "reports": reports }),
+    ))?;
     toch_formats::write_atomic(&args.out.join("report.json"), json.as_bytes())?;
     if args.json {
         println!("{json}");

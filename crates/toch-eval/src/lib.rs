@@ -53,16 +53,40 @@ pub type Result<T, E = EvalError> = std::result::Result<T, E>;
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct EvalConfig {
     /// Voxel pitches of the solid intersection volume, metres (default 2 mm and 5 mm).
+    #[serde(serialize_with = "decimal_f32s")]
     pub iv_pitches_m: Vec<f32>,
     /// Contact threshold of contact IoU and of contact frames, metres (default 2 mm).
+    #[serde(serialize_with = "decimal_f32")]
     pub contact_m: f32,
     /// Object surface points of contact IoU (default 2000, seeded).
     pub contact_points: usize,
     /// Seed of those points.
+    #[serde(serialize_with = "seed_text")]
     pub seed: u64,
     /// A ground-truth frame not in contact is an approach frame when its hand is within
     /// this of the object, metres (default 5 cm).
+    #[serde(serialize_with = "decimal_f32")]
     pub approach_m: f32,
+}
+
+/// An `f32` setting as its shortest decimal (0.002, not the 0.0020000000949949026 of its
+/// widening to `f64`), so reports read as the settings were written.
+fn decimal_f32<S: serde::Serializer>(x: &f32, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_f64(format!("{x}").parse().unwrap_or(*x as f64))
+}
+
+fn decimal_f32s<S: serde::Serializer>(xs: &[f32], s: S) -> std::result::Result<S::Ok, S::Error> {
+    use serde::ser::SerializeSeq;
+    let mut seq = s.serialize_seq(Some(xs.len()))?;
+    for x in xs {
+        seq.serialize_element(&format!("{x}").parse::<f64>().unwrap_or(*x as f64))?;
+    }
+    seq.end()
+}
+
+/// Seeds as text: JSON readers lose integers beyond 2^53.
+fn seed_text<S: serde::Serializer>(x: &u64, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_str(&x.to_string())
 }
 
 impl Default for EvalConfig {

@@ -50,7 +50,7 @@ impl Solver {
 }
 
 /// What one stage did.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct StageReport {
     /// Iterations run.
     pub iterations: u64,

@@ -262,6 +262,30 @@ fn hands(seq: &Sequence, model: &HandModel) -> Result<Vec<Vec<glam::DVec3>>> {
     Ok(seq.hand_vertices_object_frame(model)?)
 }
 
+/// The stages of [`refine`] and [`transfer`], in order, as [`refine_with_progress`]
+/// reports them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    /// Sampling the object points and computing the fields (and the temporal fit first
+    /// when the fields come from it).
+    Fields,
+    /// The denoiser (or the network's decoding on the target, for transfer).
+    Denoising,
+    /// Fitting the hand model.
+    Fitting,
+}
+
+impl Stage {
+    /// What the stage does, in words.
+    pub fn describe(&self) -> &'static str {
+        match self {
+            Stage::Fields => "computing the fields",
+            Stage::Denoising => "denoising the fields",
+            Stage::Fitting => "fitting the hand",
+        }
+    }
+}
+
 /// Refines `noisy` (world frame; the object frame is `object`'s mesh frame).
 pub fn refine(
     noisy: &Sequence,
@@ -271,7 +295,31 @@ pub fn refine(
     options: &RefineOptions,
     device: &Device,
 ) -> Result<Refined> {
-    pipeline(noisy, object, None, model, checkpoint, options, device)
+    pipeline(
+        noisy,
+        object,
+        None,
+        model,
+        checkpoint,
+        options,
+        device,
+        &|_| {},
+    )
+}
+
+/// [`refine`], calling `progress` as each [`Stage`] starts.
+pub fn refine_with_progress(
+    noisy: &Sequence,
+    object: &Mesh,
+    model: &HandModel,
+    checkpoint: &Checkpoint,
+    options: &RefineOptions,
+    device: &Device,
+    progress: &dyn Fn(Stage),
+) -> Result<Refined> {
+    pipeline(
+        noisy, object, None, model, checkpoint, options, device, progress,
+    )
 }
 
 /// Grasp transfer (paper §4.5): the fields of `seq` on `source` are encoded and decoded on
@@ -294,11 +342,13 @@ pub fn transfer(
         checkpoint,
         options,
         device,
+        &|_| {},
     )
 }
 
 /// Fields of `seq` on `source` → decoded on `target` (transfer), or denoised on the same
 /// points (refine), or kept (`options.denoise == false`) → fitted.
+#[allow(clippy::too_many_arguments)] // the public entry points name each
 fn pipeline(
     seq: &Sequence,
     source: &Mesh,
@@ -307,8 +357,10 @@ fn pipeline(
     checkpoint: &Checkpoint,
     options: &RefineOptions,
     device: &Device,
+    progress: &dyn Fn(Stage),
 ) -> Result<Refined> {
     let start = Instant::now();
+    progress(Stage::Fields);
     check_object(source)?;
     if let Some(t) = target {
         check_object(t)?;
@@ -333,6 +385,7 @@ fn pipeline(
     };
     let source_field = prefit_field.as_ref().unwrap_or(&input_field);
     let field_s = start.elapsed().as_secs_f64();
+    progress(Stage::Denoising);
     let t1 = Instant::now();
     let mut target_field = match (target, options.denoiser) {
         (Some(t), _) => {
@@ -358,6 +411,7 @@ fn pipeline(
     drop(prefit_field);
     drop(input_field);
     let network_s = t1.elapsed().as_secs_f64();
+    progress(Stage::Fitting);
     let t2 = Instant::now();
     // The penetration term (off by default) needs the object the hand is fitted to.
     let grid = if options.fit.weights.penetration > 0.0 {

@@ -8,6 +8,7 @@ mod export;
 mod field;
 mod hostile;
 mod inspect;
+mod interface;
 mod interrupt;
 mod mano;
 mod pipeline;

@@ -41,7 +41,8 @@ fn synth_perturb_build_refine_eval_export() {
     );
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d("seq/report.json")).unwrap()).unwrap();
-    assert_eq!(json[0]["sequences_generated"], 2);
+    assert_eq!(json["reports"][0]["sequences_generated"], 2);
+    assert_eq!(json["schema_version"], 1);
     let gt = d("seq/005_tomato_soup_can_right_000.npz");
     let seq = Sequence::read(&gt).unwrap();
     assert_eq!(seq.object_name.as_deref(), Some("005_tomato_soup_can"));
@@ -203,7 +204,7 @@ fn synth_perturb_build_refine_eval_export() {
         &d("noisy.npz"),
         "--gt",
         &gt,
-        "--json",
+        "--report",
         &d("eval.json"),
     ]);
     assert!(
