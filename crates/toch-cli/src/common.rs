@@ -373,6 +373,23 @@ pub fn json_document(
     serde_json::Value::Object(doc)
 }
 
+/// `doc` as the provenance member records it: its inputs by file name only, so that the
+/// same inputs give the same bytes wherever they are.
+pub fn provenance_of(doc: &serde_json::Value) -> serde_json::Value {
+    let mut doc = doc.clone();
+    if let Some(inputs) = doc.get_mut("inputs").and_then(|v| v.as_object_mut()) {
+        for v in inputs.values_mut() {
+            if let Some(p) = v.as_str() {
+                let name = Path::new(p)
+                    .file_name()
+                    .map_or(p.to_string(), |n| n.to_string_lossy().into_owned());
+                *v = name.into();
+            }
+        }
+    }
+    doc
+}
+
 /// An `f32` setting as JSON shows it: its shortest decimal (0.05, not the
 /// 0.05000000074505806 of its widening to `f64`).
 pub fn json_f32(x: f32) -> f64 {

@@ -142,7 +142,7 @@ pub fn run(args: &Args) -> Result<()> {
             "frames": seq.len(),
         }),
     );
-    crate::common::write_sequence(&seq, &args.out, &provenance)?;
+    crate::common::write_sequence(&seq, &args.out, &crate::common::provenance_of(&provenance))?;
     eprintln!(
         "fit: {} correspondences, RMSE {:.3} mm; stage 1 {} iterations ({}), stage 2 {} iterations ({})",
         report.correspondences,

@@ -204,7 +204,7 @@ fn finish(
     (f.c, f.d, f.y) = (Vec::new(), Vec::new(), Vec::new());
     // The file records how it was made, not how long that took: the same input gives
     // the same bytes.
-    crate::common::write_sequence(&r.sequence, out, &rep)?;
+    crate::common::write_sequence(&r.sequence, out, &crate::common::provenance_of(&rep))?;
     rep["times_s"] = serde_json::json!(r.times);
     crate::common::log(|| format!("fit stage 1: {:?}", r.fit.stage1));
     crate::common::log(|| format!("fit stage 2: {:?}", r.fit.stage2));

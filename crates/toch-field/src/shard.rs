@@ -431,7 +431,15 @@ impl Manifest {
         let name = path.display().to_string();
         let text = std::fs::read_to_string(&path).map_err(|e| FieldError::Invalid {
             path: name.clone(),
-            message: e.to_string(),
+            message: if e.kind() == std::io::ErrorKind::NotFound {
+                format!(
+                    "{}: not a dataset folder (one holds manifest.json, objects/ and \
+                     shards/<split>/; `toch-cli dataset build` makes one)",
+                    dir.as_ref().display()
+                )
+            } else {
+                e.to_string()
+            },
         })?;
         let m: Manifest = serde_json::from_str(&text).map_err(|e| FieldError::Invalid {
             path: name.clone(),

@@ -316,7 +316,10 @@ impl Checkpoint {
         let read_error = |p: &Path, e: std::io::Error| {
             checkpoint_error(&p.display().to_string())(
                 if e.kind() == std::io::ErrorKind::NotFound {
-                    "missing".into()
+                    "no such file: a checkpoint is a pair STEM.json + STEM.safetensors, \
+                     named by either file or by STEM (the shipped ones are in \
+                     fixtures/checkpoints/; `toch-cli train` writes best.* and last.*)"
+                        .into()
                 } else {
                     e.to_string()
                 },

@@ -359,6 +359,22 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["gt.npz", "interaction sequence", "export"],
         ),
         (
+            args(&[
+                "refine",
+                "--object",
+                &cube,
+                "--seq",
+                &p("gt.npz"),
+                "--checkpoint",
+                &p("no_such_checkpoint"),
+            ]),
+            vec![
+                "no_such_checkpoint.json",
+                "no such file",
+                "STEM.safetensors",
+            ],
+        ),
+        (
             args(&["perturb", "--seq", &p("betas_rows.npz")]),
             vec!["betas_rows.npz", "`hand_betas`", "expected (B,)"],
         ),
@@ -580,7 +596,7 @@ fn every_command_refuses_broken_input_cleanly() {
         ),
         (
             args(&["train", "--data", &p("not_a_dataset"), "--out", "OUT"]),
-            vec!["not_a_dataset", "manifest.json"],
+            vec!["not_a_dataset", "not a dataset folder", "dataset build"],
         ),
         (
             args(&[
