@@ -220,10 +220,20 @@ impl Overrides {
 }
 
 /// A noise protocol of the table: its label, its key for `--protocols`, the config.
-struct ProtocolRow {
-    label: &'static str,
-    key: &'static str,
-    config: PerturbConfig,
+pub struct ProtocolRow {
+    pub label: &'static str,
+    pub key: &'static str,
+    pub config: PerturbConfig,
+}
+
+/// The table's protocol named `key`, with its place among all six (the seed of each
+/// protocol's noise is its place, so that any subset sees the same noise).
+pub fn protocol_row(key: &str) -> Result<(usize, ProtocolRow)> {
+    protocol_rows()
+        .into_iter()
+        .enumerate()
+        .find(|(_, r)| r.key == key)
+        .ok_or_else(|| anyhow::anyhow!("unknown protocol `{key}` (T1, T2, R3, R5, B, Bc)"))
 }
 
 /// The table's protocols: the paper's five and tracker-like correlated B (AR(1) drift

@@ -5,6 +5,7 @@
 //! - `check-layers`: fails on any dependency edge between workspace crates that
 //!   `docs/ARCHITECTURE.md`'s graph does not allow.
 //! - `bench-report`: the Table 1 protocol on the synthetic test split → docs/BENCHMARKS.md.
+//! - `field-ladder`: which parts of a denoised field refine needs right (validation objects).
 //! - `net-eval`: how well a checkpoint denoises fields (stitching rules, thresholds).
 //! - `preprocess-grab`: the GRAB importer (TOCH preprocessing) for users who have GRAB.
 //! - `golden`: runs only the golden tests (tests against values computed by independent
@@ -16,6 +17,7 @@ mod bench_report;
 mod fuzz;
 mod grab;
 mod hand;
+mod ladder;
 mod layers;
 mod net_eval;
 mod ycb;
@@ -68,6 +70,19 @@ enum Cmd {
         /// Handle every n-th sequence starting at i (`i/n`, for job arrays).
         #[arg(long, default_value = "0/1")]
         shard: String,
+    },
+    /// The field ladder: the temporal fit's fields with pieces of the truth put in, fitted
+    /// with the observability weighting off and on, on the validation objects (printed).
+    FieldLadder {
+        /// Sequences per object.
+        #[arg(long, default_value_t = 3)]
+        sequences: usize,
+        /// Number of each object's first sequence.
+        #[arg(long, default_value_t = 0)]
+        first_sequence: usize,
+        /// Protocols, comma-separated (T1, T2, R3, R5, B, Bc).
+        #[arg(long, default_value = "B,Bc")]
+        protocols: String,
     },
     /// Run the paper's Table 1 protocol on the synthetic test split (with baselines) and
     /// write the tables into docs/BENCHMARKS.md.
@@ -201,6 +216,14 @@ fn main() -> Result<()> {
         Cmd::ImportYcb { from, out } => ycb::import(&from, &out),
         Cmd::ImportHand { from, out } => hand::import(&from, &out),
         Cmd::PreprocessGrab { .. } => unreachable!("handled above"),
+        Cmd::FieldLadder {
+            sequences,
+            first_sequence,
+            protocols,
+        } => ladder::run(
+            bench_report::sequence_range(first_sequence, sequences)?,
+            &protocols,
+        ),
         Cmd::BenchReport {
             sequences,
             first_sequence,

@@ -27,7 +27,8 @@ pub struct Args {
     /// Hands to generate: right, left or both.
     #[arg(long, default_value = "right", value_parser = ["right", "left", "both"])]
     pub side: String,
-    /// Hand model: `builtin` or a MANO file (.pkl/.npz) of the matching side.
+    /// Hand model: `builtin` or a MANO file (.pkl/.npz); a model of the other side is
+    /// mirrored, so one `MANO_RIGHT.pkl` serves `--side both`.
     #[arg(long, default_value = "builtin")]
     pub hand_model: String,
     /// Shortest sequence, frames.

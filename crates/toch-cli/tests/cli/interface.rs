@@ -93,6 +93,11 @@ fn json_outputs_share_one_head_and_carry_no_debug_strings() {
 fn flags_have_one_name_units_and_shown_defaults() {
     let help = |cmd: &str| toch_ok(&[cmd, "--help"]);
     assert!(help("demo").contains("default: the source tree's"));
+    let top = toch_ok(&["--help"]);
+    assert!(
+        top.contains("Refine noisy 3D hand-object") && !top.contains("as the crates below grow")
+    );
+    assert!(help("synth").contains("mirrored"));
     assert!(help("refine").contains("default: 6/7"));
     assert!(help("field").contains("--cutoff-mm") && help("field").contains("default: 100"));
     // The hand model is `--hand-model` everywhere; `mano --model` stays as an alias.
