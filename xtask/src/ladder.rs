@@ -13,22 +13,44 @@ use toch_mano::{HandModel, Side};
 
 use crate::bench_report::{protocol_row, sequence_flags, split_names, split_objects};
 
-/// One rung: a name and how it builds the fitted field from the temporal fit's (`tf`)
-/// and the truth's (`gt`).
-type Rung = (&'static str, fn(&TochField, &TochField) -> TochField);
+/// What a rung builds its field from: the temporal fit's field, the truth's, and for
+/// every frame and object point the canonical template point of the temporal fit's hand
+/// surface nearest to it (a y that needs no learning).
+struct Pieces {
+    tf: TochField,
+    gt: TochField,
+    nearest_y: Vec<Vec<glam::Vec3>>,
+}
+
+/// One rung: a name and how it builds the fitted field.
+type Rung = (&'static str, fn(&Pieces) -> TochField);
 
 fn rungs() -> Vec<Rung> {
+    /// The truth's field with y replaced where the truth has a correspondence.
+    fn with_y(p: &Pieces, y: impl Fn(usize, usize) -> Option<glam::Vec3>) -> TochField {
+        let mut f = p.gt.clone();
+        for t in 0..f.c.len() {
+            for i in 0..f.c[t].len() {
+                if f.c[t][i]
+                    && let Some(v) = y(t, i)
+                {
+                    f.y[t][i] = v;
+                }
+            }
+        }
+        f
+    }
     vec![
-        ("the temporal fit's field, as is", |tf, _| tf.clone()),
+        ("the temporal fit's field, as is", |p| p.tf.clone()),
         (
             "… its correspondences with the true c and d (y its own)",
-            |tf, gt| {
-                let mut f = tf.clone();
+            |p| {
+                let mut f = p.tf.clone();
                 for t in 0..f.c.len() {
                     for i in 0..f.c[t].len() {
                         if f.c[t][i] {
-                            f.c[t][i] = gt.c[t][i];
-                            f.d[t][i] = gt.d[t][i];
+                            f.c[t][i] = p.gt.c[t][i];
+                            f.d[t][i] = p.gt.d[t][i];
                         }
                     }
                 }
@@ -37,12 +59,16 @@ fn rungs() -> Vec<Rung> {
         ),
         (
             "true c and d everywhere; y its own where it has one, true elsewhere",
-            |tf, gt| {
-                let mut f = gt.clone();
+            |p| with_y(p, |t, i| p.tf.c[t][i].then(|| p.tf.y[t][i])),
+        ),
+        (
+            "true c and y everywhere; d its own where it has one, true elsewhere",
+            |p| {
+                let mut f = p.gt.clone();
                 for t in 0..f.c.len() {
                     for i in 0..f.c[t].len() {
-                        if f.c[t][i] && tf.c[t][i] {
-                            f.y[t][i] = tf.y[t][i];
+                        if f.c[t][i] && p.tf.c[t][i] {
+                            f.d[t][i] = p.tf.d[t][i];
                         }
                     }
                 }
@@ -50,20 +76,22 @@ fn rungs() -> Vec<Rung> {
             },
         ),
         (
-            "true c and y everywhere; d its own where it has one, true elsewhere",
-            |tf, gt| {
-                let mut f = gt.clone();
-                for t in 0..f.c.len() {
-                    for i in 0..f.c[t].len() {
-                        if f.c[t][i] && tf.c[t][i] {
-                            f.d[t][i] = tf.d[t][i];
-                        }
-                    }
-                }
-                f
+            "true c and d everywhere; y its own where it has one, else its hand's nearest point",
+            |p| {
+                with_y(p, |t, i| {
+                    Some(if p.tf.c[t][i] {
+                        p.tf.y[t][i]
+                    } else {
+                        p.nearest_y[t][i]
+                    })
+                })
             },
         ),
-        ("the ground-truth field (oracle)", |_, gt| gt.clone()),
+        (
+            "true c and d everywhere; y its hand's nearest point everywhere",
+            |p| with_y(p, |t, i| Some(p.nearest_y[t][i])),
+        ),
+        ("the ground-truth field (oracle)", |p| p.gt.clone()),
     ]
 }
 
@@ -106,6 +134,7 @@ pub fn run(ks: std::ops::Range<usize>, protocols: &str) -> Result<()> {
     // [protocol][row][λ]; row 0 is the temporal fit itself.
     let mut table = vec![vec![[Mean::default(); 2]; rungs.len() + 1]; keys.len()];
     let ecfg = EvalConfig::default();
+    let template = toch_field::CanonicalTemplate::new(&model)?;
     let mut frames = 0;
     for object in split_objects(names)? {
         let eobj = EvalObject::new(&object.mesh, &ecfg)?;
@@ -120,13 +149,34 @@ pub fn run(ks: std::ops::Range<usize>, protocols: &str) -> Result<()> {
                 eprintln!("{} #{k}: {}", object.name, row.label);
                 let noisy = perturb(&gt, &model, &row.config, seed ^ place as u64)?;
                 let tf = toch::temporal_fit(&model, &noisy, &options.fit)?;
-                let tf_field = fc.compute(&tf.hand_vertices_object_frame(&model)?)?;
+                let tf_hands = tf.hand_vertices_object_frame(&model)?;
+                let tf_field = fc.compute(&tf_hands)?;
+                let nearest_y = tf_hands
+                    .iter()
+                    .map(|h| -> Result<Vec<glam::Vec3>> {
+                        let bvh = toch_geom::MeshBvh::new(&model.sealed_mesh(h)?)?;
+                        Ok(points
+                            .points
+                            .iter()
+                            .map(|p| {
+                                bvh.closest_point(*p).map_or(glam::Vec3::ZERO, |c| {
+                                    template.point(c.triangle, c.barycentric).as_vec3()
+                                })
+                            })
+                            .collect())
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                let pieces = Pieces {
+                    tf: tf_field,
+                    gt: gt_field.clone(),
+                    nearest_y,
+                };
                 let score = truth.score(&tf)?;
                 for cell in &mut table[pi][0] {
                     cell.add(&score);
                 }
                 for (ri, (_, build)) in rungs.iter().enumerate() {
-                    let field = build(&tf_field, &gt_field);
+                    let field = build(&pieces);
                     for (li, lambda) in lambdas.iter().enumerate() {
                         let mut fit = options.fit;
                         fit.weights.observability = *lambda;
