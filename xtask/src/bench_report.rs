@@ -42,7 +42,7 @@ impl Acc {
         self.n += 1.0;
         self.mpjpe += s.mpjpe_mm;
         self.mpvpe += s.mpvpe_mm;
-        self.iv += s.iv_cm3;
+        self.iv += s.iv_2mm_cm3;
         self.ciou += s.contact_iou_pct;
         self.pd += s.pd_max_mm;
         self.ad += r.approach_distance_error_mm * r.approach_distance_frames as f64;

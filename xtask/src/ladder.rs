@@ -108,7 +108,7 @@ impl Mean {
         self.n += 1.0;
         self.mpjpe += r.all.mpjpe_mm;
         self.ciou += r.all.contact_iou_pct;
-        self.iv += r.all.iv_cm3;
+        self.iv += r.all.iv_2mm_cm3;
     }
 
     fn cell(&self) -> String {

@@ -41,8 +41,7 @@ pub fn table(columns: &[(&str, &Report)]) -> String {
         return String::new();
     };
     let c = &first.config;
-    let p1 = c.iv_pitches_m.first().map_or(0.0, |p| p * 1000.0);
-    let p2 = c.iv_pitches_m.get(1).map_or(0.0, |p| p * 1000.0);
+    let [p1, p2] = toch_eval::IV_PITCHES_M.map(|p| p * 1000.0);
     let rows: Vec<(String, Row)> = vec![
         (
             "MPJPE unaligned, object frame, 21 joints [mm]".into(),
@@ -66,11 +65,11 @@ pub fn table(columns: &[(&str, &Report)]) -> String {
         ),
         (
             format!("IV solid, pitch {p1:.0} mm [cm3]"),
-            Box::new(|r: &Report| r.all.iv_cm3),
+            Box::new(|r: &Report| r.all.iv_2mm_cm3),
         ),
         (
             format!("IV solid, pitch {p2:.0} mm [cm3]"),
-            Box::new(|r: &Report| r.all.iv2_cm3),
+            Box::new(|r: &Report| r.all.iv_5mm_cm3),
         ),
         (
             format!(

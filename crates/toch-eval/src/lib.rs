@@ -49,12 +49,14 @@ pub enum EvalError {
 /// Shorthand for results of this crate.
 pub type Result<T, E = EvalError> = std::result::Result<T, E>;
 
+/// Voxel pitches of the solid intersection volume, metres: 2 mm (the finer, the one the
+/// tables quote) and 5 mm. Fixed, so that every report's keys (`iv_2mm_cm3`,
+/// `iv_5mm_cm3`) say which they are.
+pub const IV_PITCHES_M: [f32; 2] = [0.002, 0.005];
+
 /// Parameters of the metrics (reported with every result).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct EvalConfig {
-    /// Voxel pitches of the solid intersection volume, metres (default 2 mm and 5 mm).
-    #[serde(serialize_with = "decimal_f32s")]
-    pub iv_pitches_m: Vec<f32>,
     /// Contact threshold of contact IoU and of contact frames, metres (default 2 mm).
     #[serde(serialize_with = "decimal_f32")]
     pub contact_m: f32,
@@ -75,15 +77,6 @@ fn decimal_f32<S: serde::Serializer>(x: &f32, s: S) -> std::result::Result<S::Ok
     s.serialize_f64(format!("{x}").parse().unwrap_or(*x as f64))
 }
 
-fn decimal_f32s<S: serde::Serializer>(xs: &[f32], s: S) -> std::result::Result<S::Ok, S::Error> {
-    use serde::ser::SerializeSeq;
-    let mut seq = s.serialize_seq(Some(xs.len()))?;
-    for x in xs {
-        seq.serialize_element(&format!("{x}").parse::<f64>().unwrap_or(*x as f64))?;
-    }
-    seq.end()
-}
-
 /// Seeds as text: JSON readers lose integers beyond 2^53.
 fn seed_text<S: serde::Serializer>(x: &u64, s: S) -> std::result::Result<S::Ok, S::Error> {
     s.serialize_str(&x.to_string())
@@ -92,7 +85,6 @@ fn seed_text<S: serde::Serializer>(x: &u64, s: S) -> std::result::Result<S::Ok, 
 impl Default for EvalConfig {
     fn default() -> Self {
         EvalConfig {
-            iv_pitches_m: vec![0.002, 0.005],
             contact_m: 0.002,
             contact_points: 2000,
             seed: 0,
@@ -127,8 +119,8 @@ impl EvalObject {
 /// Per-frame plausibility of one hand sequence (object frame).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct FrameValues {
-    /// Solid intersection volume per pitch, cm³.
-    pub iv_cm3: Vec<f64>,
+    /// Solid intersection volume at each of [`IV_PITCHES_M`], cm³.
+    pub iv_cm3: [f64; 2],
     /// Mean over all hand vertices of their depth inside the object (0 outside), mm
     /// (`pd_mean_all`, surface distance).
     pub pd_mean_mm: f64,
@@ -157,10 +149,10 @@ pub struct Summary {
     pub mpvpe_root_mm: f64,
     /// `mpvpe_procrustes`, mm.
     pub mpvpe_pa_mm: f64,
-    /// `iv_solid` at the first pitch, cm³.
-    pub iv_cm3: f64,
-    /// `iv_solid` at the second pitch (if any), cm³.
-    pub iv2_cm3: f64,
+    /// `iv_solid` at a 2 mm pitch, cm³.
+    pub iv_2mm_cm3: f64,
+    /// `iv_solid` at a 5 mm pitch, cm³.
+    pub iv_5mm_cm3: f64,
     /// `contact_iou` (object points within the threshold; frames where either is in
     /// contact), %. 100 when neither hand touches the object in these frames
     /// ([`Summary::contact_union_points`] is then 0, and tables print it as n/a).
@@ -289,11 +281,10 @@ pub fn frame_values(
                 .collect();
             let depth: Vec<f64> = sd.iter().map(|d| (-d).max(0.0)).collect();
             let hand_box = mesh.aabb();
-            let iv = config
-                .iv_pitches_m
-                .iter()
-                .map(|&pitch| solid_intersection_cm3(&mesh, &object.mesh, pitch))
-                .collect::<Result<Vec<f64>>>()?;
+            let iv = [
+                solid_intersection_cm3(&mesh, &object.mesh, IV_PITCHES_M[0])?,
+                solid_intersection_cm3(&mesh, &object.mesh, IV_PITCHES_M[1])?,
+            ];
             let hand_bvh = MeshBvh::new(&mesh)?;
             let near = config.contact_m;
             let contact = object
@@ -559,8 +550,8 @@ impl<'a> PreparedTruth<'a> {
                     )
                 }),
                 mpvpe_pa_mm: m(&|f| mean_dist(&procrustes(&pv[f], &gv[f]), &gv[f])),
-                iv_cm3: m(&|f| pvals[f].iv_cm3.first().copied().unwrap_or(0.0)),
-                iv2_cm3: m(&|f| pvals[f].iv_cm3.get(1).copied().unwrap_or(0.0)),
+                iv_2mm_cm3: m(&|f| pvals[f].iv_cm3[0]),
+                iv_5mm_cm3: m(&|f| pvals[f].iv_cm3[1]),
                 contact_iou_pct: if cu == 0 {
                     100.0
                 } else {

@@ -87,6 +87,13 @@ fn json_outputs_share_one_head_and_carry_no_debug_strings() {
     assert_eq!(refine["inputs"]["object"], cube);
     let eval: serde_json::Value = serde_json::from_str(&eval).unwrap();
     assert!(eval["prediction"]["all"]["mpjpe_mm"].is_f64());
+    // Metric keys say their variant: the intersection volume's pitch.
+    let all = &eval["prediction"]["all"];
+    assert!(
+        all["iv_2mm_cm3"].is_f64() && all["iv_5mm_cm3"].is_f64(),
+        "{all}"
+    );
+    assert!(all.get("iv_cm3").is_none() && all.get("iv2_cm3").is_none());
 }
 
 #[test]
