@@ -79,6 +79,46 @@ fn json_outputs_share_one_head_and_carry_no_debug_strings() {
             "{command}: float noise in {text}"
         );
     }
+    // Long commands say which stage they are in (on a terminal, or under -v as here).
+    let o = toch(&[
+        "refine",
+        "-v",
+        "--object",
+        &cube,
+        "--seq",
+        &d("n.npz"),
+        "--out",
+        &d("r2.npz"),
+        "--points",
+        "300",
+    ]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("refine 1/3: computing the fields") && e.contains("refine 3/3"),
+        "{e}"
+    );
+    let o = toch(&[
+        "eval",
+        "-v",
+        "--object",
+        &cube,
+        "--pred",
+        &d("r.npz"),
+        "--gt",
+        &gt,
+    ]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("eval 1/2") && e.contains("eval 2/2"), "{e}");
+    let out = toch_ok(&[
+        "export",
+        "--object",
+        &cube,
+        "--seq",
+        &gt,
+        "--out",
+        &d("e.glb"),
+    ]);
+    assert!(out.contains("e.glb") && out.contains("frames"), "{out}");
     let synth: serde_json::Value = serde_json::from_str(&synth).unwrap();
     assert_eq!(synth["seed"], "18446744073709551615");
     let refine: serde_json::Value = serde_json::from_str(&refine).unwrap();

@@ -145,7 +145,18 @@ fn killed_training_resumes_to_the_uninterrupted_result() {
         a
     };
     let straight = train(&d("straight"), false);
-    toch_ok(&straight.iter().map(String::as_str).collect::<Vec<_>>());
+    let o = crate::common::toch(&straight.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // The foam brick is a training object: no validation clips, and train says what that
+    // means for `best`.
+    let manifest = toch_field::Manifest::read(d("ds")).unwrap();
+    assert!(manifest.shards.iter().all(|s| s.split != "val"));
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        stderr.contains("no validation clips") && stderr.contains("training loss"),
+        "{stderr}"
+    );
+    assert!(String::from_utf8_lossy(&o.stdout).contains("training loss"));
     let killed = train(&d("killed"), false);
     let resume_file = dir.path().join("killed/resume.safetensors");
     assert!(
