@@ -270,7 +270,10 @@ fn checkpoints_for_another_model_or_hand_are_refused() {
     assert!(e.contains("tiny") && e.contains("tensors"), "{e}");
     std::fs::remove_file(dir.path().join("g.safetensors")).unwrap();
     let e = Checkpoint::load(&good, &cpu()).unwrap_err().to_string();
-    assert!(e.contains("g.safetensors") && e.contains("no such file"), "{e}");
+    assert!(
+        e.contains("g.safetensors") && e.contains("no such file"),
+        "{e}"
+    );
     // A field from another canonical space (another hand model).
     let mut f = common::field(&common::points(50), 10, 0.0, 0.0);
     f.space.scale = 3.0;
