@@ -173,6 +173,17 @@ impl Bin {
         self.accessors.len() - 1
     }
 
+    /// A mesh's positions (with bounds) and area-weighted vertex normals, as a
+    /// primitive's `attributes`.
+    fn surface(&mut self, mesh: &Mesh) -> Value {
+        let flat = |v: &[Vec3]| v.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>();
+        let n = mesh.num_vertices();
+        json!({
+            "POSITION": self.floats(&flat(mesh.vertices()), "VEC3", n, Some(34962), true),
+            "NORMAL": self.floats(&flat(&mesh.compute_vertex_normals()), "VEC3", n, Some(34962), false),
+        })
+    }
+
     fn u16s(&mut self, values: &[u16], kind: &str, count: usize, target: Option<u32>) -> usize {
         let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
         let view = self.push(&bytes, target);
@@ -233,21 +244,8 @@ pub fn write_glb(
         bail!("{}: nothing to export (no frames)", path.display());
     }
     let mut g = Gltf::default();
-    let obj_pos: Vec<f32> = object
-        .vertices()
-        .iter()
-        .flat_map(|v| v.to_array())
-        .collect();
-    let obj_nrm: Vec<f32> = object
-        .compute_vertex_normals()
-        .iter()
-        .flat_map(|v| v.to_array())
-        .collect();
     let obj_primitive = json!({
-        "attributes": {
-            "POSITION": g.bin.floats(&obj_pos, "VEC3", object.num_vertices(), Some(34962), true),
-            "NORMAL": g.bin.floats(&obj_nrm, "VEC3", object.num_vertices(), Some(34962), false),
-        },
+        "attributes": g.bin.surface(object),
         "indices": g.bin.indices(object.faces()),
         "material": 0,
     });
@@ -284,7 +282,7 @@ pub fn write_glb(
         let material = g.materials.len();
         g.materials.push(json!({ "name": format!("hand ({name})"), "pbrMetallicRoughness": { "baseColorFactor": HAND_COLOURS[k % HAND_COLOURS.len()], "metallicFactor": 0.0, "roughnessFactor": 0.6 } }));
         if options.hand_meshes {
-            hand_meshes(&mut g, parent, name, seq, model, material, time_acc)?;
+            hand_meshes(&mut g, parent, name, seq, model, material)?;
         } else {
             skinned_hand(&mut g, parent, name, seq, model, material, time_acc)?;
         }
@@ -334,23 +332,11 @@ fn skinned_hand(
             weights_0.push(w);
         }
     }
-    let pos: Vec<f32> = rest_mesh
-        .vertices()
-        .iter()
-        .flat_map(|v| v.to_array())
-        .collect();
-    let nrm: Vec<f32> = rest_mesh
-        .compute_vertex_normals()
-        .iter()
-        .flat_map(|v| v.to_array())
-        .collect();
+    let mut attributes = g.bin.surface(&rest_mesh);
+    attributes["JOINTS_0"] = json!(g.bin.u16s(&joints_0, "VEC4", nv, Some(34962)));
+    attributes["WEIGHTS_0"] = json!(g.bin.floats(&weights_0, "VEC4", nv, Some(34962), false));
     let primitive = json!({
-        "attributes": {
-            "POSITION": g.bin.floats(&pos, "VEC3", nv, Some(34962), true),
-            "NORMAL": g.bin.floats(&nrm, "VEC3", nv, Some(34962), false),
-            "JOINTS_0": g.bin.u16s(&joints_0, "VEC4", nv, Some(34962)),
-            "WEIGHTS_0": g.bin.floats(&weights_0, "VEC4", nv, Some(34962), false),
-        },
+        "attributes": attributes,
         "indices": g.bin.indices(model.faces()),
         "material": material,
     });
@@ -426,31 +412,15 @@ fn hand_meshes(
     seq: &Sequence,
     model: &HandModel,
     material: usize,
-    time_acc: usize,
 ) -> Result<()> {
-    let _ = time_acc;
     let hands = world_hands(seq, model)?;
     let faces = model.faces().to_vec();
     let idx = g.bin.indices(&faces);
     let dt = 1.0 / seq.fps as f32;
     for (f, h) in hands.iter().enumerate() {
         let mesh = Mesh::new(h.iter().map(|v| v.as_vec3()).collect(), faces.clone())?;
-        let pos: Vec<f32> = mesh
-            .vertices()
-            .iter()
-            .flat_map(|v: &Vec3| v.to_array())
-            .collect();
-        let nrm: Vec<f32> = mesh
-            .compute_vertex_normals()
-            .iter()
-            .flat_map(|v| v.to_array())
-            .collect();
-        let n = mesh.num_vertices();
         let primitive = json!({
-            "attributes": {
-                "POSITION": g.bin.floats(&pos, "VEC3", n, Some(34962), true),
-                "NORMAL": g.bin.floats(&nrm, "VEC3", n, Some(34962), false),
-            },
+            "attributes": g.bin.surface(&mesh),
             "indices": idx,
             "material": material,
         });

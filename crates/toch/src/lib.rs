@@ -295,16 +295,7 @@ pub fn refine(
     options: &RefineOptions,
     device: &Device,
 ) -> Result<Refined> {
-    pipeline(
-        noisy,
-        object,
-        None,
-        model,
-        checkpoint,
-        options,
-        device,
-        &|_| {},
-    )
+    refine_with_progress(noisy, object, model, checkpoint, options, device, &|_| {})
 }
 
 /// [`refine`], calling `progress` as each [`Stage`] starts.
