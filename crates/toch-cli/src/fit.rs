@@ -67,6 +67,14 @@ pub fn run(args: &Args) -> Result<()> {
         Side::Right
     };
     let model = HandModel::from_spec(&args.hand_model, Some(side), LoadOptions::default())?;
+    let (field, mapped_from) =
+        toch::field_for_model(field, &model).with_context(|| args.field.display().to_string())?;
+    if let Some(from) = &mapped_from {
+        eprintln!(
+            "note: the field's y were mapped from hand model `{from}`'s canonical space to `{}`'s (template map)",
+            model.name()
+        );
+    }
     let (init, start) = match &args.init {
         Some(p) => (crate::common::read_sequence(p)?, Init::Input),
         None => {

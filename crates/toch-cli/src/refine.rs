@@ -160,6 +160,8 @@ fn report_json(
             "denoiser": if transfer { "transfer" } else { options.denoiser.name() },
             "field_source": field_source.name(),
             "checkpoint_input_hand": ck.meta.input_hand,
+            "checkpoint_hand_models": ck.meta.hand_models,
+            "template_map_through": r.mapped_through,
             "points": options.num_points,
             "snap_mm": options.snap_m.map(|m| (crate::common::json_f32(m) * 1e6).round() / 1e3),
             "correspondences": {
@@ -229,6 +231,11 @@ fn finish(
     } else {
         let t = &r.times;
         let n = frames.max(1) as f64;
+        if let Some(m) = &r.mapped_through {
+            println!(
+                "the checkpoint was trained on another hand model: fields were mapped to `{m}`'s canonical space for the network and back (template map)"
+            );
+        }
         println!(
             "{source}: {target_c} correspondences in {target_frames} of {frames} frames (input field: {input_c})"
         );

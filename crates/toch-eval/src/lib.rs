@@ -18,7 +18,7 @@ mod field;
 
 pub use field::FieldAgreement;
 
-use glam::{DMat3, DVec3, Vec3};
+use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 use toch_field::Sequence;
 use toch_geom::{Aabb, Mesh, MeshBvh, VoxelGridSpec, sample_surface, voxelize};
@@ -314,32 +314,12 @@ fn procrustes(a: &[DVec3], b: &[DVec3]) -> Vec<DVec3> {
     let n = a.len().max(1) as f64;
     let ca = a.iter().copied().sum::<DVec3>() / n;
     let cb = b.iter().copied().sum::<DVec3>() / n;
-    let mut h = DMat3::ZERO;
-    for (p, q) in a.iter().zip(b) {
-        let (x, y) = (*p - ca, *q - cb);
-        h += DMat3::from_cols(x * y.x, x * y.y, x * y.z);
+    let x: Vec<DVec3> = a.iter().map(|p| *p - ca).collect();
+    let y: Vec<DVec3> = b.iter().map(|q| *q - cb).collect();
+    match toch_geom::kabsch_rotation(&x, &y) {
+        Some(r) => x.iter().map(|p| r * *p + cb).collect(),
+        None => x.iter().map(|p| *p + cb).collect(),
     }
-    // H = Σ x yᵀ; R = argmax tr(R H) via polar decomposition by iteration (robust, no SVD
-    // dependency): Newton iterations R ← (R + R⁻ᵀ)/2 from R₀ = Hᵀ.
-    let mut r = h.transpose();
-    if r.determinant().abs() < 1e-18 {
-        return a.iter().map(|p| *p - ca + cb).collect();
-    }
-    for _ in 0..30 {
-        let next = (r + r.inverse().transpose()) * 0.5;
-        if (next - r).to_cols_array().iter().all(|d| d.abs() < 1e-13) {
-            r = next;
-            break;
-        }
-        r = next;
-    }
-    if r.determinant() < 0.0 {
-        // Reflection: fall back to the closest proper rotation by flipping the weakest
-        // axis (rare for hands).
-        let m = DMat3::from_diagonal(DVec3::new(1.0, 1.0, -1.0));
-        r *= m;
-    }
-    a.iter().map(|p| r * (*p - ca) + cb).collect()
 }
 
 fn mean_dist(a: &[DVec3], b: &[DVec3]) -> f64 {

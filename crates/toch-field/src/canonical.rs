@@ -34,6 +34,13 @@ impl CanonicalSpace {
         (v - self.centre) * self.scale
     }
 
+    /// Whether `other` is the same space to float rounding (as spaces written to files
+    /// and read back compare).
+    pub fn same_as(&self, other: &CanonicalSpace) -> bool {
+        (self.scale - other.scale).abs() <= 1e-6 * self.scale.abs()
+            && (self.centre - other.centre).length() < 1e-9
+    }
+
     /// Maps canonical coordinates back to the template (metres).
     pub fn from_canonical(&self, y: DVec3) -> DVec3 {
         y / self.scale + self.centre
@@ -99,6 +106,17 @@ impl CanonicalTemplate {
         (0..3)
             .map(|k| self.vertices[f[k] as usize] * bary[k] as f64)
             .sum()
+    }
+
+    /// The first hit of a ray from `origin` along unit `dir` (canonical coordinates)
+    /// within `max_distance` canonical units.
+    pub fn ray_cast(
+        &self,
+        origin: Vec3,
+        dir: Vec3,
+        max_distance: f32,
+    ) -> Option<toch_geom::RayHit> {
+        self.bvh.ray_cast(origin, dir, max_distance)
     }
 
     /// Proj_Y: the template surface point nearest `y`, as (triangle, barycentrics).

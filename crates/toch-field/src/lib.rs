@@ -9,6 +9,8 @@
 //!   fitting targets `o + d·n`, [`CanonicalTemplate::project`] the Proj_Y projection.
 //! - [`temporal_consensus`] is a non-learned denoiser: per-point robust temporal
 //!   consensus of `(c, d, y)` in the object frame.
+//! - [`TemplateMap`] maps canonical points between two hand models' templates, so that
+//!   a field computed with one model can be denoised by a checkpoint trained on another.
 //! - [`Sequence`] is the interaction-sequence file format shared by all crates above
 //!   (`docs/FORMATS.md`).
 //!
@@ -20,6 +22,7 @@ mod error;
 mod field;
 mod sequence;
 mod shard;
+mod template_map;
 
 pub use canonical::{CanonicalSpace, CanonicalTemplate, TOCH_MANO_CENTRE, TOCH_MANO_SCALE};
 pub use consensus::{ConsensusConfig, temporal_consensus};
@@ -30,3 +33,4 @@ pub use shard::{
     DATASET_FORMAT, FieldShard, Manifest, ManifestObject, ManifestShard, SparseField, SplitCounts,
     window_starts,
 };
+pub use template_map::TemplateMap;

@@ -361,6 +361,16 @@ pub fn fit_sequence_with_object(
         model.clone()
     };
     let template = CanonicalTemplate::new(model)?;
+    // y of another model's space would be projected onto this template as if it were
+    // its own: a silently wrong fit. (An empty field, the temporal fit's, has none.)
+    if field.c.iter().any(|f| f.contains(&true)) && !field.space.same_as(&template.space) {
+        return Err(FitError::Mismatch(format!(
+            "the field's y live in the canonical space of hand model `{}`, not in `{}`'s: \
+             map them first (toch_field::TemplateMap) or fit with the model the field was computed with",
+            field.model,
+            model.name()
+        )));
+    }
     let cap = match config.max_distance_m {
         Some(cap) => {
             require_distance("the distance cap", cap)?;

@@ -10,7 +10,8 @@
 //!   signed distance on parry3d's BVH, refittable for deforming meshes;
 //! - [`winding_number`], the exact reference inside test for any mesh;
 //! - [`voxelize`], solid voxelisation for intersection volumes;
-//! - [`SdfGrid`], a sampled signed distance field for smooth penetration penalties.
+//! - [`SdfGrid`], a sampled signed distance field for smooth penetration penalties;
+//! - [`kabsch_rotation`], the best-fit rotation between corresponding point sets.
 //!
 //! It knows nothing of hands, fields or networks, and does no printing or argument
 //! parsing: those belong to the crates above it.
@@ -31,6 +32,7 @@
 //! assert_eq!(samples.points.len(), 100);
 //! ```
 
+mod align;
 mod bvh;
 mod clean;
 mod error;
@@ -44,6 +46,7 @@ mod topology;
 mod voxel;
 mod winding;
 
+pub use align::kabsch_rotation;
 pub use clean::{CleanStats, clean, weld_compact, weld_identical};
 pub use error::{GeomError, Result};
 pub use glam;

@@ -174,8 +174,19 @@ impl HandModel {
                 "bs_type {bs:?} is not supported (only lrotmin)"
             )));
         }
+        // This project's extra keys, as in `.npz` models (a MANO-layout model that is not
+        // MANO-sized names its fingertips; official MANO has none of these keys).
+        let ints = |key: &str| -> Result<Option<Vec<i64>>> {
+            Ok(arr(key)?.map(|d| d.data.iter().map(|x| *x as i64).collect()))
+        };
+        raw.fingertips = ints("fingertips")?;
+        raw.wrist_ring = ints("wrist_ring")?;
         raw.side = side_hint;
-        raw.name = Some(name.to_string());
+        raw.name = Some(
+            field("name")
+                .and_then(Value::as_text)
+                .unwrap_or_else(|| name.to_string()),
+        );
         build(raw, name, opts)
     }
 

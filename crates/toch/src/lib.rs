@@ -15,12 +15,12 @@ use std::time::Instant;
 
 use candle_core::Device;
 use toch_field::{
-    ConsensusConfig, CorrespondenceCounts, FieldComputer, FieldConfig, ObjectPoints, Sequence,
-    TochField, temporal_consensus,
+    CanonicalSpace, CanonicalTemplate, ConsensusConfig, CorrespondenceCounts, FieldComputer,
+    FieldConfig, ObjectPoints, Sequence, TemplateMap, TochField, temporal_consensus,
 };
 use toch_fit::{FitConfig, FitReport, fit_sequence_with_object};
 use toch_geom::{Mesh, MeshReport};
-use toch_mano::HandModel;
+use toch_mano::{HandModel, Side};
 use toch_net::{Checkpoint, InferOptions};
 
 /// Everything that can go wrong in the pipeline, each with what to do about it.
@@ -215,6 +215,9 @@ pub struct Refined {
     pub input_correspondences: CorrespondenceCounts,
     /// Fields the hand was fitted to (denoised, or the input's when not denoising).
     pub target_field: TochField,
+    /// The checkpoint's hand model, when the fields were mapped into its canonical space
+    /// for the network and back ([`SpaceBridge`]); `None` when no map was needed.
+    pub mapped_through: Option<String>,
     /// What the fitter did.
     pub fit: FitReport,
     /// Stage timings.
@@ -260,6 +263,98 @@ fn hands(seq: &Sequence, model: &HandModel) -> Result<Vec<Vec<glam::DVec3>>> {
         )));
     }
     Ok(seq.hand_vertices_object_frame(model)?)
+}
+
+/// The hand model named `name` when this build can rebuild it from the name alone: the
+/// built-in hand, either side.
+pub fn hand_model_named(name: &str) -> Option<HandModel> {
+    [Side::Right, Side::Left]
+        .into_iter()
+        .filter_map(|side| HandModel::builtin(side).ok())
+        .find(|m| m.name() == name)
+}
+
+/// `field` in `model`'s canonical space: as it is when it was computed with a model of
+/// that space, else mapped from the model it names (which must be one
+/// [`hand_model_named`] can rebuild). Returns the name of the model it was mapped from.
+pub fn field_for_model(field: TochField, model: &HandModel) -> Result<(TochField, Option<String>)> {
+    let space = CanonicalTemplate::new(model)?.space;
+    if field.space.same_as(&space) {
+        return Ok((field, None));
+    }
+    let source = hand_model_named(&field.model).ok_or_else(|| {
+        TochError::Mismatch(format!(
+            "the field was computed with hand model `{}`, whose canonical space is not `{}`'s, and \
+             only the built-in hand can be rebuilt to map between them: fit with the model the \
+             field was computed with",
+            field.model,
+            model.name()
+        ))
+    })?;
+    let mapped = TemplateMap::new(&source, model)?.map_field(&field)?;
+    Ok((mapped, Some(field.model)))
+}
+
+/// Carries fields between a hand model's canonical space and a checkpoint's, when the
+/// checkpoint was trained with another model ([`TemplateMap`] each way).
+#[derive(Debug, Clone)]
+pub struct SpaceBridge {
+    into: TemplateMap,
+    back: TemplateMap,
+}
+
+impl SpaceBridge {
+    /// `None` when fields of `model` (canonical space `space`) are already in the
+    /// checkpoint's space; else the maps to the checkpoint's hand model and back. Errors
+    /// when the checkpoint's model cannot be rebuilt here (only the built-in hand can) or
+    /// the two models cannot be mapped.
+    pub fn for_checkpoint(
+        checkpoint: &Checkpoint,
+        model: &HandModel,
+        space: &CanonicalSpace,
+    ) -> Result<Option<SpaceBridge>> {
+        let meta = &checkpoint.meta;
+        if meta.has_canonical_space(space.scale, space.centre.to_array()) {
+            return Ok(None);
+        }
+        let trained_on = meta.hand_models.join(", ");
+        let ck_model = meta
+            .hand_models
+            .iter()
+            .find_map(|n| hand_model_named(n))
+            .ok_or_else(|| {
+                TochError::Mismatch(format!(
+                    "the checkpoint was trained on hand model {trained_on}, whose canonical space is not                      `{}`'s, and only the built-in hand can be rebuilt to map between them: use the                      model the checkpoint was trained with, or a checkpoint trained on the built-in hand",
+                    model.name()
+                ))
+            })?;
+        let ck_space = CanonicalTemplate::new(&ck_model)?.space;
+        if !meta.has_canonical_space(ck_space.scale, ck_space.centre.to_array()) {
+            return Err(TochError::Mismatch(format!(
+                "the checkpoint names hand model {trained_on} but its canonical space is not that                  model's in this build; it cannot be mapped to `{}`",
+                model.name()
+            )));
+        }
+        Ok(Some(SpaceBridge {
+            into: TemplateMap::new(model, &ck_model)?,
+            back: TemplateMap::new(&ck_model, model)?,
+        }))
+    }
+
+    /// The name of the checkpoint's hand model.
+    pub fn checkpoint_model(&self) -> &str {
+        self.into.to_model()
+    }
+
+    /// `field` (in the model's space) in the checkpoint's space.
+    pub fn to_checkpoint(&self, field: &TochField) -> Result<TochField> {
+        Ok(self.into.map_field(field)?)
+    }
+
+    /// `field` (in the checkpoint's space, as the network returns it) in the model's.
+    pub fn to_model(&self, field: &TochField) -> Result<TochField> {
+        Ok(self.back.map_field(field)?)
+    }
 }
 
 /// The stages of [`refine`] and [`transfer`], in order, as [`refine_with_progress`]
@@ -359,10 +454,14 @@ fn pipeline(
     seq.validate(Some(model))?;
     let points = ObjectPoints::sample(source, options.num_points, options.seed)?;
     let fc = FieldComputer::new(source, &points, model, options.field)?;
-    // A checkpoint for another hand model's canonical space fails before any field.
-    if target.is_some() || options.denoiser == Denoiser::Network {
-        toch_net::check_space(checkpoint, &fc.template().space, model.name())?;
-    }
+    // A checkpoint trained on another hand model is reached through a template map; one
+    // that cannot be mapped fails before any field is computed.
+    let uses_network = target.is_some() || options.denoiser == Denoiser::Network;
+    let bridge = if uses_network {
+        SpaceBridge::for_checkpoint(checkpoint, model, &fc.template().space)?
+    } else {
+        None
+    };
     let input_field = fc.compute(&hands(seq, model)?)?;
     let prefit = match options.resolved_field_source(checkpoint) {
         FieldSource::Input => None,
@@ -378,6 +477,11 @@ fn pipeline(
     let field_s = start.elapsed().as_secs_f64();
     progress(Stage::Denoising);
     let t1 = Instant::now();
+    let mapped_source = match &bridge {
+        Some(b) => Some(b.to_checkpoint(source_field)?),
+        None => None,
+    };
+    let network_input = mapped_source.as_ref().unwrap_or(source_field);
     let mut target_field = match (target, options.denoiser) {
         (Some(t), _) => {
             let tgt = ObjectPoints::sample(t, options.num_points, options.seed)?;
@@ -387,14 +491,18 @@ fn pipeline(
             } else {
                 tgt
             };
-            toch_net::transfer(checkpoint, source_field, &tgt, &options.infer, device)?
+            toch_net::transfer(checkpoint, network_input, &tgt, &options.infer, device)?
         }
         (None, Denoiser::Network) => {
-            toch_net::denoise(checkpoint, source_field, &options.infer, device)?
+            toch_net::denoise(checkpoint, network_input, &options.infer, device)?
         }
         (None, Denoiser::Consensus(cfg)) => temporal_consensus(source_field, &cfg)?,
         (None, Denoiser::None) => source_field.clone(),
     };
+    drop(mapped_source);
+    if let (Some(b), true) = (&bridge, uses_network) {
+        target_field = b.to_model(&target_field)?;
+    }
     if let Some(m) = options.snap_m {
         snap_contacts(&mut target_field, m);
     }
@@ -418,6 +526,7 @@ fn pipeline(
         sequence,
         input_correspondences,
         target_field,
+        mapped_through: bridge.map(|b| b.checkpoint_model().to_string()),
         fit,
         times: StageTimes {
             field_s,

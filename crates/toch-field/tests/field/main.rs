@@ -3,3 +3,4 @@
 
 mod properties;
 mod sequence;
+mod template_map;
