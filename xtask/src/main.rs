@@ -143,6 +143,10 @@ enum Cmd {
         /// repeatable; printed only).
         #[arg(long = "weight", value_name = "NAME=VALUE")]
         weights: Vec<String>,
+        /// Hand model of the ground truth, the noisy input and every fit: `builtin` or a
+        /// MANO file (.pkl/.npz); another than `builtin` is printed only.
+        #[arg(long, default_value = "builtin")]
+        hand_model: String,
     },
     /// Score a checkpoint's denoised fields against ground-truth fields on synthetic
     /// sequences of the validation (or test) objects, for each stitching rule and
@@ -240,6 +244,7 @@ fn main() -> Result<()> {
             consensus_share,
             protocols,
             weights,
+            hand_model,
         } => bench_report::run(
             bench_report::sequence_range(first_sequence, sequences)?,
             &split,
@@ -257,6 +262,7 @@ fn main() -> Result<()> {
                 weights,
             },
             protocols.as_deref(),
+            &hand_model,
         ),
         Cmd::NetEval {
             checkpoint,

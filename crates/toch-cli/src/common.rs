@@ -271,6 +271,50 @@ pub fn require_non_negative(values: &[(&str, f64)]) -> Result<()> {
     Ok(())
 }
 
+/// How the input sequence's `hand_pose` is written (`refine`, `transfer`): MANO users'
+/// trackers often write PCA coefficients, or a pose relative to the model's mean.
+#[derive(clap::Args, Debug, Clone)]
+pub struct PoseArgs {
+    /// `hand_pose` of the input: `axis-angle` (3 per joint, this format's own) or `pca`
+    /// (coefficients of the hand model's pose-PCA basis: MANO's 6, 12 or 45, or any count
+    /// up to the model's). The output is always axis-angle with a flat mean.
+    #[arg(long = "pose", value_parser = ["axis-angle", "pca"], default_value = "axis-angle")]
+    pub convention: String,
+    /// Whether the input's `hand_pose` is relative to the model's mean pose (`model`,
+    /// smplx's `flat_hand_mean=False`) or not (`flat`, as GRAB and TOCH).
+    #[arg(long = "pose-mean", value_parser = ["flat", "model"], default_value = "flat")]
+    pub mean: String,
+}
+
+impl PoseArgs {
+    /// `seq` in the format's own convention, and what the input's was (for the output's
+    /// provenance).
+    pub fn standardise(
+        &self,
+        seq: toch_field::Sequence,
+        model: &toch_mano::HandModel,
+    ) -> Result<(toch_field::Sequence, serde_json::Value)> {
+        let convention = toch_field::PoseConvention::parse(&self.convention)
+            .unwrap_or(toch_field::PoseConvention::AxisAngle);
+        let mean = if self.mean == "model" {
+            toch_mano::PoseMean::Model
+        } else {
+            toch_mano::PoseMean::Flat
+        };
+        let width = seq.hand_pose.first().map_or(0, Vec::len);
+        let record = serde_json::json!({
+            "convention": convention.name(),
+            "values_per_frame": width,
+            "mean": self.mean,
+            "converted_to": "axis-angle, flat mean",
+        });
+        let seq = seq
+            .with_standard_pose(model, convention, mean)
+            .with_context(|| format!("--pose {} --pose-mean {}", self.convention, self.mean))?;
+        Ok((seq, record))
+    }
+}
+
 /// The fitting objective's weights as a user sets them: a JSON file, then single
 /// assignments (`fit` and `refine` share these flags).
 #[derive(clap::Args, Debug, Clone, Default)]

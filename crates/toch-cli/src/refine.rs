@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use candle_core::Device;
 use toch::{Denoiser, FieldSource, RefineOptions, Refined, TochError};
 use toch_field::ConsensusConfig;
@@ -26,9 +26,13 @@ pub struct Args {
     /// Checkpoint (.json/.safetensors or their stem); default: the shipped `small` model.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// Hand model: `builtin` or a MANO file.
+    /// Hand model: `builtin` or a MANO file. A checkpoint trained on another model is
+    /// used through a template map between the two (the fields are mapped into its
+    /// canonical space and back).
     #[arg(long, default_value = "builtin")]
     pub hand_model: String,
+    #[command(flatten)]
+    pub pose: crate::common::PoseArgs,
     /// Object points of the fields.
     #[arg(long, default_value_t = 2000)]
     pub points: usize,
@@ -119,9 +123,11 @@ pub struct TransferArgs {
     /// Checkpoint; default: the shipped `small` model.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// Hand model: `builtin` or a MANO file.
+    /// Hand model: `builtin` or a MANO file (mapped to the checkpoint's, as in `refine`).
     #[arg(long, default_value = "builtin")]
     pub hand_model: String,
+    #[command(flatten)]
+    pub pose: crate::common::PoseArgs,
 }
 
 /// What the fields the hand was fitted to came from, in words.
@@ -191,10 +197,12 @@ fn finish(
     ck: &Checkpoint,
     transfer: bool,
     inputs: &[(&str, &Path)],
+    input_pose: serde_json::Value,
     out: &Path,
     json: bool,
 ) -> Result<()> {
     let mut rep = report_json(&r, options, ck, transfer, inputs);
+    rep["input_pose"] = input_pose;
     let input_c = r.input_correspondences.total;
     let toch_field::CorrespondenceCounts {
         total: target_c,
@@ -290,6 +298,10 @@ pub fn run(args: &Args) -> Result<()> {
     )?;
     let seq = crate::common::read_sequence(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
+    let (seq, input_pose) = args
+        .pose
+        .standardise(seq, &model)
+        .with_context(|| args.seq.display().to_string())?;
     let (_, object) = load_object(&args.object, ObjectUse::Compute, Some(&seq))?;
     let device = Device::Cpu;
     let ck = toch::load_checkpoint(args.checkpoint.as_deref(), &device)?;
@@ -331,6 +343,7 @@ pub fn run(args: &Args) -> Result<()> {
         &ck,
         false,
         &[("object", &args.object), ("seq", &args.seq)],
+        input_pose,
         &args.out,
         args.json,
     )
@@ -340,6 +353,10 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
     crate::common::check_output(&args.out)?;
     let seq = crate::common::read_sequence(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
+    let (seq, input_pose) = args
+        .pose
+        .standardise(seq, &model)
+        .with_context(|| args.seq.display().to_string())?;
     let (_, source) = load_object(&args.source_object, ObjectUse::Compute, Some(&seq))?;
     let (_, target) = load_object(&args.target_object, ObjectUse::Compute, None)?;
     let device = Device::Cpu;
@@ -364,6 +381,7 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
             ("target_object", &args.target_object),
             ("seq", &args.seq),
         ],
+        input_pose,
         &args.out,
         false,
     )

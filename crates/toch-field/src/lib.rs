@@ -28,7 +28,7 @@ pub use canonical::{CanonicalSpace, CanonicalTemplate, TOCH_MANO_CENTRE, TOCH_MA
 pub use consensus::{ConsensusConfig, temporal_consensus};
 pub use error::{FieldError, Result};
 pub use field::{CorrespondenceCounts, FieldComputer, FieldConfig, ObjectPoints, TochField};
-pub use sequence::{MAX_ABS_BETA, Sequence};
+pub use sequence::{MAX_ABS_BETA, PoseConvention, Sequence};
 pub use shard::{
     DATASET_FORMAT, FieldShard, Manifest, ManifestObject, ManifestShard, SparseField, SplitCounts,
     window_starts,

@@ -14,6 +14,34 @@ use crate::error::{FieldError, Result, read_npz, write_npz};
 /// The largest |β| (in σ of the shape space) [`Sequence::check_physical`] accepts.
 pub const MAX_ABS_BETA: f64 = 10.0;
 
+/// How a tracker's `hand_pose` is written, for [`Sequence::with_standard_pose`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PoseConvention {
+    /// Axis-angle per joint, 3(J − 1) values: this format's own.
+    AxisAngle,
+    /// Coefficients of the model's pose-PCA basis (the first K components).
+    Pca,
+}
+
+impl PoseConvention {
+    /// `axis-angle` or `pca`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            PoseConvention::AxisAngle => "axis-angle",
+            PoseConvention::Pca => "pca",
+        }
+    }
+
+    /// The inverse of [`PoseConvention::name`].
+    pub fn parse(s: &str) -> Option<PoseConvention> {
+        match s {
+            "axis-angle" => Some(PoseConvention::AxisAngle),
+            "pca" => Some(PoseConvention::Pca),
+            _ => None,
+        }
+    }
+}
+
 /// A hand-object interaction sequence.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sequence {
@@ -188,6 +216,42 @@ impl Sequence {
             )));
         }
         Ok(())
+    }
+
+    /// This sequence with `hand_pose` converted from the convention a tracker wrote it in
+    /// to this format's own (axis-angle, flat mean): MANO's pose-PCA coefficients (any
+    /// number up to the model's components; MANO users keep 6, 12 or 45) and/or a pose
+    /// relative to the model's mean (smplx's `flat_hand_mean=False`). Errors name the
+    /// frame.
+    pub fn with_standard_pose(
+        mut self,
+        model: &HandModel,
+        convention: PoseConvention,
+        mean: PoseMean,
+    ) -> Result<Sequence> {
+        if convention == PoseConvention::AxisAngle && mean == PoseMean::Flat {
+            return Ok(self);
+        }
+        if convention == PoseConvention::Pca && model.num_pca_components() == 0 {
+            return Err(FieldError::Mismatch(format!(
+                "hand model `{}` has no pose-PCA basis, so `hand_pose` cannot be PCA coefficients",
+                model.name()
+            )));
+        }
+        for (f, pose) in self.hand_pose.iter_mut().enumerate() {
+            let params = HandParams {
+                articulation: match convention {
+                    PoseConvention::AxisAngle => Articulation::AxisAngle(std::mem::take(pose)),
+                    PoseConvention::Pca => Articulation::Pca(std::mem::take(pose)),
+                },
+                mean,
+                ..HandParams::rest(model)
+            };
+            *pose = model
+                .articulated_pose(&params)
+                .map_err(|e| FieldError::Mismatch(format!("frame {f}: {e}")))?;
+        }
+        Ok(self)
     }
 
     /// The model parameters of frame `f`.

@@ -6,6 +6,7 @@ mod common;
 mod determinism;
 mod export;
 mod field;
+mod hand_models;
 mod hostile;
 mod inspect;
 mod interface;

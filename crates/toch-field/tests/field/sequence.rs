@@ -85,3 +85,74 @@ fn invalid_files_are_errors() {
     assert!(e.contains("hand_pose"), "{e}");
     assert!(Sequence::read("/nonexistent/s.npz").is_err());
 }
+
+/// MANO's input conventions: PCA coefficients relative to the model's mean, converted to
+/// the format's axis-angle with a flat mean, on the golden MANO-layout model (random
+/// orthonormal components and a non-zero mean, so neither step is an identity).
+#[test]
+fn pca_and_mean_relative_poses_convert_to_flat_axis_angle() {
+    use toch_field::PoseConvention;
+    use toch_mano::{LoadOptions, PoseMean};
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fixtures/golden/mano/mano_py3.pkl");
+    let m = HandModel::load(&path, LoadOptions::default()).unwrap();
+    let parts = m.parts();
+    let (n, k) = (m.articulated_len(), m.num_pca_components());
+    assert_eq!(k, 45);
+    let want = seq(3);
+    // Full-rank PCA coefficients of (pose − mean): c = C (p − μ), C orthonormal.
+    let mut pca = want.clone();
+    for (p, w) in pca.hand_pose.iter_mut().zip(&want.hand_pose) {
+        *p = (0..k)
+            .map(|c| {
+                (0..n)
+                    .map(|i| parts.pca_components[c * n + i] * (w[i] - parts.pca_mean[i]))
+                    .sum()
+            })
+            .collect();
+    }
+    let got = pca
+        .clone()
+        .with_standard_pose(&m, PoseConvention::Pca, PoseMean::Model)
+        .unwrap();
+    for (g, w) in got.hand_pose.iter().zip(&want.hand_pose) {
+        for (a, b) in g.iter().zip(w) {
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        }
+    }
+    // Twelve components: the pose is the truncated expansion, the same the forward pass
+    // gives those coefficients.
+    let mut twelve = pca.clone();
+    for p in &mut twelve.hand_pose {
+        p.truncate(12);
+    }
+    let got = twelve
+        .clone()
+        .with_standard_pose(&m, PoseConvention::Pca, PoseMean::Model)
+        .unwrap();
+    let direct = m
+        .forward(&toch_mano::HandParams {
+            articulation: toch_mano::Articulation::Pca(twelve.hand_pose[0].clone()),
+            mean: PoseMean::Model,
+            ..twelve.hand_params(0)
+        })
+        .unwrap();
+    let via = m.forward(&got.hand_params(0)).unwrap();
+    for (a, b) in direct.vertices.iter().zip(&via.vertices) {
+        assert!((*a - *b).length() < 1e-12);
+    }
+    // Axis-angle relative to the mean: the mean is added.
+    let got = want
+        .clone()
+        .with_standard_pose(&m, PoseConvention::AxisAngle, PoseMean::Model)
+        .unwrap();
+    assert!((got.hand_pose[0][7] - (want.hand_pose[0][7] + parts.pca_mean[7])).abs() < 1e-15);
+    // More coefficients than components, with the frame named.
+    let mut bad = want.clone();
+    bad.hand_pose[1] = vec![0.0; 46];
+    let e = bad
+        .with_standard_pose(&m, PoseConvention::Pca, PoseMean::Flat)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("frame 1") && e.contains("46"), "{e}");
+}
