@@ -190,19 +190,24 @@ fn report_json(
     )
 }
 
+/// The files a run read, and how the sequence's pose was written.
+struct Inputs<'a> {
+    files: &'a [(&'a str, &'a Path)],
+    pose: serde_json::Value,
+}
+
 /// Writes the result with its provenance, then says what happened.
 fn finish(
     mut r: Refined,
     options: &RefineOptions,
     ck: &Checkpoint,
     transfer: bool,
-    inputs: &[(&str, &Path)],
-    input_pose: serde_json::Value,
+    inputs: Inputs,
     out: &Path,
     json: bool,
 ) -> Result<()> {
-    let mut rep = report_json(&r, options, ck, transfer, inputs);
-    rep["input_pose"] = input_pose;
+    let mut rep = report_json(&r, options, ck, transfer, inputs.files);
+    rep["input_pose"] = inputs.pose;
     let input_c = r.input_correspondences.total;
     let toch_field::CorrespondenceCounts {
         total: target_c,
@@ -342,8 +347,10 @@ pub fn run(args: &Args) -> Result<()> {
         &options,
         &ck,
         false,
-        &[("object", &args.object), ("seq", &args.seq)],
-        input_pose,
+        Inputs {
+            files: &[("object", &args.object), ("seq", &args.seq)],
+            pose: input_pose,
+        },
         &args.out,
         args.json,
     )
@@ -376,12 +383,14 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
         &options,
         &ck,
         true,
-        &[
-            ("source_object", &args.source_object),
-            ("target_object", &args.target_object),
-            ("seq", &args.seq),
-        ],
-        input_pose,
+        Inputs {
+            files: &[
+                ("source_object", &args.source_object),
+                ("target_object", &args.target_object),
+                ("seq", &args.seq),
+            ],
+            pose: input_pose,
+        },
         &args.out,
         false,
     )

@@ -128,7 +128,7 @@ fn a_field_maps_into_the_other_space_and_back() {
     let pts = ObjectPoints::sample(&ball, 300, 1).unwrap();
     let field = FieldComputer::new(&ball, &pts, &a, FieldConfig::default())
         .unwrap()
-        .compute(&[rest.vertices.clone()])
+        .compute(std::slice::from_ref(&rest.vertices))
         .unwrap();
     let n = field.correspondence_counts();
     assert!(n.total > 50, "{n:?}");
@@ -162,4 +162,92 @@ fn a_left_model_maps_like_its_right_mirror() {
     for (p, q) in left.vertex_images().iter().zip(right.vertex_images()) {
         assert!((*p - *q).length() < 1e-9);
     }
+}
+
+/// A second model whose rest pose and proportions differ from the built-in hand's (as
+/// MANO's flat, larger hand differs): the built-in hand's own surface reshaped and
+/// re-posed, made its template. Vertex i of one is vertex i of the other, so the map's
+/// one-way error against that known correspondence measures the skeleton alignment.
+#[test]
+fn the_skeleton_alignment_follows_a_reposed_reshaped_hand() {
+    use toch_mano::{Articulation, HandModelParts, PoseMean};
+    let a = HandModel::builtin(Side::Right).unwrap();
+    let n = a.articulated_len();
+    // Fingers flexed and spread differently, the thumb swung, a bigger, wider hand.
+    let mut pose = vec![0.0; n];
+    for j in 0..15 {
+        pose[3 * j + 2] = if j % 3 == 0 { -0.35 } else { -0.25 };
+        pose[3 * j] = 0.08 * (j as f64 % 4.0 - 1.5);
+    }
+    pose[3 * 12 + 1] = 0.4;
+    let mut betas = vec![0.0; a.num_betas()];
+    betas[0] = 1.5;
+    betas[1] = 1.0;
+    betas[3] = -1.0;
+    let posed = a
+        .forward(&HandParams {
+            articulation: Articulation::AxisAngle(pose),
+            mean: PoseMean::Flat,
+            betas,
+            ..HandParams::rest(&a)
+        })
+        .unwrap();
+    let b = HandModel::new(HandModelParts {
+        name: "reposed-reshaped".into(),
+        v_template: posed.vertices.clone(),
+        ..a.parts().clone()
+    })
+    .unwrap();
+    let map = TemplateMap::new(&a, &b).unwrap();
+    let ta = toch_field::CanonicalTemplate::new(&a).unwrap();
+    let tb = toch_field::CanonicalTemplate::new(&b).unwrap();
+    let mut err: Vec<f64> = (0..a.num_vertices())
+        .map(|i| {
+            let q = tb
+                .space
+                .from_canonical(map.map(ta.vertices[i].as_vec3()).as_dvec3());
+            (q - posed.vertices[i]).length()
+        })
+        .collect();
+    // Without the alignment (the nearest point of B to A's point, same metric frame), for
+    // scale.
+    let mut naive: Vec<f64> = (0..a.num_vertices())
+        .map(|i| {
+            let p = ta.space.from_canonical(ta.vertices[i]);
+            let (t, bary) = tb.project(tb.space.to_canonical(p).as_vec3()).unwrap();
+            (tb.space.from_canonical(tb.point(t, bary)) - posed.vertices[i]).length()
+        })
+        .collect();
+    let (med, p95) = (percentile(&mut err, 0.5), percentile(&mut err, 0.95));
+    let (nmed, np95) = (percentile(&mut naive, 0.5), percentile(&mut naive, 0.95));
+    println!(
+        "re-posed, reshaped hand: mapped vertex vs its true counterpart: median {:.2} mm, p95 {:.2} mm (nearest point without alignment: {:.2} / {:.2} mm)",
+        med * 1e3,
+        p95 * 1e3,
+        nmed * 1e3,
+        np95 * 1e3
+    );
+    assert!(med < 1.5e-3 && p95 < 8e-3, "median {med} m, p95 {p95} m");
+    assert!(
+        med < 0.5 * nmed,
+        "alignment {med} m against nearest point {nmed} m"
+    );
+}
+
+/// A model in official MANO's layout and size (the golden Python-2 chumpy pickle, random
+/// values) maps from the built-in hand into TOCH's own MANO canonical space, which is
+/// what a real `MANO_RIGHT.pkl` gets.
+#[test]
+fn a_mano_sized_model_maps_into_tochs_mano_space() {
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/golden/mano/mano_py2.pkl");
+    let mano = HandModel::load(&path, LoadOptions::default()).unwrap();
+    assert_eq!(mano.num_vertices(), 778);
+    let map = TemplateMap::new(&HandModel::builtin(Side::Right).unwrap(), &mano).unwrap();
+    assert_eq!(map.to_space().scale, toch_field::TOCH_MANO_SCALE);
+    assert_eq!(
+        map.to_space().centre.to_array(),
+        toch_field::TOCH_MANO_CENTRE
+    );
+    assert!(map.vertex_images().iter().all(|p| p.is_finite()));
 }

@@ -2,5 +2,6 @@
 //! per file (one link; tests of all modules scheduled together).
 
 mod fit_grasps;
+mod hand_models;
 mod numerics;
 mod pipeline;
