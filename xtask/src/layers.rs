@@ -54,6 +54,19 @@ pub const ALLOWED: &[(&str, &[&str])] = &[
             "toch-eval",
         ],
     ),
+    (
+        "toch-py",
+        &[
+            "toch",
+            "toch-geom",
+            "toch-formats",
+            "toch-mano",
+            "toch-field",
+            "toch-fit",
+            "toch-net",
+            "toch-eval",
+        ],
+    ),
 ];
 
 /// The automation crate may use anything.

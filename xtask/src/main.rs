@@ -37,8 +37,12 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Run every CI check: fmt, clippy (-D warnings), tests (golden included), layers.
+    /// Run every CI check: fmt, clippy (-D warnings), layers, tests (golden included),
+    /// then the Python package's tests.
     Ci,
+    /// Build the Python package's wheel into target/py-venv and run its pytest suite
+    /// (part of `ci`; needs the dev `toch-cli` binary, e.g. from `cargo build`).
+    PythonTests,
     /// Check that workspace crates depend on each other only along the allowed graph.
     CheckLayers,
     /// Run the golden tests only.
@@ -215,6 +219,7 @@ fn main() -> Result<()> {
         .with_context(|| format!("cannot enter the workspace root {}", root.display()))?;
     match cli.command {
         Cmd::Ci => ci(),
+        Cmd::PythonTests => python_tests().map(|n| println!("Python: {n} passed")),
         Cmd::CheckLayers => layers::check(),
         Cmd::Golden => golden(),
         Cmd::ImportYcb { from, out } => ycb::import(&from, &out),
@@ -319,9 +324,114 @@ fn ci() -> Result<()> {
     golden_fixtures_present()?;
     // Every test target, golden tests included, plus doc tests.
     let (passed, failed) = cargo_test_counted(&["test", "--workspace", "--locked"])?;
+    let py_passed = python_tests()?;
     eprintln!("\nci: all checks passed");
-    println!("tests: {passed} passed, {failed} failed");
+    println!("tests: {passed} passed, {failed} failed; Python: {py_passed} passed");
     Ok(())
+}
+
+/// Pinned tools of the Python package's tests (from PyPI, into `target/py-venv`).
+const PYTHON_TOOLS: &[&str] = &["maturin==1.16.0", "pytest==9.2.0", "numpy==2.4.6"];
+
+/// The Python package (`crates/toch-py`): a virtual environment under `target/`, the
+/// wheel built by maturin in the dev profile (whose optimised dependencies `cargo test`
+/// has just compiled), installed, then its pytest suite against the dev `toch-cli`
+/// binary the CLI tests built. Returns the number of tests passed.
+fn python_tests() -> Result<u64> {
+    let run = |program: &Path, args: &[&str], env: &[(&str, &Path)]| -> Result<String> {
+        eprintln!("\n==> {} {}", program.display(), args.join(" "));
+        let out = Command::new(program)
+            .args(args)
+            .envs(env.iter().map(|(k, v)| (*k, v.as_os_str())))
+            .stderr(std::process::Stdio::inherit())
+            .output()
+            .with_context(|| format!("cannot run {}", program.display()))?;
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        print!("{stdout}");
+        if !out.status.success() {
+            bail!(
+                "`{} {}` failed ({})",
+                program.display(),
+                args.join(" "),
+                out.status
+            );
+        }
+        Ok(stdout)
+    };
+    let venv = Path::new("target/py-venv");
+    let python = venv.join("bin/python");
+    if !python.exists() {
+        run(Path::new("python3"), &["-m", "venv", "target/py-venv"], &[])?;
+    }
+    let mut pip = vec![
+        "-m",
+        "pip",
+        "install",
+        "--quiet",
+        "--disable-pip-version-check",
+    ];
+    pip.extend_from_slice(PYTHON_TOOLS);
+    run(&python, &pip, &[])?;
+    let wheels = Path::new("target/wheels");
+    if wheels.exists() {
+        std::fs::remove_dir_all(wheels)?;
+    }
+    let py = python.display().to_string();
+    run(
+        &venv.join("bin/maturin"),
+        &[
+            "build",
+            "-m",
+            "crates/toch-py/Cargo.toml",
+            "-o",
+            "target/wheels",
+            "-i",
+            &py,
+        ],
+        &[],
+    )?;
+    let wheel = std::fs::read_dir(wheels)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .find(|p| p.extension().is_some_and(|x| x == "whl"))
+        .context("maturin wrote no wheel into target/wheels")?;
+    let wheel = wheel.display().to_string();
+    run(
+        &python,
+        &[
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--force-reinstall",
+            "--no-deps",
+            &wheel,
+        ],
+        &[],
+    )?;
+    let out = run(
+        &python,
+        &[
+            "-m",
+            "pytest",
+            "crates/toch-py/tests",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+        ],
+        &[("TOCH_CLI", Path::new("target/debug/toch-cli"))],
+    )?;
+    // pytest's last line: "12 passed in 4.33s".
+    Ok(out
+        .lines()
+        .rev()
+        .find_map(|l| {
+            let words: Vec<&str> = l.split_whitespace().collect();
+            let k = words
+                .iter()
+                .position(|w| w.trim_end_matches(',') == "passed")?;
+            words.get(k.checked_sub(1)?)?.parse().ok()
+        })
+        .unwrap_or(0))
 }
 
 /// Runs `cargo test …`, echoing its output, and adds up its `test result:` lines.
