@@ -220,7 +220,7 @@ fn as_numpy<'py, T: numpy::Element>(
     let a = np
         .call_method1("ascontiguousarray", (value, dtype))
         .map_err(|e| invalid(format!("`{key}`: {e}")))?;
-    Ok(a.extract()?)
+    a.extract()
 }
 
 fn vec3s_to_numpy<'py>(py: Python<'py>, v: &[DVec3]) -> PyResult<Bound<'py, PyArray2<f64>>> {
@@ -686,6 +686,31 @@ fn field<'py>(
     Ok(d)
 }
 
+/// What a refine or transfer did, as a dict (`refine --json`'s members).
+fn refined_info(
+    r: &toch::Refined,
+    options: &toch::RefineOptions,
+    ck: &toch_net::Checkpoint,
+) -> serde_json::Value {
+    let counts = r.target_field.correspondence_counts();
+    serde_json::json!({
+        "denoiser": options.denoiser.name(),
+        "field_source": options.resolved_field_source(ck).name(),
+        "template_map_through": r.mapped_through,
+        "correspondences": {
+            "input_field": r.input_correspondences.total,
+            "fitted_field": counts.total,
+            "fitted_field_frames": counts.frames,
+        },
+        "fit": {
+            "correspondences": r.fit.correspondences,
+            "corr_rmse_mm": r.fit.corr_rmse_m * 1000.0,
+        },
+        "times_s": r.times,
+        "frames": r.sequence.len(),
+    })
+}
+
 /// Refines a noisy `sequence` on `object` (TOCH: fields → denoiser → fit). Returns the
 /// refined `Sequence` and a dict of what happened (`correspondences`, `times_s`,
 /// `template_map_through`, …). `checkpoint` is a path (stem, `.json` or
@@ -730,24 +755,96 @@ fn refine<'py>(
     let r = py
         .detach(|| toch::refine(seq, &object.inner, &model, &ck, &options, &device))
         .map_err(pipeline_err)?;
-    let counts = r.target_field.correspondence_counts();
-    let info = serde_json::json!({
-        "denoiser": options.denoiser.name(),
-        "field_source": options.resolved_field_source(&ck).name(),
-        "template_map_through": r.mapped_through,
-        "correspondences": {
-            "input_field": r.input_correspondences.total,
-            "fitted_field": counts.total,
-            "fitted_field_frames": counts.frames,
-        },
-        "fit": {
-            "correspondences": r.fit.correspondences,
-            "corr_rmse_mm": r.fit.corr_rmse_m * 1000.0,
-        },
-        "times_s": r.times,
-        "frames": r.sequence.len(),
-    });
+    let info = refined_info(&r, &options, &ck);
     Ok((Sequence { inner: r.sequence }, json_to_py(py, &info)?))
+}
+
+/// Grasp transfer (paper §4.5): the fields of `sequence` on `source` are decoded on
+/// `target`'s points and the hand is fitted there (the target placed where the source
+/// was). Returns the new `Sequence` and a dict as `refine`'s. The GIL is released.
+#[pyfunction]
+#[pyo3(signature = (sequence, source, target, checkpoint = None, hand_model = None, points = 2000))]
+fn transfer<'py>(
+    py: Python<'py>,
+    sequence: &Sequence,
+    source: &Mesh,
+    target: &Mesh,
+    checkpoint: Option<PathBuf>,
+    hand_model: Option<&HandModel>,
+    points: usize,
+) -> PyResult<(Sequence, Bound<'py, PyAny>)> {
+    let seq = &sequence.inner;
+    seq.check_physical().map_err(field_err)?;
+    let model = model_for(hand_model, seq.side)?;
+    let device = Device::Cpu;
+    let ck = toch::load_checkpoint(checkpoint.as_deref(), &device).map_err(pipeline_err)?;
+    let options = toch::RefineOptions {
+        num_points: points,
+        ..toch::RefineOptions::default()
+    };
+    let r = py
+        .detach(|| {
+            toch::transfer(
+                seq,
+                &source.inner,
+                &target.inner,
+                &model,
+                &ck,
+                &options,
+                &device,
+            )
+        })
+        .map_err(pipeline_err)?;
+    let info = refined_info(&r, &options, &ck);
+    Ok((Sequence { inner: r.sequence }, json_to_py(py, &info)?))
+}
+
+/// Fits the hand model to a TOCH field (a dict with the keys `field` returns, e.g. a
+/// field you trust), starting from `init`'s hand (its object poses are kept), with the
+/// CLI `fit`'s defaults: L-BFGS stages of `stages` iterations, stopping at
+/// `tolerance_mm`. A field of another hand model is mapped into this model's canonical
+/// space first (`info["mapped_from"]`). Returns the fitted `Sequence` and a dict of what
+/// the fitter did. The GIL is released.
+#[pyfunction]
+#[pyo3(signature = (field, init, hand_model = None, stages = (30, 800), tolerance_mm = 0.003))]
+fn fit<'py>(
+    py: Python<'py>,
+    field: &Bound<'py, PyDict>,
+    init: &Sequence,
+    hand_model: Option<&HandModel>,
+    stages: (u64, u64),
+    tolerance_mm: f64,
+) -> PyResult<(Sequence, Bound<'py, PyAny>)> {
+    let mut z = Npz::new();
+    for (k, v) in field.iter() {
+        let key: String = k.extract()?;
+        let a = to_npy(py, &key, &v)?;
+        z.insert(key, a);
+    }
+    let field = toch_field::TochField::from_npz(&z, "<field>").map_err(field_err)?;
+    let model = model_for(hand_model, init.inner.side)?;
+    let (field, mapped_from) = toch::field_for_model(field, &model).map_err(pipeline_err)?;
+    let solver = |max_iters| toch_fit::Solver::Lbfgs {
+        max_iters,
+        memory: 10,
+        tolerance_m: tolerance_mm * 1e-3,
+    };
+    let config = toch_fit::FitConfig {
+        stage1: solver(stages.0),
+        stage2: solver(stages.1),
+        ..toch_fit::FitConfig::default()
+    };
+    let (seq, report) = py
+        .detach(|| toch_fit::fit_sequence(&model, &field, &init.inner, &config))
+        .map_err(fit_err)?;
+    let info = serde_json::json!({
+        "mapped_from": mapped_from,
+        "stage1": report.stage1,
+        "stage2": report.stage2,
+        "correspondences": report.correspondences,
+        "corr_rmse_mm": report.corr_rmse_m * 1000.0,
+    });
+    Ok((Sequence { inner: seq }, json_to_py(py, &info)?))
 }
 
 /// Scores `pred` against `gt` on `object`: a dict with `prediction` and `ground_truth`,
@@ -784,6 +881,8 @@ fn _toch(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(field, m)?)?;
     m.add_function(wrap_pyfunction!(refine, m)?)?;
     m.add_function(wrap_pyfunction!(evaluate, m)?)?;
+    m.add_function(wrap_pyfunction!(transfer, m)?)?;
+    m.add_function(wrap_pyfunction!(fit, m)?)?;
     m.add("TochError", py.get_type::<TochError>())?;
     m.add("FileFormatError", py.get_type::<FileFormatError>())?;
     m.add("InvalidInputError", py.get_type::<InvalidInputError>())?;

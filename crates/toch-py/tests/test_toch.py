@@ -229,3 +229,27 @@ def test_evaluate_matches_eval_json(data):
     assert mine["prediction"] == theirs["prediction"]
     assert mine["ground_truth"] == theirs["ground_truth"]
     assert mine["prediction"]["all"]["mpjpe_mm"] > 1.0
+
+
+def test_fit_equals_the_cli_and_transfer_runs(data):
+    can = toch.Mesh.load(CAN)
+    gt, noisy = toch.Sequence.load(data["gt"]), toch.Sequence.load(data["noisy"])
+    f = toch.field(can, gt, points=500)
+    fitted, info = toch.fit(f, noisy)
+    assert info["mapped_from"] is None and info["correspondences"] > 0
+    run("field", "--object", CAN, "--seq", data["gt"], "--out", data["dir"] / "gt_field.npz",
+        "--points", 500)
+    run("fit", "--object", CAN, "--field", data["dir"] / "gt_field.npz", "--init", data["noisy"],
+        "--out", data["dir"] / "fitted_cli.npz")
+    theirs = toch.Sequence.load(data["dir"] / "fitted_cli.npz").to_arrays()
+    for k in ["hand_pose", "hand_transl", "hand_betas", "hand_verts"]:
+        np.testing.assert_array_equal(fitted.to_arrays()[k], theirs[k], err_msg=k)
+    # The fit to the true field lands near the truth (the input is ~20 mm off).
+    err = toch.evaluate(can, fitted, gt)["prediction"]["all"]["mpjpe_mm"]
+    assert err < 5.0, err
+    # A field of the built-in hand, fitted with another model, is mapped first.
+    _, info = toch.fit(f, noisy, hand_model=toch.HandModel.load(REMESHED), stages=(5, 20))
+    assert info["mapped_from"] == toch.HandModel.builtin().name
+    brick = toch.Mesh.load(ROOT / "fixtures" / "objects" / "061_foam_brick.ply")
+    moved, info = toch.transfer(gt, can, brick, points=500)
+    assert len(moved) == len(gt) and info["frames"] == len(gt)

@@ -25,7 +25,9 @@ from ._toch import (
     __version__,
     evaluate,
     field,
+    fit,
     refine,
+    transfer,
 )
 
 __all__ = [
@@ -34,6 +36,8 @@ __all__ = [
     "Sequence",
     "field",
     "refine",
+    "transfer",
+    "fit",
     "evaluate",
     "TochError",
     "FileFormatError",

@@ -100,6 +100,21 @@ def refine(
     corr_weight: Optional[float] = None,
     max_distance_mm: Optional[float] = None,
 ) -> Tuple[Sequence, dict[str, Any]]: ...
+def transfer(
+    sequence: Sequence,
+    source: Mesh,
+    target: Mesh,
+    checkpoint: Optional[_Path] = None,
+    hand_model: Optional[HandModel] = None,
+    points: int = 2000,
+) -> Tuple[Sequence, dict[str, Any]]: ...
+def fit(
+    field: dict[str, Any],
+    init: Sequence,
+    hand_model: Optional[HandModel] = None,
+    stages: Tuple[int, int] = (30, 800),
+    tolerance_mm: float = 0.003,
+) -> Tuple[Sequence, dict[str, Any]]: ...
 def evaluate(
     object: Mesh,
     pred: Sequence,
