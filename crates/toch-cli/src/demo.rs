@@ -118,9 +118,9 @@ pub fn run(args: &Args) -> Result<()> {
         ("input", &noisy),
         ("refined", &refined.sequence),
     ];
-    let options = crate::export::GlbOptions::default();
+    let options = toch::gltf::GlbOptions::default();
     for (name, seq) in shown {
-        crate::export::write_glb(
+        toch::gltf::write_glb(
             &args.out.join(format!("{name}.glb")),
             &mesh,
             &[(name.to_string(), seq)],
@@ -131,7 +131,7 @@ pub fn run(args: &Args) -> Result<()> {
     // All three on one object, each hand in its own colour.
     let all: Vec<(String, &toch_field::Sequence)> =
         shown.iter().map(|(n, s)| (n.to_string(), *s)).collect();
-    crate::export::write_glb(&args.out.join("compare.glb"), &mesh, &all, &model, &options)?;
+    toch::gltf::write_glb(&args.out.join("compare.glb"), &mesh, &all, &model, &options)?;
     let report = crate::common::json_document(
         "demo",
         &[("object", &object_path)],

@@ -133,6 +133,7 @@ fn pipeline_err(e: toch::TochError) -> PyErr {
         T::Fit(e) => fit_err(e),
         T::Mano(e) => mano_err(e),
         T::Geom(e) => geom_err(e),
+        T::Format(e) => formats_err(e),
     }
 }
 
@@ -847,6 +848,56 @@ fn fit<'py>(
     Ok((Sequence { inner: seq }, json_to_py(py, &info)?))
 }
 
+/// Writes an animated glTF binary (`.glb`, Y-up) of `object` and the hand of
+/// `sequence`, plus one hand per sequence in `compare` (each its own colour; overlaid,
+/// or `side_by_side`). The hand is one skinned mesh per sequence, or with `hand_meshes`
+/// one exact mesh per frame. `names` label the sequences in the scene. This is
+/// `toch-cli export`'s writer.
+#[pyfunction]
+#[pyo3(signature = (object, sequence, path, compare = Vec::new(), names = None, side_by_side = false, hand_meshes = false, hand_model = None))]
+#[allow(clippy::too_many_arguments)] // the keyword arguments a user names
+fn export_glb<'py>(
+    py: Python<'py>,
+    object: &Mesh,
+    sequence: &Sequence,
+    path: PathBuf,
+    compare: Vec<Bound<'py, Sequence>>,
+    names: Option<Vec<String>>,
+    side_by_side: bool,
+    hand_meshes: bool,
+    hand_model: Option<&HandModel>,
+) -> PyResult<()> {
+    let model = model_for(hand_model, sequence.inner.side)?;
+    let all: Vec<&RsSequence> = std::iter::once(&sequence.inner)
+        .chain(compare.iter().map(|s| &s.get().inner))
+        .collect();
+    let names = names.unwrap_or_else(|| {
+        (0..all.len())
+            .map(|k| {
+                if k == 0 {
+                    "sequence".into()
+                } else {
+                    format!("compare {k}")
+                }
+            })
+            .collect()
+    });
+    if names.len() != all.len() {
+        return Err(invalid(format!(
+            "{} names for {} sequences",
+            names.len(),
+            all.len()
+        )));
+    }
+    let seqs: Vec<(String, &RsSequence)> = names.into_iter().zip(all).collect();
+    let options = toch::gltf::GlbOptions {
+        side_by_side,
+        hand_meshes,
+    };
+    py.detach(|| toch::gltf::write_glb(&path, &object.inner, &seqs, &model, &options))
+        .map_err(pipeline_err)
+}
+
 /// Scores `pred` against `gt` on `object`: a dict with `prediction` and `ground_truth`,
 /// each with the keys of `toch-cli eval --json` (MPJPE/MPVPE, IV, contact IoU, PD, …).
 #[pyfunction]
@@ -883,6 +934,7 @@ fn _toch(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(transfer, m)?)?;
     m.add_function(wrap_pyfunction!(fit, m)?)?;
+    m.add_function(wrap_pyfunction!(export_glb, m)?)?;
     m.add("TochError", py.get_type::<TochError>())?;
     m.add("FileFormatError", py.get_type::<FileFormatError>())?;
     m.add("InvalidInputError", py.get_type::<InvalidInputError>())?;

@@ -253,3 +253,16 @@ def test_fit_equals_the_cli_and_transfer_runs(data):
     brick = toch.Mesh.load(ROOT / "fixtures" / "objects" / "061_foam_brick.ply")
     moved, info = toch.transfer(gt, can, brick, points=500)
     assert len(moved) == len(gt) and info["frames"] == len(gt)
+
+
+def test_export_glb_equals_the_cli(data):
+    can = toch.Mesh.load(CAN)
+    gt, noisy = toch.Sequence.load(data["gt"]), toch.Sequence.load(data["noisy"])
+    mine = data["dir"] / "mine.glb"
+    toch.export_glb(can, gt, mine, compare=[noisy], names=["005_tomato_soup_can_right_000", "noisy"])
+    theirs = data["dir"] / "theirs.glb"
+    run("export", "--object", CAN, "--seq", data["gt"], "--compare", data["noisy"], "--out", theirs)
+    assert mine.read_bytes()[:4] == b"glTF"
+    assert mine.read_bytes() == theirs.read_bytes()
+    with pytest.raises(toch.InvalidInputError, match="names"):
+        toch.export_glb(can, gt, mine, names=["a", "b"])

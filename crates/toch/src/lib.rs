@@ -9,7 +9,11 @@
 //! source object's fields on another object (paper §4.5). [`smooth_parameters`] is the
 //! simple temporal-smoothing baseline the benchmark compares against.
 //!
+//! [`gltf::write_glb`] writes the animated glTF of an object and its hands.
+//!
 //! What it is not: no command-line concerns and no file formats beyond the crates below.
+
+pub mod gltf;
 
 use std::time::Instant;
 
@@ -49,6 +53,9 @@ pub enum TochError {
     /// From the geometry layer.
     #[error(transparent)]
     Geom(#[from] toch_geom::GeomError),
+    /// A file could not be written (an export).
+    #[error(transparent)]
+    Format(#[from] toch_formats::FormatError),
 }
 
 /// Shorthand for results of this crate.

@@ -121,3 +121,13 @@ def evaluate(
     gt: Sequence,
     hand_model: Optional[HandModel] = None,
 ) -> dict[str, Any]: ...
+def export_glb(
+    object: Mesh,
+    sequence: Sequence,
+    path: _Path,
+    compare: list[Sequence] = ...,
+    names: Optional[list[str]] = None,
+    side_by_side: bool = False,
+    hand_meshes: bool = False,
+    hand_model: Optional[HandModel] = None,
+) -> None: ...
