@@ -331,19 +331,23 @@ impl SpaceBridge {
             .find_map(|n| hand_model_named(n))
             .ok_or_else(|| {
                 TochError::Mismatch(format!(
-                    "the checkpoint was trained on hand model {trained_on}, whose canonical space is not                      `{}`'s, and only the built-in hand can be rebuilt to map between them: use the                      model the checkpoint was trained with, or a checkpoint trained on the built-in hand",
+                    "the checkpoint was trained on hand model {trained_on}, whose canonical space is not \
+                     `{}`'s, and only the built-in hand can be rebuilt to map between them: use the \
+                     model the checkpoint was trained with, or a checkpoint trained on the built-in hand",
                     model.name()
                 ))
             })?;
-        let ck_space = CanonicalTemplate::new(&ck_model)?.space;
+        let into = TemplateMap::new(model, &ck_model)?;
+        let ck_space = into.to_space();
         if !meta.has_canonical_space(ck_space.scale, ck_space.centre.to_array()) {
             return Err(TochError::Mismatch(format!(
-                "the checkpoint names hand model {trained_on} but its canonical space is not that                  model's in this build; it cannot be mapped to `{}`",
+                "the checkpoint names hand model {trained_on} but its canonical space is not that \
+                 model's in this build; it cannot be mapped to `{}`",
                 model.name()
             )));
         }
         Ok(Some(SpaceBridge {
-            into: TemplateMap::new(model, &ck_model)?,
+            into,
             back: TemplateMap::new(&ck_model, model)?,
         }))
     }
@@ -507,7 +511,8 @@ fn pipeline(
         (None, Denoiser::None) => source_field.clone(),
     };
     drop(mapped_source);
-    if let (Some(b), true) = (&bridge, uses_network) {
+    // A bridge exists only when the network ran.
+    if let Some(b) = &bridge {
         target_field = b.to_model(&target_field)?;
     }
     if let Some(m) = options.snap_m {
