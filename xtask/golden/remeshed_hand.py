@@ -27,6 +27,8 @@ import fast_simplification
 import numpy as np
 import scipy.sparse
 
+from closest import closest_on_triangles
+
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 SRC = ROOT / "fixtures" / "hand" / "builtin_right.npz"
 OUT = ROOT / "fixtures" / "hand" / "remeshed_right.pkl"
@@ -74,55 +76,26 @@ f = np.stack([np.roll(t, -s) for t, s in zip(f, shift)])
 
 
 # ---------------------------------------------------------------- attribute transfer
-def closest_on_triangles(p, a, b, c):
-    """Closest points to p on every triangle (a, b, c), with barycentrics (Ericson 5.1.5)."""
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = (ab * ap).sum(1), (ac * ap).sum(1)
-    bp = p - b
-    d3, d4 = (ab * bp).sum(1), (ac * bp).sum(1)
-    cp = p - c
-    d5, d6 = (ab * cp).sum(1), (ac * cp).sum(1)
-    va = d3 * d6 - d5 * d4
-    vb = d5 * d2 - d1 * d6
-    vc = d1 * d4 - d3 * d2
-    n = len(a)
-    bary = np.zeros((n, 3))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        denom = va + vb + vc
-        v_in = vb / denom
-        w_in = vc / denom
-    bary[:] = np.stack([1 - v_in - w_in, v_in, w_in], 1)
-    # Edge and vertex regions, later conditions overriding earlier ones as in the
-    # sequential algorithm (applied in reverse order of precedence).
-    with np.errstate(divide="ignore", invalid="ignore"):
-        w_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        m = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
-        bary[m] = np.stack([np.zeros(m.sum()), 1 - w_bc[m], w_bc[m]], 1)
-        w_ac = d2 / (d2 - d6)
-        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-        bary[m] = np.stack([1 - w_ac[m], np.zeros(m.sum()), w_ac[m]], 1)
-        m = (d6 >= 0) & (d5 <= d6)
-        bary[m] = [0, 0, 1]
-        v_ab = d1 / (d1 - d3)
-        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-        bary[m] = np.stack([1 - v_ab[m], v_ab[m], np.zeros(m.sum())], 1)
-        m = (d3 >= 0) & (d4 <= d3)
-        bary[m] = [0, 1, 0]
-        m = (d1 <= 0) & (d2 <= 0)
-        bary[m] = [1, 0, 0]
-    q = bary[:, :1] * a + bary[:, 1:2] * b + bary[:, 2:] * c
-    return q, bary
+def barycentric(q, a, b, c):
+    """Barycentric coordinates of q, a point of triangle (a, b, c)."""
+    v0, v1, v2 = b - a, c - a, q - a
+    d00, d01, d11 = v0 @ v0, v0 @ v1, v1 @ v1
+    d20, d21 = v2 @ v0, v2 @ v1
+    den = d00 * d11 - d01 * d01
+    v = (d11 * d20 - d01 * d21) / den
+    w = (d00 * d21 - d01 * d20) / den
+    return np.array([1.0 - v - w, v, w])
 
 
-A, B, C = v0[f0[:, 0]], v0[f0[:, 1]], v0[f0[:, 2]]
+tris = v0[f0]
 weights = np.zeros((len(v), weights0.shape[1]))
 shapedirs = np.zeros((len(v), 3, shapedirs0.shape[2]))
 max_gap = 0.0
 for k, p in enumerate(v):
-    q, bary = closest_on_triangles(p[None, :], A, B, C)
+    q = closest_on_triangles(tris, p)
     t = int(np.argmin(((q - p) ** 2).sum(1)))
     max_gap = max(max_gap, float(np.linalg.norm(q[t] - p)))
-    ids, w = f0[t], bary[t]
+    ids, w = f0[t], barycentric(q[t], *v0[f0[t]])
     weights[k] = (w[:, None] * weights0[ids]).sum(0)
     shapedirs[k] = (w[:, None, None] * shapedirs0[ids]).sum(0)
 weights = np.clip(weights, 0.0, None)

@@ -224,6 +224,27 @@ fn as_numpy<'py, T: numpy::Element>(
     a.extract()
 }
 
+/// A dict of arrays (by the file layout's key names) as an in-memory npz, for the
+/// crates' readers, which then validate it exactly as a file.
+fn npz_of(py: Python<'_>, d: &Bound<'_, PyDict>) -> PyResult<Npz> {
+    let mut z = Npz::new();
+    for (k, v) in d.iter() {
+        let key: String = k.extract()?;
+        let a = to_npy(py, &key, &v)?;
+        z.insert(key, a);
+    }
+    Ok(z)
+}
+
+/// An npz's members as a dict (numbers as numpy arrays, text as str).
+fn dict_of<'py>(py: Python<'py>, z: &Npz) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    for name in z.names() {
+        d.set_item(name, from_npy(py, z.get(name).expect("a listed member"))?)?;
+    }
+    Ok(d)
+}
+
 fn vec3s_to_numpy<'py>(py: Python<'py>, v: &[DVec3]) -> PyResult<Bound<'py, PyArray2<f64>>> {
     let flat: Vec<f64> = v.iter().flat_map(|p| p.to_array()).collect();
     PyArray1::from_vec(py, flat).reshape([v.len(), 3])
@@ -585,14 +606,10 @@ impl Sequence {
     #[staticmethod]
     #[pyo3(signature = (**arrays))]
     fn from_arrays(py: Python<'_>, arrays: Option<&Bound<'_, PyDict>>) -> PyResult<Sequence> {
-        let mut z = Npz::new();
-        if let Some(d) = arrays {
-            for (k, v) in d.iter() {
-                let key: String = k.extract()?;
-                let a = to_npy(py, &key, &v)?;
-                z.insert(key, a);
-            }
-        }
+        let z = match arrays {
+            Some(d) => npz_of(py, d)?,
+            None => Npz::new(),
+        };
         Ok(Sequence {
             inner: RsSequence::from_npz(&z, "<arrays>").map_err(field_err)?,
         })
@@ -601,12 +618,7 @@ impl Sequence {
     /// The sequence's arrays by their file key names (numbers as numpy arrays, text as str).
     fn to_arrays<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let z = self.inner.to_npz().map_err(field_err)?;
-        let d = PyDict::new(py);
-        for name in z.names() {
-            let a = z.get(name).expect("a listed member");
-            d.set_item(name, from_npy(py, a)?)?;
-        }
-        Ok(d)
+        dict_of(py, &z)
     }
 
     /// Writes the sequence `.npz` (atomically).
@@ -680,11 +692,7 @@ fn field<'py>(
         )
         .map_err(field_err)?;
     let z = f.to_npz().map_err(field_err)?;
-    let d = PyDict::new(py);
-    for name in z.names() {
-        d.set_item(name, from_npy(py, z.get(name).expect("a listed member"))?)?;
-    }
-    Ok(d)
+    dict_of(py, &z)
 }
 
 /// What a refine or transfer did, as a dict (`refine --json`'s members).
@@ -816,12 +824,7 @@ fn fit<'py>(
     stages: (u64, u64),
     tolerance_mm: f64,
 ) -> PyResult<(Sequence, Bound<'py, PyAny>)> {
-    let mut z = Npz::new();
-    for (k, v) in field.iter() {
-        let key: String = k.extract()?;
-        let a = to_npy(py, &key, &v)?;
-        z.insert(key, a);
-    }
+    let z = npz_of(py, field)?;
     let field = toch_field::TochField::from_npz(&z, "<field>").map_err(field_err)?;
     let model = model_for(hand_model, init.inner.side)?;
     let (field, mapped_from) = toch::field_for_model(field, &model).map_err(pipeline_err)?;

@@ -162,7 +162,7 @@ fn refine_with_a_model_the_checkpoint_was_not_trained_on() {
         "--field",
         &d("field.npz"),
         "--init",
-        &builtin_gt_init(&d),
+        &without_vertices(&builtin_gt, &d("init.npz")),
         "--out",
         &d("fitted.npz"),
         "--hand-model",
@@ -183,15 +183,14 @@ fn refine_with_a_model_the_checkpoint_was_not_trained_on() {
 }
 
 /// `fit --init` needs a sequence of the fitting model; the synthetic one of the built-in
-/// hand holds parameters of the same skeleton, so it serves (its stored vertices are not
-/// read by the fitter).
-fn builtin_gt_init(d: &dyn Fn(&str) -> String) -> String {
-    let mut seq = Sequence::read(d("builtin/005_tomato_soup_can_right_000.npz")).unwrap();
+/// hand holds parameters of the same skeleton, so it serves once its stored vertices (of
+/// the built-in hand's size) are dropped. Returns `out`.
+fn without_vertices(seq: &str, out: &str) -> String {
+    let mut seq = Sequence::read(seq).unwrap();
     seq.hand_verts = None;
     seq.hand_joints = None;
-    let out = d("init.npz");
-    seq.write(&out).unwrap();
-    out
+    seq.write(out).unwrap();
+    out.to_string()
 }
 
 #[test]
