@@ -45,6 +45,11 @@ pub struct Args {
     /// Weight of the distance (d) loss (official: 5).
     #[arg(long, default_value_t = TrainConfig::default().d_weight)]
     pub d_weight: f64,
+    /// Weight of the query points whose input c differs from the truth's (contacts to
+    /// add or drop), on every loss term; 1 is the official loss. Only residual
+    /// configurations see the input's c at their queries.
+    #[arg(long, default_value_t = TrainConfig::default().change_weight)]
+    pub change_weight: f64,
     /// Seed of initialisation, sampling and augmentation.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -67,12 +72,25 @@ pub fn run(args: &Args) -> Result<()> {
         ("--y-weight", args.y_weight),
         ("--d-weight", args.d_weight),
     ])?;
+    if !(args.change_weight.is_finite() && args.change_weight > 0.0) {
+        bail!(
+            "--change-weight must be a positive number, not {}",
+            args.change_weight
+        );
+    }
     let Some(mut config) = NetConfig::by_name(&args.config) else {
         bail!(
             "--config must be paper, small, residual or tiny, not `{}`",
             args.config
         );
     };
+    if args.change_weight != 1.0 && !config.query_field {
+        bail!(
+            "--change-weight needs a configuration whose queries see the input field \
+             (residual); `{}` does not",
+            config.name
+        );
+    }
     if let Some(n) = args.points {
         if n == 0 {
             bail!("--points must be at least 1");
@@ -116,6 +134,7 @@ pub fn run(args: &Args) -> Result<()> {
         seed: args.seed,
         y_weight: args.y_weight,
         d_weight: args.d_weight,
+        change_weight: args.change_weight,
         ..TrainConfig::default()
     };
     let meta = CheckpointMeta {

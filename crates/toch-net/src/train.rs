@@ -36,6 +36,12 @@ pub struct TrainConfig {
     pub y_weight: f64,
     /// Weight of the d loss (official: 5).
     pub d_weight: f64,
+    /// Weight, on every loss term, of the query points whose input c differs from the
+    /// truth's: the contacts a residual denoiser ([`crate::NetConfig::query_field`]) must
+    /// add or drop rather than copy. 1 is the official loss; configurations without the
+    /// query field ignore it (their queries carry no input c). Older runs: 1.
+    #[serde(default = "one")]
+    pub change_weight: f64,
     /// Seed of sampling and augmentation.
     pub seed: u64,
     /// Cap on training windows per epoch (0: all).
@@ -56,11 +62,16 @@ impl Default for TrainConfig {
             pos_weight: 6.0,
             y_weight: 20.0,
             d_weight: 5.0,
+            change_weight: 1.0,
             seed: 0,
             max_windows_per_epoch: 0,
             augment: true,
         }
     }
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl TrainConfig {
@@ -125,21 +136,41 @@ fn softplus(x: &Tensor) -> candle_core::Result<Tensor> {
 
 /// The official loss: BCE with logits (positive weight) on c over all query points, plus
 /// `w_y`·MSE on y and `w_d`·weighted MSE on d (decimetres) over ground-truth contacts.
+/// With [`TrainConfig::change_weight`] ≠ 1 and the query field, each term is a mean
+/// weighted per point by that weight where the input's c differs from the truth's.
 pub fn loss(
     pred: &Prediction,
     t: &BatchTensors,
     config: &TrainConfig,
 ) -> Result<(Tensor, LossParts)> {
     let c = &t.c;
+    let query_dim = t.query.dim(D::Minus1)?;
+    // Per-point weight: 1, or `change_weight` where c_in (query channel 6) ≠ c.
+    let weight = if config.change_weight != 1.0 && query_dim > 6 {
+        let c_in = t.query.narrow(D::Minus1, 6, 1)?.squeeze(D::Minus1)?;
+        let changed = (c - &c_in)?.abs()?;
+        Some(changed.affine(config.change_weight - 1.0, 1.0)?)
+    } else {
+        None
+    };
     // −[pw·c·log σ(x) + (1 − c)·log(1 − σ(x))] = pw·c·softplus(−x) + (1 − c)·softplus(x)
-    let bce = ((c * config.pos_weight)? * softplus(&pred.c_logit.neg()?)?)?
-        .add(&(c.affine(-1.0, 1.0)? * softplus(&pred.c_logit)?)?)?
-        .mean_all()?;
-    let m = (c.sum_all()?.to_scalar::<f32>()? as f64).max(1.0);
-    let ly = (pred.y.broadcast_sub(&t.y)?.sqr()?.sum(D::Minus1)? * c)?
+    let bce_points = ((c * config.pos_weight)? * softplus(&pred.c_logit.neg()?)?)?
+        .add(&(c.affine(-1.0, 1.0)? * softplus(&pred.c_logit)?)?)?;
+    let (bce, contacts) = match &weight {
+        Some(w) => {
+            let total_w = w.sum_all()?.to_scalar::<f32>()? as f64;
+            let bce = (bce_points * w)?
+                .sum_all()?
+                .affine(1.0 / total_w.max(1e-12), 0.0)?;
+            (bce, (c * w)?)
+        }
+        None => (bce_points.mean_all()?, c.clone()),
+    };
+    let m = (contacts.sum_all()?.to_scalar::<f32>()? as f64).max(1.0);
+    let ly = (pred.y.broadcast_sub(&t.y)?.sqr()?.sum(D::Minus1)? * &contacts)?
         .sum_all()?
         .affine(1.0 / (3.0 * m), 0.0)?;
-    let ld = ((pred.d_dm.broadcast_sub(&(&t.d * 10.0)?)?.sqr()? * &t.w)? * c)?
+    let ld = ((pred.d_dm.broadcast_sub(&(&t.d * 10.0)?)?.sqr()? * &t.w)? * &contacts)?
         .sum_all()?
         .affine(1.0 / m, 0.0)?;
     let total = ((&bce + (&ly * config.y_weight)?)? + (&ld * config.d_weight)?)?;
@@ -582,6 +613,62 @@ pub fn train(
 mod tests {
     use super::*;
     use candle_core::Var;
+
+    /// Two query points, both true contacts; the input has a correspondence at the
+    /// first only. The loss with `change_weight` is the per-point weighted mean computed
+    /// by hand, and `change_weight = 1` is the official loss.
+    #[test]
+    fn change_weight_weights_the_points_whose_contact_changes() {
+        let dev = Device::Cpu;
+        // Query channels: x (3), n (3), c_in, y_in (3), d_in.
+        let mut query = vec![0.0f32; 22];
+        query[6] = 1.0;
+        let t = BatchTensors {
+            input: Tensor::zeros((1, 1, 1, 11), candle_core::DType::F32, &dev).unwrap(),
+            query: Tensor::from_slice(&query, (1, 1, 2, 11), &dev).unwrap(),
+            c: Tensor::new(&[[[1.0f32, 1.0]]], &dev).unwrap(),
+            y: Tensor::zeros((1, 1, 2, 3), candle_core::DType::F32, &dev).unwrap(),
+            d: Tensor::zeros((1, 1, 2), candle_core::DType::F32, &dev).unwrap(),
+            w: Tensor::ones((1, 1, 2), candle_core::DType::F32, &dev).unwrap(),
+        };
+        // Logit 0 everywhere; y errors 0.3 and 0.6 (one coordinate); d errors 1, 2 dm.
+        let pred = Prediction {
+            c_logit: Tensor::zeros((1, 1, 2), candle_core::DType::F32, &dev).unwrap(),
+            y: Tensor::new(&[[[[0.3f32, 0.0, 0.0], [0.6, 0.0, 0.0]]]], &dev).unwrap(),
+            d_dm: Tensor::new(&[[[1.0f32, 2.0]]], &dev).unwrap(),
+        };
+        let base = TrainConfig {
+            y_weight: 1.0,
+            d_weight: 1.0,
+            ..TrainConfig::default()
+        };
+        let softplus0 = std::f64::consts::LN_2;
+        let (_, official) = loss(&pred, &t, &base).unwrap();
+        assert!((official.c - 6.0 * softplus0).abs() < 1e-6, "{official:?}");
+        assert!(
+            (official.y - (0.09 + 0.36) / 6.0).abs() < 1e-6,
+            "{official:?}"
+        );
+        assert!(
+            (official.d - (1.0 + 4.0) / 2.0).abs() < 1e-6,
+            "{official:?}"
+        );
+        let weighted = TrainConfig {
+            change_weight: 4.0,
+            ..base
+        };
+        let (_, parts) = loss(&pred, &t, &weighted).unwrap();
+        // Weights 1 (unchanged) and 4 (a contact the input lacks): sum 5.
+        assert!((parts.c - 6.0 * softplus0).abs() < 1e-6, "{parts:?}");
+        assert!(
+            (parts.y - (0.09 + 4.0 * 0.36) / 15.0).abs() < 1e-6,
+            "{parts:?}"
+        );
+        assert!(
+            (parts.d - (1.0 + 4.0 * 4.0) / 5.0).abs() < 1e-6,
+            "{parts:?}"
+        );
+    }
 
     /// The moments hold values, not the expressions that made them: a moment that
     /// recorded its operation would keep every earlier step's moments alive (a leak of a
