@@ -622,6 +622,33 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["--y-weight", "≥ 0"],
         ),
         (
+            // Only a residual configuration's queries carry the input's c.
+            args(&[
+                "train",
+                "--data",
+                &p("not_a_dataset"),
+                "--change-weight",
+                "3",
+                "--out",
+                "OUT",
+            ]),
+            vec!["--change-weight", "residual", "`small`"],
+        ),
+        (
+            args(&[
+                "train",
+                "--data",
+                &p("not_a_dataset"),
+                "--config",
+                "residual",
+                "--change-weight",
+                "0",
+                "--out",
+                "OUT",
+            ]),
+            vec!["--change-weight", "positive"],
+        ),
+        (
             // A CPU-only build says how to get a CUDA one; a CUDA build without a GPU
             // says there is no usable device. Either way, before any data is read.
             args(&[
