@@ -145,6 +145,8 @@ pub struct Overrides {
     pub field_source: Option<String>,
     /// `--snap-mm`.
     pub snap_mm: Option<f64>,
+    /// `--threshold` (σ(logit) of a correspondence).
+    pub threshold: Option<f64>,
     /// `--consensus-radius`.
     pub consensus_radius: Option<usize>,
     /// `--consensus-share`.
@@ -187,6 +189,13 @@ impl Overrides {
         }
         if let Some(m) = self.snap_mm {
             o.snap_m = Some(m as f32 * 1e-3);
+        }
+        if let Some(t) = self.threshold {
+            if !(t > 0.0 && t < 1.0) {
+                bail!("--threshold must be a probability in (0, 1), not {t}");
+            }
+            o.infer.threshold = t as f32;
+            flags += &format!(" --threshold {t}");
         }
         for w in &self.weights {
             o.fit.weights.assign(w)?;

@@ -35,6 +35,8 @@ struct Cli {
     command: Cmd,
 }
 
+// Parsed once per run: boxing the bench report's many options would save nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Subcommand)]
 enum Cmd {
     /// Run every CI check: fmt, clippy (-D warnings), layers, tests (golden included),
@@ -133,6 +135,10 @@ enum Cmd {
         /// Refine's contact snapping (mm); default: off.
         #[arg(long)]
         snap_mm: Option<f64>,
+        /// σ(logit) above which a denoised point is a correspondence; default: refine's
+        /// (printed only).
+        #[arg(long)]
+        threshold: Option<f64>,
         /// Window radius of refine's consensus denoiser (frames).
         #[arg(long)]
         consensus_radius: Option<usize>,
@@ -245,6 +251,7 @@ fn main() -> Result<()> {
             denoiser,
             field_source,
             snap_mm,
+            threshold,
             consensus_radius,
             consensus_share,
             protocols,
@@ -262,6 +269,7 @@ fn main() -> Result<()> {
                 denoiser,
                 field_source,
                 snap_mm,
+                threshold,
                 consensus_radius,
                 consensus_share,
                 weights,
