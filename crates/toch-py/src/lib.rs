@@ -720,6 +720,20 @@ fn refined_info(
     })
 }
 
+/// What `refine` and `transfer` check and load before the network runs: the sequence's
+/// values, the hand model of its side, and the checkpoint (`None`: the shipped one).
+fn network_inputs(
+    seq: &RsSequence,
+    hand_model: Option<&HandModel>,
+    checkpoint: Option<&std::path::Path>,
+    device: &Device,
+) -> PyResult<(RsHandModel, toch_net::Checkpoint)> {
+    seq.check_physical().map_err(field_err)?;
+    let model = model_for(hand_model, seq.side)?;
+    let ck = toch::load_checkpoint(checkpoint, device).map_err(pipeline_err)?;
+    Ok((model, ck))
+}
+
 /// Refines a noisy `sequence` on `object` (TOCH: fields → denoiser → fit). Returns the
 /// refined `Sequence` and a dict of what happened (`correspondences`, `times_s`,
 /// `template_map_through`, …). `checkpoint` is a path (stem, `.json` or
@@ -740,10 +754,8 @@ fn refine<'py>(
     max_distance_mm: Option<f64>,
 ) -> PyResult<(Sequence, Bound<'py, PyAny>)> {
     let seq = &sequence.inner;
-    seq.check_physical().map_err(field_err)?;
-    let model = model_for(hand_model, seq.side)?;
     let device = Device::Cpu;
-    let ck = toch::load_checkpoint(checkpoint.as_deref(), &device).map_err(pipeline_err)?;
+    let (model, ck) = network_inputs(seq, hand_model, checkpoint.as_deref(), &device)?;
     let mut options = toch::RefineOptions {
         num_points: points,
         denoiser: toch::Denoiser::parse(denoiser, toch_field::ConsensusConfig::default())
@@ -783,10 +795,8 @@ fn transfer<'py>(
     points: usize,
 ) -> PyResult<(Sequence, Bound<'py, PyAny>)> {
     let seq = &sequence.inner;
-    seq.check_physical().map_err(field_err)?;
-    let model = model_for(hand_model, seq.side)?;
     let device = Device::Cpu;
-    let ck = toch::load_checkpoint(checkpoint.as_deref(), &device).map_err(pipeline_err)?;
+    let (model, ck) = network_inputs(seq, hand_model, checkpoint.as_deref(), &device)?;
     let options = toch::RefineOptions {
         num_points: points,
         ..toch::RefineOptions::default()
