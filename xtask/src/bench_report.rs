@@ -147,6 +147,8 @@ pub struct Overrides {
     pub snap_mm: Option<f64>,
     /// `--threshold` (σ(logit) of a correspondence).
     pub threshold: Option<f64>,
+    /// `--hold` (`average` or `off`).
+    pub hold: Option<String>,
     /// `--consensus-radius`.
     pub consensus_radius: Option<usize>,
     /// `--consensus-share`.
@@ -200,6 +202,14 @@ impl Overrides {
         for w in &self.weights {
             o.fit.weights.assign(w)?;
             flags += &format!(" --weight {w}");
+        }
+        match self.hold.as_deref() {
+            None | Some("average") => {}
+            Some("off") => {
+                o.hold = None;
+                flags += " --hold off";
+            }
+            Some(h) => bail!("--hold must be average or off, not `{h}`"),
         }
         let mut consensus = ConsensusConfig::default();
         if let Some(r) = self.consensus_radius {
@@ -341,6 +351,11 @@ pub fn run(
     };
     let mut temporal_fit_options = temporal.clone();
     temporal_fit_options.fit.weights.corr = 0.0;
+    // The same without hold averaging: what the hold contributes.
+    let unheld_fit_options = RefineOptions {
+        hold: None,
+        ..temporal_fit_options.clone()
+    };
     let consensus = RefineOptions {
         denoiser: Denoiser::Consensus(ConsensusConfig::default()),
         ..temporal.clone()
@@ -375,6 +390,7 @@ pub fn run(
     let methods = [
         "input (no refinement)",
         "temporal smoothing (±2 frames)",
+        "temporal fit without hold averaging",
         "temporal fit (no correspondences)",
         "fit to the noisy field (no denoiser)",
         "consensus denoiser (no learning)",
@@ -413,6 +429,7 @@ pub fn run(
                 let results = [
                     noisy.clone(),
                     toch::smooth_parameters(&noisy, 2),
+                    run(&unheld_fit_options)?,
                     run(&temporal_fit_options)?,
                     run(&temporal)?,
                     run(&consensus)?,

@@ -139,6 +139,9 @@ enum Cmd {
         /// (printed only).
         #[arg(long)]
         threshold: Option<f64>,
+        /// Refine's hold averaging, `average` or `off`; default: refine's (`average`).
+        #[arg(long, value_parser = ["average", "off"])]
+        hold: Option<String>,
         /// Window radius of refine's consensus denoiser (frames).
         #[arg(long)]
         consensus_radius: Option<usize>,
@@ -252,6 +255,7 @@ fn main() -> Result<()> {
             field_source,
             snap_mm,
             threshold,
+            hold,
             consensus_radius,
             consensus_share,
             protocols,
@@ -270,6 +274,7 @@ fn main() -> Result<()> {
                 field_source,
                 snap_mm,
                 threshold,
+                hold,
                 consensus_radius,
                 consensus_share,
                 weights,

@@ -57,6 +57,13 @@ pub struct Args {
     /// consensus to keep one (with `--denoiser consensus`).
     #[arg(long, default_value_t = ConsensusConfig::default().min_share)]
     pub consensus_share: f32,
+    /// Hold averaging: `average` (the default) replaces the hand, in the frames where the
+    /// object moves (it is carried), by its average in the object's frame over a Gaussian
+    /// window (σ 1 s), before the fields and the fit; this removes a tracker's slow drift,
+    /// which temporal smoothing keeps (docs/BENCHMARKS.md). `off` for in-hand manipulation,
+    /// where the hand moves relative to the object it carries.
+    #[arg(long, default_value = "average", value_parser = ["average", "off"])]
+    pub hold: String,
     /// Snap contacts: after denoising, set d to 0 for every correspondence with |d| at most
     /// this many millimetres (off by default).
     #[arg(long)]
@@ -169,6 +176,7 @@ fn report_json(
             "checkpoint_hand_models": ck.meta.hand_models,
             "template_map_through": r.mapped_through,
             "points": options.num_points,
+            "hold": options.hold.map(|cfg| serde_json::json!({"config": cfg, "report": r.hold})),
             "snap_mm": options.snap_m.map(|m| (crate::common::json_f32(m) * 1e6).round() / 1e3),
             "correspondences": {
                 "input_field": input_c,
@@ -208,11 +216,7 @@ fn finish(
 ) -> Result<()> {
     let mut rep = report_json(&r, options, ck, transfer, inputs.files);
     rep["input_pose"] = inputs.pose;
-    let input_c = r.input_correspondences.total;
-    let toch_field::CorrespondenceCounts {
-        total: target_c,
-        frames: target_frames,
-    } = r.target_field.correspondence_counts();
+    let counts = r.target_field.correspondence_counts();
     // The field is counted; its memory (~34 kB per frame) is not held while the output is
     // written.
     let f = &mut r.target_field;
@@ -225,6 +229,43 @@ fn finish(
     crate::common::log(|| format!("fit stage 2: {:?}", r.fit.stage2));
     let frames = r.sequence.len();
     let source = denoiser_words(options, options.resolved_field_source(ck), transfer);
+    warn_if_empty(&source, counts.total, counts.frames, frames, options);
+    if json {
+        println!("{}", serde_json::to_string_pretty(&rep)?);
+    } else {
+        let t = &r.times;
+        let n = frames.max(1) as f64;
+        if let Some(m) = &r.mapped_through {
+            println!(
+                "the checkpoint was trained on another hand model: fields were mapped to `{m}`'s canonical space for the network and back (template map)"
+            );
+        }
+        for line in outcome_lines(&r, options, &source, counts) {
+            println!("{line}");
+        }
+        println!(
+            "{frames} frames: fields {:.2} s, network {:.2} s, fit {:.2} s, total {:.2} s ({:.1} frames/s); {} correspondences fitted, final RMSE {:.2} mm",
+            t.field_s,
+            t.network_s,
+            t.fit_s,
+            t.total_s,
+            n / t.total_s.max(1e-9),
+            r.fit.correspondences,
+            r.fit.corr_rmse_m * 1000.0
+        );
+    }
+    Ok(())
+}
+
+/// Warns (stderr) when the denoiser produced no correspondence at all, so that the fit
+/// was the temporal model alone; logs frames left without any.
+fn warn_if_empty(
+    source: &str,
+    target_c: usize,
+    target_frames: usize,
+    frames: usize,
+    options: &RefineOptions,
+) {
     if target_c == 0 && options.denoiser != Denoiser::None {
         eprintln!(
             "warning: {source} produced no correspondences in any of the {frames} frames, so the \
@@ -239,31 +280,58 @@ fn finish(
             )
         });
     }
-    if json {
-        println!("{}", serde_json::to_string_pretty(&rep)?);
-    } else {
-        let t = &r.times;
-        let n = frames.max(1) as f64;
-        if let Some(m) = &r.mapped_through {
-            println!(
-                "the checkpoint was trained on another hand model: fields were mapped to `{m}`'s canonical space for the network and back (template map)"
-            );
-        }
-        println!(
-            "{source}: {target_c} correspondences in {target_frames} of {frames} frames (input field: {input_c})"
-        );
-        println!(
-            "{frames} frames: fields {:.2} s, network {:.2} s, fit {:.2} s, total {:.2} s ({:.1} frames/s); {} correspondences fitted, final RMSE {:.2} mm",
-            t.field_s,
-            t.network_s,
-            t.fit_s,
-            t.total_s,
-            n / t.total_s.max(1e-9),
-            r.fit.correspondences,
-            r.fit.corr_rmse_m * 1000.0
-        );
+}
+
+/// What hold averaging and the denoiser did, one line each (the hold line only when
+/// hold averaging was on).
+fn outcome_lines(
+    r: &Refined,
+    options: &RefineOptions,
+    source: &str,
+    counts: toch_field::CorrespondenceCounts,
+) -> Vec<String> {
+    let frames = r.sequence.len();
+    let input_c = r.input_correspondences.total;
+    let mut lines = Vec::new();
+    if options.hold.is_some() {
+        lines.push(hold_words(&r.hold, frames));
     }
-    Ok(())
+    lines.push(format!(
+        "{source}: {} correspondences in {} of {frames} frames (input field: {input_c})",
+        counts.total, counts.frames
+    ));
+    lines
+}
+
+/// Says what a refine run with `options` and the checkpoint `ck` did (the demo's
+/// summary; `refine` prints the same lines): the warning when the denoiser produced no
+/// correspondences, then [`outcome_lines`].
+pub(crate) fn print_outcome(r: &Refined, options: &RefineOptions, ck: &Checkpoint) {
+    let source = denoiser_words(options, options.resolved_field_source(ck), false);
+    let counts = r.target_field.correspondence_counts();
+    let frames = r.sequence.len();
+    warn_if_empty(&source, counts.total, counts.frames, frames, options);
+    for line in outcome_lines(r, options, &source, counts) {
+        println!("{line}");
+    }
+}
+
+/// What hold averaging did, in words.
+fn hold_words(report: &toch_fit::HoldReport, frames: usize) -> String {
+    match report.segments.len() {
+        0 => "hold averaging: the object does not move in any frame, nothing averaged".into(),
+        k => format!(
+            "hold averaging: {} of {frames} frames, where the object moves, averaged in its frame ({k} segment{}: {})",
+            report.frames(),
+            if k == 1 { "" } else { "s" },
+            report
+                .segments
+                .iter()
+                .map(|s| format!("{}–{}", s.start, s.end - 1))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
 }
 
 /// Names the file an error is about: the object for an open mesh, else the sequence.
@@ -323,6 +391,7 @@ pub fn run(args: &Args) -> Result<()> {
         .unwrap_or(Denoiser::Network),
         field_source: args.field_source.as_deref().and_then(FieldSource::parse),
         snap_m: args.snap_mm.map(|m| m * 1e-3),
+        hold: (args.hold == "average").then(toch_fit::HoldConfig::default),
         ..RefineOptions::default()
     };
     options.fit.weights = weights;

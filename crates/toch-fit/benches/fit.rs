@@ -6,7 +6,8 @@
 //! official objective and the same analytic gradients, then the default (L-BFGS with the
 //! weak data terms to the input and the observability weighting) and the same without
 //! the weighting; each one's final objective, correspondence RMSE, MPVPE
-//! and iteration counts are printed once.
+//! and iteration counts are printed once. Then hold averaging of a 300-frame sequence
+//! whose object moves throughout (every frame averaged, the worst case).
 
 mod common;
 
@@ -14,7 +15,7 @@ use std::hint::black_box;
 
 use common::{field_of, ground_truth, perturbed};
 use criterion::{Criterion, criterion_group, criterion_main};
-use toch_fit::{FitConfig, FitWeights, fit_sequence};
+use toch_fit::{FitConfig, FitWeights, HoldConfig, average_holds, fit_sequence};
 use toch_mano::{HandModel, Side};
 
 const FRAMES: usize = 30;
@@ -88,5 +89,29 @@ fn bench(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench);
+fn bench_hold(c: &mut Criterion) {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let (_, mut gt) = ground_truth(&model, 300);
+    // Carried at 3 cm/s while turning slowly: every frame is held.
+    for f in 0..gt.len() {
+        gt.obj_transl[f] = glam::DVec3::new(0.001 * f as f64, 0.0, 0.0);
+        gt.obj_global_orient[f] = glam::DVec3::new(0.0, 0.002 * f as f64, 0.0);
+    }
+    let noisy = perturbed(&gt, 7);
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let cfg = HoldConfig::default();
+    let (_, report) = average_holds(&noisy, &model, &cfg).unwrap();
+    assert_eq!(report.frames(), 300);
+    let mut g = c.benchmark_group("hold_300frames_1thread");
+    g.sample_size(20);
+    g.bench_function("average_holds", |b| {
+        b.iter(|| one.install(|| black_box(average_holds(&noisy, &model, &cfg).unwrap())))
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench, bench_hold);
 criterion_main!(benches);

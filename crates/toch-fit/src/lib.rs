@@ -19,6 +19,7 @@
 
 mod error;
 mod fit;
+pub mod hold;
 mod objective;
 mod solve;
 
@@ -27,5 +28,6 @@ pub use fit::{
     FitConfig, FitReport, Init, correspondences, correspondences_within, fit_sequence,
     fit_sequence_with_object, fit_window, penetration_grid,
 };
+pub use hold::{HoldConfig, HoldReport, average_holds, hold_segments};
 pub use objective::{Correspondence, Evaluation, FitWeights, Objective, PoseParam};
 pub use solve::{Solver, StageReport};

@@ -706,6 +706,7 @@ fn refined_info(
         "denoiser": options.denoiser.name(),
         "field_source": options.resolved_field_source(ck).name(),
         "template_map_through": r.mapped_through,
+        "hold": options.hold.map(|_| &r.hold),
         "correspondences": {
             "input_field": r.input_correspondences.total,
             "fitted_field": counts.total,
@@ -738,9 +739,11 @@ fn network_inputs(
 /// refined `Sequence` and a dict of what happened (`correspondences`, `times_s`,
 /// `template_map_through`, …). `checkpoint` is a path (stem, `.json` or
 /// `.safetensors`), default the shipped one; `denoiser` is `network`, `consensus` or
-/// `none`; `corr_weight=0` gives the temporal fit. The GIL is released while it runs.
+/// `none`; `corr_weight=0` gives the temporal fit; `hold=False` turns hold averaging
+/// off (the hand averaged in the object's frame while the object moves; refine's
+/// `--hold`). The GIL is released while it runs.
 #[pyfunction]
-#[pyo3(signature = (sequence, object, checkpoint = None, hand_model = None, denoiser = "network", points = 2000, corr_weight = None, max_distance_mm = None))]
+#[pyo3(signature = (sequence, object, checkpoint = None, hand_model = None, denoiser = "network", points = 2000, corr_weight = None, max_distance_mm = None, hold = true))]
 #[allow(clippy::too_many_arguments)] // the keyword arguments a user names
 fn refine<'py>(
     py: Python<'py>,
@@ -752,6 +755,7 @@ fn refine<'py>(
     points: usize,
     corr_weight: Option<f64>,
     max_distance_mm: Option<f64>,
+    hold: bool,
 ) -> PyResult<(Sequence, Bound<'py, PyAny>)> {
     let seq = &sequence.inner;
     let device = Device::Cpu;
@@ -764,6 +768,7 @@ fn refine<'py>(
                     "denoiser must be \"network\", \"consensus\" or \"none\", not {denoiser:?}"
                 ))
             })?,
+        hold: hold.then(toch_fit::HoldConfig::default),
         ..toch::RefineOptions::default()
     };
     if let Some(w) = corr_weight {

@@ -182,6 +182,18 @@ def test_refine_equals_the_cli_bit_for_bit(data):
     for k in ["hand_pose", "hand_global_orient", "hand_transl", "hand_betas", "hand_verts",
               "hand_joints"]:
         np.testing.assert_array_equal(mine[k], theirs[k], err_msg=k)
+    # Hold averaging (on by default, as in the CLI) reports the frames it replaced; with
+    # it off, so does `--hold off`, bit for bit.
+    assert info["hold"]["frames"] == sum(b - a for a, b in info["hold"]["segments"]) > 0
+    off = data["dir"] / "refined_cli_off.npz"
+    run("refine", "--object", CAN, "--seq", data["noisy"], "--out", off, "--points", 500,
+        "--hold", "off")
+    unheld, info = toch.refine(toch.Sequence.load(data["noisy"]), toch.Mesh.load(CAN),
+                               points=500, hold=False)
+    assert info["hold"] is None
+    np.testing.assert_array_equal(unheld.to_arrays()["hand_verts"],
+                                  toch.Sequence.load(off).to_arrays()["hand_verts"])
+    assert not np.array_equal(unheld.to_arrays()["hand_verts"], mine["hand_verts"])
 
 
 def test_refine_releases_the_gil(data):

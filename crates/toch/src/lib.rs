@@ -89,6 +89,12 @@ pub struct RefineOptions {
     /// |d| at most this has its d set to 0, so the fit closes small gaps and undoes
     /// shallow penetration.
     pub snap_m: Option<f32>,
+    /// Hold averaging ([`toch_fit::average_holds`]; `None`: off): before anything else,
+    /// the input hand is averaged in the object's frame over the frames where the object
+    /// moves (it is carried), which removes the slow drift of a tracker that the temporal
+    /// terms keep. Everything downstream (fields, the temporal fit, the final fit's data
+    /// terms) sees the averaged input.
+    pub hold: Option<toch_fit::HoldConfig>,
 }
 
 /// What turns the fields of the input into the fields the hand is fitted to.
@@ -195,6 +201,7 @@ impl Default for RefineOptions {
             denoiser: Denoiser::Network,
             field_source: None,
             snap_m: None,
+            hold: Some(toch_fit::HoldConfig::default()),
         }
     }
 }
@@ -225,6 +232,8 @@ pub struct Refined {
     /// The checkpoint's hand model, when the fields were mapped into its canonical space
     /// for the network and back ([`SpaceBridge`]); `None` when no map was needed.
     pub mapped_through: Option<String>,
+    /// What hold averaging did (no segments when it was off).
+    pub hold: toch_fit::HoldReport,
     /// What the fitter did.
     pub fit: FitReport,
     /// Stage timings.
@@ -463,6 +472,14 @@ fn pipeline(
         check_object(t)?;
     }
     seq.validate(Some(model))?;
+    let (held, hold) = match &options.hold {
+        Some(cfg) => {
+            let (s, r) = toch_fit::average_holds(seq, model, cfg)?;
+            (Some(s), r)
+        }
+        None => (None, toch_fit::HoldReport::default()),
+    };
+    let seq = held.as_ref().unwrap_or(seq);
     let points = ObjectPoints::sample(source, options.num_points, options.seed)?;
     let fc = FieldComputer::new(source, &points, model, options.field)?;
     // A checkpoint trained on another hand model is reached through a template map; one
@@ -539,6 +556,7 @@ fn pipeline(
         input_correspondences,
         target_field,
         mapped_through: bridge.map(|b| b.checkpoint_model().to_string()),
+        hold,
         fit,
         times: StageTimes {
             field_s,

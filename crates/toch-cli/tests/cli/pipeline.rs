@@ -140,7 +140,7 @@ fn synth_perturb_build_refine_eval_export() {
     );
     assert_eq!(Manifest::read(d("ds")).unwrap(), m);
 
-    toch_ok(&[
+    let said = toch_ok(&[
         "refine",
         "--object",
         &can,
@@ -151,6 +151,17 @@ fn synth_perturb_build_refine_eval_export() {
         "--points",
         "500",
     ]);
+    // Refine says how many frames hold averaging replaced: those where the object moves.
+    let held: usize = toch_fit::hold_segments(&noisy, &toch_fit::HoldConfig::default())
+        .unwrap()
+        .iter()
+        .map(|s| s.len())
+        .sum();
+    assert!(held > 0, "the synthetic grasp carries its object");
+    assert!(
+        said.contains(&format!("hold averaging: {held} of {} frames", noisy.len())),
+        "{said}"
+    );
     let refined = Sequence::read(d("refined.npz")).unwrap();
     assert_eq!(refined.len(), seq.len());
     assert!(refined.hand_verts.is_some() && refined.hand_joints.is_some());
@@ -192,6 +203,7 @@ fn synth_perturb_build_refine_eval_export() {
     assert_eq!(recorded["command"], "refine");
     assert_eq!(recorded["fit"]["weights"], report["fit"]["weights"]);
     assert_eq!(recorded["fit"]["weights"]["observability"], 0.0);
+    assert_eq!(report["hold"]["report"]["frames"], held);
     let (report, stderr) = denoise("consensus", "refined_consensus.npz");
     assert_eq!(report["denoiser"], "consensus");
     assert!(report["correspondences"]["fitted_field"].as_u64().unwrap() > 0);

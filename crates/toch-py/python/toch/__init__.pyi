@@ -99,6 +99,7 @@ def refine(
     points: int = 2000,
     corr_weight: Optional[float] = None,
     max_distance_mm: Optional[float] = None,
+    hold: bool = True,
 ) -> Tuple[Sequence, dict[str, Any]]: ...
 def transfer(
     sequence: Sequence,
