@@ -229,7 +229,7 @@ fn finish(
     crate::common::log(|| format!("fit stage 2: {:?}", r.fit.stage2));
     let frames = r.sequence.len();
     let source = denoiser_words(options, options.resolved_field_source(ck), transfer);
-    warn_if_empty(&source, counts.total, counts.frames, frames, options);
+    warn_if_empty(&source, counts, frames, options);
     if json {
         println!("{}", serde_json::to_string_pretty(&rep)?);
     } else {
@@ -261,22 +261,21 @@ fn finish(
 /// was the temporal model alone; logs frames left without any.
 fn warn_if_empty(
     source: &str,
-    target_c: usize,
-    target_frames: usize,
+    counts: toch_field::CorrespondenceCounts,
     frames: usize,
     options: &RefineOptions,
 ) {
-    if target_c == 0 && options.denoiser != Denoiser::None {
+    if counts.total == 0 && options.denoiser != Denoiser::None {
         eprintln!(
             "warning: {source} produced no correspondences in any of the {frames} frames, so the \
              hand was fitted by the temporal model and the data terms to the input alone \
              (the same as `--denoiser none --corr-weight 0`)"
         );
-    } else if target_frames < frames {
+    } else if counts.frames < frames {
         crate::common::log(|| {
             format!(
                 "{} of {frames} frames have no correspondence after the denoiser",
-                frames - target_frames
+                frames - counts.frames
             )
         });
     }
@@ -310,7 +309,7 @@ pub(crate) fn print_outcome(r: &Refined, options: &RefineOptions, ck: &Checkpoin
     let source = denoiser_words(options, options.resolved_field_source(ck), false);
     let counts = r.target_field.correspondence_counts();
     let frames = r.sequence.len();
-    warn_if_empty(&source, counts.total, counts.frames, frames, options);
+    warn_if_empty(&source, counts, frames, options);
     for line in outcome_lines(r, options, &source, counts) {
         println!("{line}");
     }

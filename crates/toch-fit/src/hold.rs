@@ -210,14 +210,14 @@ pub fn average_holds(
     }
     let root = model.root_joint(&seq.hand_betas)?;
     // The hand's root rotation and translation in the object's frame, per frame.
-    let relative: Vec<(DMat3, DVec3)> = (0..seq.len())
+    let (rel_rot, rel_transl): (Vec<DMat3>, Vec<DVec3>) = (0..seq.len())
         .map(|f| {
             let p = seq
                 .hand_params(f)
                 .to_frame(seq.object_rotation(f), seq.obj_transl[f], root);
             (rodrigues(p.global_orient), p.transl)
         })
-        .collect();
+        .unzip();
     let sigma = config.window_s.map(|s| s * seq.fps);
     for seg in &segments {
         let averaged: Vec<(DVec3, DVec3, Vec<f64>)> = seg
@@ -242,12 +242,11 @@ pub fn average_holds(
                     })
                     .collect();
                 let total: f64 = w.iter().sum();
-                let rots: Vec<DMat3> = relative[lo..hi].iter().map(|r| r.0).collect();
-                let r = weighted_rotation_mean(&rots, &w, relative[f].0);
-                let transl = relative[lo..hi]
+                let r = weighted_rotation_mean(&rel_rot[lo..hi], &w, rel_rot[f]);
+                let transl = rel_transl[lo..hi]
                     .iter()
                     .zip(&w)
-                    .map(|(r, w)| r.1 * *w)
+                    .map(|(t, w)| *t * *w)
                     .sum::<DVec3>()
                     / total;
                 let mut pose = vec![0.0; seq.hand_pose[f].len()];
