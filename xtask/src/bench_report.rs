@@ -356,6 +356,11 @@ pub fn run(
         hold: None,
         ..temporal_fit_options.clone()
     };
+    // The same without the object's terms (penetration, contact while carried): what
+    // they contribute.
+    let mut objectless_fit_options = temporal_fit_options.clone();
+    objectless_fit_options.fit.weights.penetration = 0.0;
+    objectless_fit_options.fit.weights.contact = 0.0;
     let consensus = RefineOptions {
         denoiser: Denoiser::Consensus(ConsensusConfig::default()),
         ..temporal.clone()
@@ -391,6 +396,7 @@ pub fn run(
         "input (no refinement)",
         "temporal smoothing (±2 frames)",
         "temporal fit without hold averaging",
+        "temporal fit without the object's terms (penetration, contact)",
         "temporal fit (no correspondences)",
         "fit to the noisy field (no denoiser)",
         "consensus denoiser (no learning)",
@@ -407,6 +413,11 @@ pub fn run(
         // denoiser would output.
         let points = ObjectPoints::sample(mesh, options.num_points, options.seed)?;
         let fc = FieldComputer::new(mesh, &points, &model, options.field)?;
+        let grid = if oracle_fit.weights.uses_object() {
+            Some(toch_fit::penetration_grid(mesh)?)
+        } else {
+            None
+        };
         for (k, seed, gt) in object.sequences(&model, ks.clone())? {
             frames += gt.len();
             let truth = PreparedTruth::new(&eobj, &gt, &model, &ecfg)?;
@@ -424,12 +435,18 @@ pub fn run(
                 let run = |o: &RefineOptions| {
                     toch::refine(&noisy, mesh, &model, &ck, o, &device).map(|r| r.sequence)
                 };
-                let (oracle, _) =
-                    toch_fit::fit_sequence(&model, &truth_field, &noisy, &oracle_fit)?;
+                let (oracle, _) = toch_fit::fit_sequence_with_object(
+                    &model,
+                    &truth_field,
+                    &noisy,
+                    &oracle_fit,
+                    grid.as_ref(),
+                )?;
                 let results = [
                     noisy.clone(),
                     toch::smooth_parameters(&noisy, 2),
                     run(&unheld_fit_options)?,
+                    run(&objectless_fit_options)?,
                     run(&temporal_fit_options)?,
                     run(&temporal)?,
                     run(&consensus)?,

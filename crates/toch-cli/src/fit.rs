@@ -112,8 +112,8 @@ pub fn run(args: &Args) -> Result<()> {
         weights,
         ..FitConfig::default()
     };
-    // The object matters to the fit only through the penetration term.
-    let grid = if config.weights.penetration > 0.0 {
+    // The object matters to the fit only through the penetration and contact terms.
+    let grid = if config.weights.uses_object() {
         let (_, mesh) =
             crate::common::load_object(&args.object, crate::common::ObjectUse::Compute, None)?;
         Some(toch_fit::penetration_grid(&mesh).with_context(|| args.object.display().to_string())?)

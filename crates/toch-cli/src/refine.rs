@@ -82,11 +82,18 @@ pub struct Args {
     /// as in the official code).
     #[arg(long)]
     pub input_pose_weight: Option<f64>,
-    /// Weight of the penetration penalty against the object (default 0: off, as in the
-    /// official code; ~1000 removes about 60 % of the deepest vertex's depth on
-    /// synthetic grasps).
+    /// Weight of the penetration penalty against the object (default 100; 0: off, as in
+    /// the official code). It takes the intersection volume of the temporal fit from
+    /// 0.37 to 0.01 cm³ under noise B on the validation object (docs/BENCHMARKS.md).
     #[arg(long)]
     pub penetration_weight: Option<f64>,
+    /// Weight of the contact term while the object is carried (default 3; 0:
+    /// off; not in the official code): in the frames where the object moves, hand
+    /// vertices a few millimetres from it are pulled onto it (scale
+    /// `--weight contact_scale_m=…`, 3 mm), never in the approach, where the object
+    /// rests.
+    #[arg(long)]
+    pub contact_weight: Option<f64>,
     #[command(flatten)]
     pub fit_weights: WeightArgs,
     /// Drop correspondences whose target the input hand misses by more than this many
@@ -192,6 +199,7 @@ fn report_json(
                 "corr_rmse_mm": r.fit.corr_rmse_m * 1000.0,
                 "correspondences": r.fit.correspondences,
                 "gated": r.fit.gated,
+                "contact_frames": r.fit.contact_frames,
             },
             "frames": r.sequence.len(),
         }),
@@ -299,7 +307,30 @@ fn outcome_lines(
         "{source}: {} correspondences in {} of {frames} frames (input field: {input_c})",
         counts.total, counts.frames
     ));
+    lines.push(object_terms_words(
+        &options.fit.weights,
+        r.fit.contact_frames,
+        frames,
+    ));
     lines
+}
+
+/// What the fit's object terms (penetration, contact while carried) did, in words.
+fn object_terms_words(w: &toch_fit::FitWeights, contact_frames: usize, frames: usize) -> String {
+    let penetration = if w.penetration > 0.0 {
+        format!("penetration penalty {} in every frame", w.penetration)
+    } else {
+        "no penetration penalty".to_string()
+    };
+    let contact = match (w.contact > 0.0, contact_frames) {
+        (false, _) => "no contact term".to_string(),
+        (true, 0) => "contact term off: the object does not move in any frame".to_string(),
+        (true, n) => format!(
+            "contact term {} in the {n} of {frames} frames where the object moves",
+            w.contact
+        ),
+    };
+    format!("fit to the object: {penetration}; {contact}")
 }
 
 /// Says what a refine run with `options` and the checkpoint `ck` did (the demo's
@@ -355,6 +386,7 @@ pub fn run(args: &Args) -> Result<()> {
             "--penetration-weight",
             args.penetration_weight.unwrap_or(0.0),
         ),
+        ("--contact-weight", args.contact_weight.unwrap_or(0.0)),
         ("--gate-mm", args.gate_mm.unwrap_or(0.0)),
         ("--max-distance-mm", args.max_distance_mm.unwrap_or(0.0)),
         ("--snap-mm", args.snap_mm.unwrap_or(0.0) as f64),
@@ -366,6 +398,7 @@ pub fn run(args: &Args) -> Result<()> {
             ("input_transl", args.input_transl_weight),
             ("input_pose", args.input_pose_weight),
             ("penetration", args.penetration_weight),
+            ("contact", args.contact_weight),
         ],
     )?;
     let seq = crate::common::read_sequence(&args.seq)?;

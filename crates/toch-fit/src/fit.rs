@@ -102,6 +102,8 @@ pub struct FitReport {
     pub correspondences: usize,
     /// Number dropped by the agreement gate ([`FitConfig::gate_m`]).
     pub gated: usize,
+    /// Frames the contact term applied in ([`FitWeights::contact`]; 0 when it is off).
+    pub contact_frames: usize,
 }
 
 /// The fitting targets of a field: per frame, Proj_Y of every stored `y` (computed once)
@@ -152,11 +154,12 @@ pub fn fit_window(
     init: &[HandParams],
     config: &FitConfig,
 ) -> Result<(Vec<HandParams>, FitReport)> {
-    fit_window_impl(model, template, corrs, init, config, None)
+    fit_window_impl(model, template, corrs, init, config, None, Vec::new())
 }
 
-/// [`fit_window`] with the object's signed distance for the penetration term (see
-/// [`Objective::with_object`]).
+/// [`fit_window`] with the object's signed distance for the penetration and contact
+/// terms (see [`Objective::with_object`]), the contact term applying in the frames
+/// flagged in `contact_frames`.
 fn fit_window_impl(
     model: &HandModel,
     template: &CanonicalTemplate,
@@ -164,10 +167,23 @@ fn fit_window_impl(
     init: &[HandParams],
     config: &FitConfig,
     object: Option<(&SdfGrid, bool)>,
+    contact_frames: Vec<bool>,
 ) -> Result<(Vec<HandParams>, FitReport)> {
-    if config.weights.penetration > 0.0 && object.is_none() {
+    let uses_object = config.weights.uses_object();
+    if config.weights.contact > 0.0 && 3.0 * config.weights.contact_scale_m > OBJECT_GRID_MARGIN_M {
+        return Err(FitError::Mismatch(format!(
+            "the contact term's scale `contact_scale_m` is {} m; its reach, 3× that, must stay within the object grid's {} m margin",
+            config.weights.contact_scale_m, OBJECT_GRID_MARGIN_M
+        )));
+    }
+    let n_contact = if config.weights.contact > 0.0 {
+        contact_frames.iter().filter(|&&c| c).count()
+    } else {
+        0
+    };
+    if uses_object && object.is_none() {
         return Err(FitError::Mismatch(
-            "the penetration term needs the object (fit_sequence_with_object)".into(),
+            "the penetration and contact terms need the object (fit_sequence_with_object)".into(),
         ));
     }
     config.weights.validate()?;
@@ -188,9 +204,11 @@ fn fit_window_impl(
         _ => 0,
     };
     if let Some((grid, mirrored)) = object
-        && config.weights.penetration > 0.0
+        && uses_object
     {
-        objective = objective.with_object(grid, mirrored);
+        objective = objective
+            .with_object(grid, mirrored)
+            .with_contact_frames(contact_frames);
     }
     if let PoseParam::Pca(k) = config.pose
         && (k == 0 || k > model.num_pca_components())
@@ -248,6 +266,7 @@ fn fit_window_impl(
             corr_rmse_m: e.corr_mse.sqrt(),
             correspondences: n_corr,
             gated,
+            contact_frames: n_contact,
         },
     ))
 }
@@ -324,10 +343,15 @@ pub fn fit_sequence(
     fit_sequence_with_object(model, field, init, config, None)
 }
 
-/// The object's signed distance as the penetration term uses it: nodes every 2 mm (the
-/// term penalises depths of a few millimetres) over its bounding box plus 1 cm.
+/// How far beyond the object's bounding box [`penetration_grid`] reaches (metres): the
+/// contact term's reach, 3σ, must stay within it.
+pub const OBJECT_GRID_MARGIN_M: f64 = 0.01;
+
+/// The object's signed distance as the penetration and contact terms use it: nodes every
+/// 2 mm (the terms act over a few millimetres) over its bounding box plus
+/// [`OBJECT_GRID_MARGIN_M`].
 pub fn penetration_grid(object: &toch_geom::Mesh) -> toch_geom::Result<SdfGrid> {
-    SdfGrid::new(object, 0.002, 0.01)
+    SdfGrid::new(object, 0.002, OBJECT_GRID_MARGIN_M as f32)
 }
 
 /// [`fit_sequence`] with the object, for the penetration term
@@ -393,6 +417,13 @@ pub fn fit_sequence_with_object(
             q.to_frame(r, t, j0_init)
         })
         .collect();
+    // The contact term's frames: where the object is carried.
+    let mut contact_frames = vec![false; init.len()];
+    if config.weights.contact > 0.0 {
+        for segment in crate::hold_segments(init, &crate::HoldConfig::default())? {
+            contact_frames[segment].iter_mut().for_each(|c| *c = true);
+        }
+    }
     let (fitted, report) = fit_window_impl(
         &fit_model,
         &template,
@@ -400,6 +431,7 @@ pub fn fit_sequence_with_object(
         &start,
         config,
         object.map(|g| (g, left)),
+        contact_frames,
     )?;
     let betas = fitted.first().map(|p| p.betas.clone()).unwrap_or_default();
     let j0 = fit_model.root_joint(&betas)?;

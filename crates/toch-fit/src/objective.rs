@@ -51,6 +51,20 @@ pub struct FitWeights {
     /// official code; 0 = off; needs the object, see
     /// [`fit_sequence_with_object`](crate::fit_sequence_with_object)).
     pub penetration: f64,
+    /// Contact while the object is carried: mean over the contact frames × hand vertices
+    /// of the Geman–McClure cost σ²·h²/(σ² + h²) of each vertex's height h above the
+    /// object's surface, h clamped to [0, 3σ], σ = [`FitWeights::contact_scale_m`] (not
+    /// in the official code; 0 = off; needs the object). A carried object is touched, so
+    /// the vertices a few millimetres from it are pulled onto it; those 3σ or more away
+    /// are not pulled at all. The contact frames are those where the object moves
+    /// ([`hold_segments`](crate::hold_segments) with the default settings), never the
+    /// approach, so the hand is not snapped to an object it has not reached.
+    pub contact: f64,
+    /// Scale σ of the contact term (metres; default 3 mm; a fit refuses more than
+    /// [`OBJECT_GRID_MARGIN_M`](crate::OBJECT_GRID_MARGIN_M)/3, so that the term's reach
+    /// 3σ stays within the object's grid): its pull peaks at h = σ/√3 and falls to 12 %
+    /// of that at 3σ, beyond which it is 0.
+    pub contact_scale_m: f64,
     /// Scale σ of a robust correspondence term (metres; 0 = the official squared error):
     /// each squared residual s costs the Geman–McClure σ²·s/(σ² + s) instead, the same
     /// for s ≪ σ² and at most σ², so a correspondence whose template point is wrong by
@@ -91,7 +105,7 @@ impl Default for FitWeights {
 impl FitWeights {
     /// Every weight by its name (the names of the JSON form and of the CLI's
     /// `--weight NAME=VALUE`), in declaration order.
-    pub fn named(&self) -> [(&'static str, f64); 10] {
+    pub fn named(&self) -> [(&'static str, f64); 12] {
         [
             ("corr", self.corr),
             ("pose_velocity", self.pose_velocity),
@@ -101,6 +115,8 @@ impl FitWeights {
             ("input_transl", self.input_transl),
             ("input_pose", self.input_pose),
             ("penetration", self.penetration),
+            ("contact", self.contact),
+            ("contact_scale_m", self.contact_scale_m),
             ("corr_scale_m", self.corr_scale_m),
             ("observability", self.observability),
         ]
@@ -118,6 +134,8 @@ impl FitWeights {
             "input_transl" => &mut self.input_transl,
             "input_pose" => &mut self.input_pose,
             "penetration" => &mut self.penetration,
+            "contact" => &mut self.contact,
+            "contact_scale_m" => &mut self.contact_scale_m,
             "corr_scale_m" => &mut self.corr_scale_m,
             "observability" => &mut self.observability,
             _ => {
@@ -149,6 +167,11 @@ impl FitWeights {
         self.set(name, value)
     }
 
+    /// Whether a term that needs the object (penetration, contact) is on.
+    pub fn uses_object(&self) -> bool {
+        self.penetration > 0.0 || self.contact > 0.0
+    }
+
     /// Refuses a weight that is NaN, infinite or negative, naming it.
     pub fn validate(&self) -> Result<(), FitError> {
         self.named()
@@ -167,6 +190,8 @@ impl FitWeights {
             input_transl: 0.0,
             input_pose: 0.0,
             penetration: 0.0,
+            contact: 0.0,
+            contact_scale_m: 0.003,
             corr_scale_m: 0.0,
             observability: 0.0,
         }
@@ -193,6 +218,30 @@ fn marginal_information(c: &[f64], d: &[f64], n: usize) -> Vec<f64> {
         // Only with non-finite input: the diagonal.
         Err(_) => (0..n).map(|k| c[k * n + k]).collect(),
     }
+}
+
+/// The contact term's cost of one vertex at height `h` above the surface (metres;
+/// negative inside) and its derivative: the Geman–McClure ρ(u) = σ²u²/(σ² + u²) of u = h
+/// clamped to [0, 3σ], less ρ(3σ). So the cost is 0 for vertices 3σ or more away, at
+/// most −0.9σ² at the surface and inside, and continuous everywhere: a vertex that
+/// leaves the object's grid (at least 1 cm away, more than 3σ for σ ≤ 3.3 mm) changes
+/// nothing ([`crate::fit_sequence_with_object`] refuses a larger σ). The pull peaks at
+/// h = σ/√3.
+pub(crate) fn contact_well(h: f64, sigma: f64) -> (f64, f64) {
+    let k = sigma * sigma;
+    if k <= 0.0 {
+        return (0.0, 0.0);
+    }
+    let reach = 3.0 * sigma;
+    let gm = |u: f64| k * u * u / (k + u * u);
+    let u = h.clamp(0.0, reach);
+    let drho = if h > 0.0 && h < reach {
+        let q = k + h * h;
+        2.0 * k * k * h / (q * q)
+    } else {
+        0.0
+    };
+    (gm(u) - gm(reach), drho)
 }
 
 /// A weight must be finite and ≥ 0.
@@ -246,6 +295,8 @@ pub struct Objective<'a> {
     /// The object's signed distance in the fitting frame, and whether that frame is the
     /// x-mirror of the grid's (left hands are fitted mirrored).
     object: Option<(&'a SdfGrid, bool)>,
+    /// Per frame, whether the contact term applies there (empty: nowhere).
+    contact_frames: Vec<bool>,
     /// Observability gains (see [`FitWeights::observability`]), `None` when off.
     gains: Option<Gains>,
 }
@@ -340,6 +391,7 @@ struct TermScales {
     input_transl: f64,
     input_pose: f64,
     penetration: f64,
+    contact: f64,
 }
 
 impl TermScales {
@@ -385,6 +437,7 @@ impl<'a> Objective<'a> {
             observed: Vec::new(),
             stencils: Vec::new(),
             object: None,
+            contact_frames: Vec::new(),
             gains: None,
         };
         for frame in correspondences {
@@ -444,6 +497,13 @@ impl<'a> Objective<'a> {
         self.object = Some((grid, mirrored));
         let all: Vec<u32> = (0..self.model.num_vertices() as u32).collect();
         self.observed.iter_mut().for_each(|o| *o = all.clone());
+        self
+    }
+
+    /// Applies the contact term ([`FitWeights::contact`]) in the frames marked in `frames`
+    /// (one flag per frame); needs the object ([`Objective::with_object`]).
+    pub fn with_contact_frames(mut self, frames: Vec<bool>) -> Self {
+        self.contact_frames = frames;
         self
     }
 
@@ -605,6 +665,12 @@ impl<'a> Objective<'a> {
                 per(w.penetration, nt * self.model.num_vertices())
             } else {
                 0.0
+            },
+            contact: match self.contact_frames.iter().filter(|&&c| c).count() {
+                n if n > 0 && self.object.is_some() => {
+                    per(w.contact, n * self.model.num_vertices())
+                }
+                _ => 0.0,
             },
         }
     }
@@ -954,28 +1020,41 @@ impl<'a> Objective<'a> {
                         }
                     }
                     // Penetration: d² for vertices at depth d < 0, gradient 2d∇d.
-                    let mut pen = 0.0;
+                    // Contact (contact frames): σ²h²/(σ² + h²) for vertices at height h > 0.
+                    let mut object_cost = 0.0;
+                    let contact = if self.contact_frames.get(t).copied().unwrap_or(false) {
+                        sc.contact
+                    } else {
+                        0.0
+                    };
                     if let Some((grid, mirrored)) = self.object
-                        && sc.penetration > 0.0
+                        && (sc.penetration > 0.0 || contact > 0.0)
                     {
                         let flip = if mirrored {
                             DVec3::new(-1.0, 1.0, 1.0)
                         } else {
                             DVec3::ONE
                         };
+                        let sigma = self.weights.contact_scale_m;
                         for (v, p) in verts.iter().enumerate() {
-                            if let Some((d, n)) = grid.sample((*p * flip).as_vec3())
-                                && d < 0.0
-                            {
-                                let d = d as f64;
-                                pen += d * d;
+                            let Some((d, n)) = grid.sample((*p * flip).as_vec3()) else {
+                                continue;
+                            };
+                            let d = d as f64;
+                            if d < 0.0 && sc.penetration > 0.0 {
+                                object_cost += sc.penetration * d * d;
                                 vres[v] += n.as_dvec3() * flip * (2.0 * sc.penetration * d);
+                            }
+                            if contact > 0.0 {
+                                let (rho, drho) = contact_well(d, sigma);
+                                object_cost += contact * rho;
+                                vres[v] += n.as_dvec3() * flip * (contact * drho);
                             }
                         }
                     }
                     (
                         (sq, robust),
-                        pen,
+                        object_cost,
                         state(t).jtr(self.model, &vres, Some(&joint_res[t - a])),
                     )
                 })
@@ -984,11 +1063,11 @@ impl<'a> Objective<'a> {
         }
         let mut grad = vec![0.0; self.len()];
         let (mut cost_corr_sq, mut cost_corr) = (0.0, 0.0);
-        let mut cost_pen = 0.0;
-        for (t, ((sq, robust), pen, g)) in per_frame.iter().enumerate() {
+        let mut cost_object = 0.0;
+        for (t, ((sq, robust), object_cost, g)) in per_frame.iter().enumerate() {
             cost_corr_sq += sq;
             cost_corr += robust;
-            cost_pen += pen;
+            cost_object += object_cost;
             let o = s + t * fl;
             grad[o..o + 3].copy_from_slice(&g.global_orient.to_array());
             grad[o + 3..o + 6].copy_from_slice(&g.transl.to_array());
@@ -1038,7 +1117,7 @@ impl<'a> Objective<'a> {
             + sc.shape * cost_shape
             + sc.pose * cost_pose
             + sc.velocity * cost_vel
-            + sc.penetration * cost_pen
+            + cost_object
             + cost_input;
         Evaluation {
             cost,

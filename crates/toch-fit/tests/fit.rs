@@ -191,7 +191,7 @@ fn weights_are_checked_by_name() {
         let e = w.clone().assign(bad).unwrap_err().to_string();
         assert!(e.contains(says), "{bad}: {e}");
     }
-    assert_eq!(w.named().len(), 10);
+    assert_eq!(w.named().len(), 12);
     let nan = FitWeights {
         penetration: f64::NAN,
         ..FitWeights::default()
@@ -701,4 +701,150 @@ fn distance_cap_fits_only_near_points() {
             "cap {bad}"
         );
     }
+}
+
+/// The contact term: its gradient against finite differences on a hand lifted 4 mm off
+/// the apple, and its effect in a fit. While the object rests it is not applied at all
+/// (the fit is the one without it, to the bit); once the object is carried, it closes
+/// the gap that a fit without it leaves.
+#[test]
+fn contact_gradient_and_effect() {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let (apple, mut seq) = ground_truth(&model, 4);
+    seq.hand_verts = None;
+    let grid = toch_fit::penetration_grid(&apple).unwrap();
+    let field = field_of(&apple, &seq, &model, 600);
+    let template = CanonicalTemplate::new(&model).unwrap();
+    let corrs = correspondences(&field, &template);
+    // Per frame, the smallest height above the surface of any vertex (m).
+    let heights = |s: &toch_field::Sequence| -> Vec<f64> {
+        let v = s.hand_vertices_object_frame(&model).unwrap();
+        v.iter()
+            .map(|f| {
+                f.iter()
+                    .filter_map(|p| grid.sample(p.as_vec3()).map(|(d, _)| d as f64))
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .collect()
+    };
+    let gap = |s: &toch_field::Sequence| -> f64 {
+        let h = heights(s);
+        h.iter().sum::<f64>() / h.len() as f64
+    };
+    // The fixture's curled fingers reach into the apple: lift the hand until every
+    // frame's closest vertex is at least 4 mm above it.
+    for _ in 0..20 {
+        let deepest = heights(&seq).into_iter().fold(f64::INFINITY, f64::min);
+        if deepest >= 0.004 {
+            break;
+        }
+        let lift = -push_toward(&apple, &seq, &model, 0.0045 - deepest);
+        seq.hand_transl.iter_mut().for_each(|t| *t += lift);
+    }
+    let seq = seq.with_posed_hand(&model).unwrap();
+    let before = gap(&seq);
+    assert!(
+        before > 0.002,
+        "the lifted hand is off the apple ({before} m)"
+    );
+    let only = FitWeights {
+        corr: 0.0,
+        pose_velocity: 0.0,
+        joint_accel: 0.0,
+        shape: 0.0,
+        pose: 0.0,
+        contact: 100.0,
+        ..FitWeights::default()
+    };
+    let obj = Objective::new(&model, &template.faces, &corrs, only, PoseParam::AxisAngle)
+        .with_object(&grid, false)
+        .with_contact_frames(vec![true; seq.len()]);
+    let mut x = vec![0.0; obj.len()];
+    let (s, fl) = (model.num_betas(), 6 + model.articulated_len());
+    for t in 0..seq.len() {
+        let o = s + t * fl;
+        x[o..o + 3].copy_from_slice(&seq.hand_global_orient[t].to_array());
+        x[o + 3..o + 6].copy_from_slice(&seq.hand_transl[t].to_array());
+        x[o + 6..o + fl].copy_from_slice(&seq.hand_pose[t]);
+    }
+    let e = obj.evaluate(&x);
+    assert!(e.cost < 0.0, "vertices within reach sit in the well");
+    let h = 2e-5;
+    // Relative to at least 1 % of the largest component checked: the rotations are 100×
+    // smaller than the translations here, near a cancellation where f32 SDF rounding shows.
+    let ks = [s, s + 1, s + 2, s + 3, s + 4, s + 5, s + 8, s + fl + 4];
+    let scale = ks.iter().map(|&k| e.gradient[k].abs()).fold(0.0, f64::max);
+    assert!(scale > 0.0);
+    for k in ks {
+        let f = |d: f64| {
+            let mut y = x.clone();
+            y[k] += d;
+            obj.evaluate(&y).cost
+        };
+        let fd = (f(h) - f(-h)) / (2.0 * h);
+        let g = e.gradient[k];
+        let err = (fd - g).abs() / fd.abs().max(g.abs()).max(1e-2 * scale);
+        assert!(err < 3e-2, "param {k}: analytic {g} vs FD {fd}");
+    }
+    // No frames flagged: no cost.
+    let none = Objective::new(&model, &template.faces, &corrs, only, PoseParam::AxisAngle)
+        .with_object(&grid, false)
+        .with_contact_frames(vec![false; seq.len()]);
+    assert_eq!(none.evaluate(&x).cost, 0.0);
+
+    // Fits with no correspondences (the temporal fit), with and without the term.
+    let empty = toch_field::TochField {
+        c: vec![vec![false; field.points.len()]; seq.len()],
+        ..field.clone()
+    };
+    let plain = FitConfig {
+        weights: FitWeights {
+            corr: 0.0,
+            penetration: 100.0,
+            ..FitWeights::default()
+        },
+        ..FitConfig::default()
+    };
+    let with = FitConfig {
+        weights: FitWeights {
+            contact: 30.0,
+            ..plain.weights
+        },
+        ..plain
+    };
+    let fit = |s: &toch_field::Sequence, c: &FitConfig| {
+        toch_fit::fit_sequence_with_object(&model, &empty, s, c, Some(&grid))
+            .unwrap()
+            .0
+    };
+    // A reach beyond the object's grid is refused.
+    let wide = FitConfig {
+        weights: FitWeights {
+            contact_scale_m: 0.005,
+            ..with.weights
+        },
+        ..with
+    };
+    let e = toch_fit::fit_sequence_with_object(&model, &empty, &seq, &wide, Some(&grid))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("contact_scale_m"), "{e}");
+    // The object at rest: the term is not applied.
+    assert_eq!(fit(&seq, &plain).hand_transl, fit(&seq, &with).hand_transl);
+    // Carried at 6 cm/s, the hand with it.
+    let mut carried = seq.clone();
+    for f in 0..carried.len() {
+        let step = DVec3::new(0.0, 0.0, 0.002 * f as f64);
+        carried.obj_transl[f] += step;
+        carried.hand_transl[f] += step;
+    }
+    let carried = carried.with_posed_hand(&model).unwrap();
+    let (a, b) = (gap(&fit(&carried, &plain)), gap(&fit(&carried, &with)));
+    eprintln!(
+        "closest vertex above the apple: lifted {:.2} mm, fitted {:.2} mm, with the contact term {:.2} mm",
+        before * 1e3,
+        a * 1e3,
+        b * 1e3
+    );
+    assert!(b.abs() < 0.25 * a, "gap {b} m with the term, {a} m without");
 }

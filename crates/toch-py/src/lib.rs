@@ -715,6 +715,7 @@ fn refined_info(
         "fit": {
             "correspondences": r.fit.correspondences,
             "corr_rmse_mm": r.fit.corr_rmse_m * 1000.0,
+            "contact_frames": r.fit.contact_frames,
         },
         "times_s": r.times,
         "frames": r.sequence.len(),
@@ -741,9 +742,11 @@ fn network_inputs(
 /// `.safetensors`), default the shipped one; `denoiser` is `network`, `consensus` or
 /// `none`; `corr_weight=0` gives the temporal fit; `hold=False` turns hold averaging
 /// off (the hand averaged in the object's frame while the object moves; refine's
-/// `--hold`). The GIL is released while it runs.
+/// `--hold`); `penetration_weight` and `contact_weight` set the fit's object terms
+/// (refine's `--penetration-weight`, `--contact-weight`; default 100 and 3, 0 turns
+/// one off). The GIL is released while it runs.
 #[pyfunction]
-#[pyo3(signature = (sequence, object, checkpoint = None, hand_model = None, denoiser = "network", points = 2000, corr_weight = None, max_distance_mm = None, hold = true))]
+#[pyo3(signature = (sequence, object, checkpoint = None, hand_model = None, denoiser = "network", points = 2000, corr_weight = None, max_distance_mm = None, hold = true, penetration_weight = None, contact_weight = None))]
 #[allow(clippy::too_many_arguments)] // the keyword arguments a user names
 fn refine<'py>(
     py: Python<'py>,
@@ -756,6 +759,8 @@ fn refine<'py>(
     corr_weight: Option<f64>,
     max_distance_mm: Option<f64>,
     hold: bool,
+    penetration_weight: Option<f64>,
+    contact_weight: Option<f64>,
 ) -> PyResult<(Sequence, Bound<'py, PyAny>)> {
     let seq = &sequence.inner;
     let device = Device::Cpu;
@@ -776,6 +781,18 @@ fn refine<'py>(
             return Err(invalid(format!("corr_weight must be ≥ 0, not {w}")));
         }
         options.fit.weights.corr = w;
+    }
+    for (name, value) in [
+        ("penetration", penetration_weight),
+        ("contact", contact_weight),
+    ] {
+        if let Some(w) = value {
+            options
+                .fit
+                .weights
+                .set(name, w)
+                .map_err(|e| invalid(format!("{name}_weight: {e}")))?;
+        }
     }
     options.fit.max_distance_m = max_distance_mm.map(|m| m * 1e-3);
     let r = py

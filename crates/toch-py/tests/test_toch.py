@@ -185,6 +185,7 @@ def test_refine_equals_the_cli_bit_for_bit(data):
     # Hold averaging (on by default, as in the CLI) reports the frames it replaced; with
     # it off, so does `--hold off`, bit for bit.
     assert info["hold"]["frames"] == sum(b - a for a, b in info["hold"]["segments"]) > 0
+    default_info = info
     off = data["dir"] / "refined_cli_off.npz"
     run("refine", "--object", CAN, "--seq", data["noisy"], "--out", off, "--points", 500,
         "--hold", "off")
@@ -194,6 +195,21 @@ def test_refine_equals_the_cli_bit_for_bit(data):
     np.testing.assert_array_equal(unheld.to_arrays()["hand_verts"],
                                   toch.Sequence.load(off).to_arrays()["hand_verts"])
     assert not np.array_equal(unheld.to_arrays()["hand_verts"], mine["hand_verts"])
+    # The fit's object terms: on by default (contact in the held frames), and
+    # penetration_weight / contact_weight equal the CLI's flags, bit for bit.
+    assert default_info["fit"]["contact_frames"] == default_info["hold"]["frames"]
+    bare = data["dir"] / "refined_cli_bare.npz"
+    run("refine", "--object", CAN, "--seq", data["noisy"], "--out", bare, "--points", 500,
+        "--penetration-weight", 0, "--contact-weight", 0)
+    objectless, info = toch.refine(toch.Sequence.load(data["noisy"]), toch.Mesh.load(CAN),
+                                   points=500, penetration_weight=0, contact_weight=0)
+    assert info["fit"]["contact_frames"] == 0
+    np.testing.assert_array_equal(objectless.to_arrays()["hand_verts"],
+                                  toch.Sequence.load(bare).to_arrays()["hand_verts"])
+    assert not np.array_equal(objectless.to_arrays()["hand_verts"], mine["hand_verts"])
+    with pytest.raises(toch.InvalidInputError, match="contact"):
+        toch.refine(toch.Sequence.load(data["noisy"]), toch.Mesh.load(CAN), points=500,
+                    contact_weight=float("nan"))
 
 
 def test_refine_releases_the_gil(data):

@@ -77,7 +77,10 @@ pub struct RefineOptions {
     /// ([`toch_fit::FitWeights::observability`] 0): it trusts a field where the field sees
     /// the hand, which pays for an exact field and costs for a denoised one that is wrong
     /// in places (validation, protocol B: the consensus denoiser's fit 12.5 mm MPJPE with
-    /// it off, 17.2 mm at the fitter's default; docs/BENCHMARKS.md).
+    /// it off, 17.2 mm at the fitter's default; docs/BENCHMARKS.md). It also turns on
+    /// the object's terms, the fitter's are off: the penetration penalty
+    /// ([`REFINE_PENETRATION_WEIGHT`]) and contact while the object is carried
+    /// ([`REFINE_CONTACT_WEIGHT`]).
     pub fit: FitConfig,
     /// What turns the fields into the fields the hand is fitted to.
     pub denoiser: Denoiser,
@@ -181,6 +184,18 @@ impl RefineOptions {
     }
 }
 
+/// Refine's weight of the penetration term ([`toch_fit::FitWeights::penetration`]).
+/// Chosen on the validation object (docs/BENCHMARKS.md, "Contact and penetration"): under
+/// noise B it takes the temporal fit's intersection volume from 0.37 to 0.01 cm³ at
+/// 0.2 mm lower MPJPE; 1,000 does no better.
+pub const REFINE_PENETRATION_WEIGHT: f64 = 100.0;
+
+/// Refine's weight of the contact term while the object is carried
+/// ([`toch_fit::FitWeights::contact`]). Chosen on the validation object with the
+/// penetration term on: under noise B, contact IoU of the temporal fit 32.5 → 45.6 % at
+/// level MPJPE; 10 already costs 1 mm.
+pub const REFINE_CONTACT_WEIGHT: f64 = 3.0;
+
 impl Default for RefineOptions {
     fn default() -> Self {
         RefineOptions {
@@ -194,6 +209,8 @@ impl Default for RefineOptions {
             fit: FitConfig {
                 weights: toch_fit::FitWeights {
                     observability: 0.0,
+                    penetration: REFINE_PENETRATION_WEIGHT,
+                    contact: REFINE_CONTACT_WEIGHT,
                     ..toch_fit::FitWeights::default()
                 },
                 ..FitConfig::default()
@@ -491,9 +508,24 @@ fn pipeline(
         None
     };
     let input_field = fc.compute(&hands(seq, model)?)?;
+    // The penetration term (off by default) needs the object the hand is fitted to: the
+    // source for the temporal fit, the target (when there is one) for the final fit.
+    let grid_of = |mesh: &Mesh| -> Result<Option<toch_geom::SdfGrid>> {
+        Ok(if options.fit.weights.uses_object() {
+            Some(toch_fit::penetration_grid(mesh)?)
+        } else {
+            None
+        })
+    };
+    let source_grid = grid_of(source)?;
     let prefit = match options.resolved_field_source(checkpoint) {
         FieldSource::Input => None,
-        FieldSource::TemporalFit => Some(temporal_fit(model, seq, &options.fit)?),
+        FieldSource::TemporalFit => Some(temporal_fit_with_object(
+            model,
+            seq,
+            &options.fit,
+            source_grid.as_ref(),
+        )?),
     };
     // The input's own field is not copied when it is the source (a field is ~34 kB per
     // frame at 2,000 points).
@@ -541,14 +573,12 @@ fn pipeline(
     let network_s = t1.elapsed().as_secs_f64();
     progress(Stage::Fitting);
     let t2 = Instant::now();
-    // The penetration term (off by default) needs the object the hand is fitted to.
-    let grid = if options.fit.weights.penetration > 0.0 {
-        Some(toch_fit::penetration_grid(target.unwrap_or(source))?)
-    } else {
-        None
-    };
     // The final fit starts from, and is anchored to, the input (not the temporal fit):
     // the data terms then weigh the tracker's evidence once, as without a prefit.
+    let grid = match target {
+        Some(t) => grid_of(t)?,
+        None => source_grid,
+    };
     let (sequence, fit) =
         fit_sequence_with_object(model, &target_field, seq, &options.fit, grid.as_ref())?;
     Ok(Refined {
@@ -571,6 +601,17 @@ fn pipeline(
 /// to the input and the motion and shape priors shape the hand (`fit`'s correspondence
 /// settings do not matter).
 pub fn temporal_fit(model: &HandModel, seq: &Sequence, fit: &FitConfig) -> Result<Sequence> {
+    temporal_fit_with_object(model, seq, fit, None)
+}
+
+/// [`temporal_fit`] with the object's signed distance for the penetration term
+/// ([`toch_fit::fit_sequence_with_object`]; needed when `fit` weights it).
+pub fn temporal_fit_with_object(
+    model: &HandModel,
+    seq: &Sequence,
+    fit: &FitConfig,
+    object: Option<&toch_geom::SdfGrid>,
+) -> Result<Sequence> {
     let t = seq.len();
     let empty = TochField {
         points: Vec::new(),
@@ -583,7 +624,7 @@ pub fn temporal_fit(model: &HandModel, seq: &Sequence, fit: &FitConfig) -> Resul
         model: model.name().into(),
         mirrored: seq.side == toch_mano::Side::Left,
     };
-    Ok(toch_fit::fit_sequence(model, &empty, seq, fit)?.0)
+    Ok(fit_sequence_with_object(model, &empty, seq, fit, object)?.0)
 }
 
 /// Sets d to 0 for every correspondence with |d| ≤ `max_m` (see [`RefineOptions::snap_m`]).

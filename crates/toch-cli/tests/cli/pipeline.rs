@@ -162,6 +162,15 @@ fn synth_perturb_build_refine_eval_export() {
         said.contains(&format!("hold averaging: {held} of {} frames", noisy.len())),
         "{said}"
     );
+    // … and that the contact term pulled the hand onto the object in those frames (the
+    // default hold settings mark the same ones), never in the approach.
+    assert!(
+        said.contains(&format!(
+            "contact term 3 in the {held} of {} frames where the object moves",
+            noisy.len()
+        )) && said.contains("penetration penalty 100 in every frame"),
+        "{said}"
+    );
     let refined = Sequence::read(d("refined.npz")).unwrap();
     assert_eq!(refined.len(), seq.len());
     assert!(refined.hand_verts.is_some() && refined.hand_joints.is_some());

@@ -100,6 +100,8 @@ def refine(
     corr_weight: Optional[float] = None,
     max_distance_mm: Optional[float] = None,
     hold: bool = True,
+    penetration_weight: Optional[float] = None,
+    contact_weight: Optional[float] = None,
 ) -> Tuple[Sequence, dict[str, Any]]: ...
 def transfer(
     sequence: Sequence,
