@@ -2,8 +2,9 @@
 //! fixed solid (a fitter's hand–object penetration term queries it thousands of times per
 //! evaluation, where an exact closest-point query would cost microseconds each).
 
+use std::sync::OnceLock;
+
 use glam::Vec3;
-use rayon::prelude::*;
 
 use crate::error::{GeomError, Result};
 use crate::mesh::Mesh;
@@ -13,13 +14,38 @@ use crate::query::MeshBvh;
 /// grid, interpolated trilinearly between them. Node (i, j, k) sits at
 /// `origin + (i, j, k)·pitch`; the grid covers the mesh's bounding box plus a margin, so
 /// every point outside the grid is outside the solid.
-#[derive(Debug, Clone, PartialEq)]
+///
+/// Nodes are computed when first needed, in bricks of 8 × 8 × 8 (a hand visits a small
+/// part of an object's box, and an exact node costs a closest-point query). A node's
+/// value depends on nothing but its position, so results do not depend on the order of
+/// queries or the thread count; the grid may be shared between threads.
+#[derive(Clone)]
 pub struct SdfGrid {
     origin: Vec3,
     pitch: f32,
     dims: [usize; 3],
-    values: Vec<f32>,
+    /// Bricks along x, y, z.
+    bricks_dims: [usize; 3],
+    bvh: MeshBvh,
+    bricks: Vec<OnceLock<Box<[f32]>>>,
 }
+
+impl std::fmt::Debug for SdfGrid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SdfGrid")
+            .field("origin", &self.origin)
+            .field("pitch", &self.pitch)
+            .field("dims", &self.dims)
+            .field(
+                "bricks_computed",
+                &self.bricks.iter().filter(|b| b.get().is_some()).count(),
+            )
+            .finish_non_exhaustive()
+    }
+}
+
+/// Nodes along each side of a brick.
+const BRICK: usize = 8;
 
 /// Most nodes a grid may have (64 MiB of values).
 const MAX_NODES: usize = 1 << 24;
@@ -27,7 +53,7 @@ const MAX_NODES: usize = 1 << 24;
 impl SdfGrid {
     /// Samples `mesh` (closed: the sign comes from its inside test) every `pitch` metres
     /// over its bounding box grown by `margin` metres (at least one node) on each side.
-    /// Nodes are computed in parallel; the result does not depend on the thread count.
+    /// The nodes are computed lazily (see [`SdfGrid`]).
     pub fn new(mesh: &Mesh, pitch: f32, margin: f32) -> Result<SdfGrid> {
         if !(pitch > 0.0 && pitch.is_finite() && margin >= 0.0 && margin.is_finite()) {
             return Err(GeomError::InvalidArgument(format!(
@@ -47,24 +73,41 @@ impl SdfGrid {
             )));
         }
         let dims = [n.x as usize, n.y as usize, n.z as usize];
-        let slice = dims[0] * dims[1];
-        let values: Vec<f32> = (0..dims[2])
-            .into_par_iter()
-            .flat_map_iter(|k| {
-                let bvh = &bvh;
-                (0..slice).map(move |ij| {
-                    let (i, j) = (ij % dims[0], ij / dims[0]);
-                    let p = origin + Vec3::new(i as f32, j as f32, k as f32) * pitch;
-                    bvh.signed_distance(p)
-                })
-            })
+        let bricks_dims = dims.map(|d| d.div_ceil(BRICK));
+        let bricks = (0..bricks_dims.iter().product())
+            .map(|_| OnceLock::new())
             .collect();
         Ok(SdfGrid {
             origin,
             pitch,
             dims,
-            values,
+            bricks_dims,
+            bvh,
+            bricks,
         })
+    }
+
+    /// The signed distance at node (i, j, k) (in range), computing its brick if needed.
+    fn node(&self, i: usize, j: usize, k: usize) -> f32 {
+        let (bi, bj, bk) = (i / BRICK, j / BRICK, k / BRICK);
+        let b = (bk * self.bricks_dims[1] + bj) * self.bricks_dims[0] + bi;
+        let brick = self.bricks[b].get_or_init(|| {
+            let mut v = vec![0.0f32; BRICK * BRICK * BRICK];
+            for dk in 0..BRICK {
+                for dj in 0..BRICK {
+                    for di in 0..BRICK {
+                        let (ni, nj, nk) = (bi * BRICK + di, bj * BRICK + dj, bk * BRICK + dk);
+                        if ni < self.dims[0] && nj < self.dims[1] && nk < self.dims[2] {
+                            let p = self.origin
+                                + Vec3::new(ni as f32, nj as f32, nk as f32) * self.pitch;
+                            v[(dk * BRICK + dj) * BRICK + di] = self.bvh.signed_distance(p);
+                        }
+                    }
+                }
+            }
+            v.into_boxed_slice()
+        });
+        brick[((k % BRICK) * BRICK + j % BRICK) * BRICK + i % BRICK]
     }
 
     /// Node spacing, metres.
@@ -99,9 +142,7 @@ impl SdfGrid {
         let c = u.floor().min(max - 1.0).max(Vec3::ZERO);
         let f = u - c;
         let (i, j, k) = (c.x as usize, c.y as usize, c.z as usize);
-        let at = |di: usize, dj: usize, dk: usize| {
-            self.values[((k + dk) * self.dims[1] + j + dj) * self.dims[0] + i + di]
-        };
+        let at = |di: usize, dj: usize, dk: usize| self.node(i + di, j + dj, k + dk);
         let (c000, c100, c010, c110) = (at(0, 0, 0), at(1, 0, 0), at(0, 1, 0), at(1, 1, 0));
         let (c001, c101, c011, c111) = (at(0, 0, 1), at(1, 0, 1), at(0, 1, 1), at(1, 1, 1));
         let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
@@ -172,6 +213,43 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// Nodes are computed lazily, brick by brick: each is exactly the mesh's signed
+    /// distance at its position, whichever thread or query order reached it first.
+    #[test]
+    fn lazy_nodes_are_exact_and_independent_of_query_order() {
+        use rayon::prelude::*;
+        let ball = shapes::icosphere(0.04, 3);
+        let bvh = MeshBvh::new(&ball).unwrap();
+        let points: Vec<Vec3> = (0..400)
+            .map(|i| {
+                let t = i as f32 * 0.37;
+                Vec3::new(t.sin(), (1.3 * t).cos(), (0.7 * t).sin()) * 0.045
+            })
+            .collect();
+        let forward = SdfGrid::new(&ball, 0.002, 0.01).unwrap();
+        let a: Vec<_> = points.iter().map(|p| forward.sample(*p)).collect();
+        let backward = SdfGrid::new(&ball, 0.002, 0.01).unwrap();
+        let mut b: Vec<_> = points
+            .par_iter()
+            .rev()
+            .map(|p| backward.sample(*p))
+            .collect();
+        b.reverse();
+        assert_eq!(a, b);
+        assert!(a.iter().all(Option::is_some));
+        // At a node, the interpolant is the node's exact value.
+        let [nx, ny, nz] = forward.dims();
+        for (i, j, k) in [
+            (0, 0, 0),
+            (nx / 2, ny / 3, nz / 2),
+            (nx - 1, ny - 1, nz - 1),
+        ] {
+            let p = forward.origin + Vec3::new(i as f32, j as f32, k as f32) * forward.pitch;
+            assert_eq!(forward.node(i, j, k), bvh.signed_distance(p));
+        }
+        assert!(format!("{forward:?}").contains("bricks_computed"));
     }
 
     #[test]
