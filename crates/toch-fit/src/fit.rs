@@ -354,10 +354,12 @@ pub fn penetration_grid(object: &toch_geom::Mesh) -> toch_geom::Result<SdfGrid> 
     SdfGrid::new(object, 0.002, OBJECT_GRID_MARGIN_M as f32)
 }
 
-/// [`fit_sequence`] with the object, for the penetration term
-/// ([`FitWeights::penetration`]): `object` is its signed distance in the object's own
-/// frame (the field's, before any mirroring), e.g. [`penetration_grid`] of its mesh.
-/// Without the term's weight the object is not used.
+/// [`fit_sequence`] with the object, for the penetration and contact terms
+/// ([`FitWeights::penetration`], [`FitWeights::contact`]): `object` is its signed
+/// distance in the object's own frame (the field's, before any mirroring), e.g.
+/// [`penetration_grid`] of its mesh. The contact term applies in the frames where
+/// `init`'s object moves ([`hold_segments`](crate::hold_segments) with the default
+/// settings). Without either weight the object is not used.
 pub fn fit_sequence_with_object(
     model: &HandModel,
     field: &TochField,

@@ -490,9 +490,10 @@ impl<'a> Objective<'a> {
         dropped
     }
 
-    /// Adds the object for the penetration term: its signed distance `grid`, sampled in
-    /// the frame the correspondences' targets are in, or in that frame's x-mirror when
-    /// `mirrored`. Every vertex is then posed in each evaluation (any may penetrate).
+    /// Adds the object for the penetration and contact terms: its signed distance
+    /// `grid`, sampled in the frame the correspondences' targets are in, or in that
+    /// frame's x-mirror when `mirrored`. Every vertex is then posed in each evaluation
+    /// (any may penetrate or touch).
     pub fn with_object(mut self, grid: &'a SdfGrid, mirrored: bool) -> Self {
         self.object = Some((grid, mirrored));
         let all: Vec<u32> = (0..self.model.num_vertices() as u32).collect();

@@ -77,8 +77,8 @@ pub struct RefineOptions {
     /// ([`toch_fit::FitWeights::observability`] 0): it trusts a field where the field sees
     /// the hand, which pays for an exact field and costs for a denoised one that is wrong
     /// in places (validation, protocol B: the consensus denoiser's fit 12.5 mm MPJPE with
-    /// it off, 17.2 mm at the fitter's default; docs/BENCHMARKS.md). It also turns on
-    /// the object's terms, the fitter's are off: the penetration penalty
+    /// it off, 17.2 mm at the fitter's default; docs/BENCHMARKS.md). Unlike the
+    /// fitter's default, it also turns on the object's terms: the penetration penalty
     /// ([`REFINE_PENETRATION_WEIGHT`]) and contact while the object is carried
     /// ([`REFINE_CONTACT_WEIGHT`]).
     pub fit: FitConfig,
@@ -185,15 +185,15 @@ impl RefineOptions {
 }
 
 /// Refine's weight of the penetration term ([`toch_fit::FitWeights::penetration`]).
-/// Chosen on the validation object (docs/BENCHMARKS.md, "Contact and penetration"): under
-/// noise B it takes the temporal fit's intersection volume from 0.37 to 0.01 cm³ at
-/// 0.2 mm lower MPJPE; 1,000 does no better.
+/// Chosen on the validation object (docs/BENCHMARKS.md, "The object's terms in refine"):
+/// under noise B it takes the temporal fit's intersection volume from 0.37 to 0.01 cm³
+/// at 0.2 mm lower MPJPE; 1,000 does no better.
 pub const REFINE_PENETRATION_WEIGHT: f64 = 100.0;
 
 /// Refine's weight of the contact term while the object is carried
 /// ([`toch_fit::FitWeights::contact`]). Chosen on the validation object with the
-/// penetration term on: under noise B, contact IoU of the temporal fit 32.5 → 45.6 % at
-/// level MPJPE; 10 already costs 1 mm.
+/// penetration term on: under noise B, contact IoU of the temporal fit 32.5 → 46.8 % and
+/// MPJPE 7.3 → 7.0 mm; 5 and more pull vertices through the surface and cost MPJPE.
 pub const REFINE_CONTACT_WEIGHT: f64 = 3.0;
 
 impl Default for RefineOptions {
@@ -508,8 +508,8 @@ fn pipeline(
         None
     };
     let input_field = fc.compute(&hands(seq, model)?)?;
-    // The penetration term (off by default) needs the object the hand is fitted to: the
-    // source for the temporal fit, the target (when there is one) for the final fit.
+    // The object's terms (penetration, contact) need the object the hand is fitted to:
+    // the source for the temporal fit, the target (when there is one) for the final fit.
     let grid_of = |mesh: &Mesh| -> Result<Option<toch_geom::SdfGrid>> {
         Ok(if options.fit.weights.uses_object() {
             Some(toch_fit::penetration_grid(mesh)?)
@@ -604,8 +604,8 @@ pub fn temporal_fit(model: &HandModel, seq: &Sequence, fit: &FitConfig) -> Resul
     temporal_fit_with_object(model, seq, fit, None)
 }
 
-/// [`temporal_fit`] with the object's signed distance for the penetration term
-/// ([`toch_fit::fit_sequence_with_object`]; needed when `fit` weights it).
+/// [`temporal_fit`] with the object's signed distance for the penetration and contact
+/// terms ([`toch_fit::fit_sequence_with_object`]; needed when `fit` weights either).
 pub fn temporal_fit_with_object(
     model: &HandModel,
     seq: &Sequence,
