@@ -1021,7 +1021,7 @@ impl<'a> Objective<'a> {
                         }
                     }
                     // Penetration: d² for vertices at depth d < 0, gradient 2d∇d.
-                    // Contact (contact frames): σ²h²/(σ² + h²) for vertices at height h > 0.
+                    // Contact (contact frames): `contact_well` of every vertex's height.
                     let mut object_cost = 0.0;
                     let contact = if self.contact_frames.get(t).copied().unwrap_or(false) {
                         sc.contact

@@ -204,6 +204,53 @@ fn weights_are_checked_by_name() {
     );
 }
 
+/// Default weights with every term of the official objective off and the object's terms
+/// at `penetration` and `contact`: the object's terms alone.
+fn object_terms_only(penetration: f64, contact: f64) -> FitWeights {
+    FitWeights {
+        corr: 0.0,
+        pose_velocity: 0.0,
+        joint_accel: 0.0,
+        shape: 0.0,
+        pose: 0.0,
+        penetration,
+        contact,
+        ..FitWeights::default()
+    }
+}
+
+/// The parameter vector of `obj` (axis-angle) holding `seq`'s hand, shape 0.
+fn parameters_of(obj: &Objective, model: &HandModel, seq: &toch_field::Sequence) -> Vec<f64> {
+    let mut x = vec![0.0; obj.len()];
+    let (s, fl) = (model.num_betas(), 6 + model.articulated_len());
+    for t in 0..seq.len() {
+        let o = s + t * fl;
+        x[o..o + 3].copy_from_slice(&seq.hand_global_orient[t].to_array());
+        x[o + 3..o + 6].copy_from_slice(&seq.hand_transl[t].to_array());
+        x[o + 6..o + fl].copy_from_slice(&seq.hand_pose[t]);
+    }
+    x
+}
+
+/// The gradient of a term through the object's sampled SDF against central differences
+/// at parameters `ks`: the SDF is f32 and piecewise trilinear, so coarser steps and a
+/// looser bound than [`assert_gradient_matches`]; each error is relative to the larger
+/// of the two values, or to `floor` if that is larger.
+fn assert_sdf_gradient_matches(obj: &Objective, x: &[f64], ks: &[usize], floor: f64) {
+    let g = obj.evaluate(x).gradient;
+    let h = 2e-5;
+    for &k in ks {
+        let f = |d: f64| {
+            let mut y = x.to_vec();
+            y[k] += d;
+            obj.evaluate(&y).cost
+        };
+        let fd = (f(h) - f(-h)) / (2.0 * h);
+        let err = (fd - g[k]).abs() / fd.abs().max(g[k].abs()).max(floor);
+        assert!(err < 3e-2, "param {k}: analytic {} vs FD {fd}", g[k]);
+    }
+}
+
 /// The penetration term's gradient (through the sampled SDF's interpolant) against
 /// finite differences, on a hand pushed 8 mm into the apple, and a fit with the term that
 /// pulls the hand out while a fit without it leaves it inside.
@@ -227,40 +274,15 @@ fn penetration_gradient_and_effect() {
     };
     let before = depth(&seq);
     assert!(before > 0.004, "the pushed hand penetrates ({before} m)");
-    let only = FitWeights {
-        corr: 0.0,
-        pose_velocity: 0.0,
-        joint_accel: 0.0,
-        shape: 0.0,
-        pose: 0.0,
-        penetration: 100.0,
-        ..FitWeights::default()
-    };
+    let only = object_terms_only(100.0, 0.0);
     let obj = Objective::new(&model, &template.faces, &corrs, only, PoseParam::AxisAngle)
         .with_object(&grid, false);
-    let mut x = vec![0.0; obj.len()];
-    let (s, fl) = (model.num_betas(), 6 + model.articulated_len());
-    for t in 0..seq.len() {
-        let o = s + t * fl;
-        x[o..o + 3].copy_from_slice(&seq.hand_global_orient[t].to_array());
-        x[o + 3..o + 6].copy_from_slice(&seq.hand_transl[t].to_array());
-        x[o + 6..o + fl].copy_from_slice(&seq.hand_pose[t]);
-    }
+    let x = parameters_of(&obj, &model, &seq);
     let e = obj.evaluate(&x);
     assert!(e.cost > 0.0);
-    // The SDF is f32 and piecewise trilinear: coarser steps and a looser bound.
-    let h = 2e-5;
-    for k in [s, s + 1, s + 2, s + 3, s + 4, s + 5, s + 8, s + fl + 4] {
-        let f = |d: f64| {
-            let mut y = x.clone();
-            y[k] += d;
-            obj.evaluate(&y).cost
-        };
-        let fd = (f(h) - f(-h)) / (2.0 * h);
-        let g = e.gradient[k];
-        let err = (fd - g).abs() / fd.abs().max(g.abs()).max(1e-12);
-        assert!(err < 3e-2, "param {k}: analytic {g} vs FD {fd}");
-    }
+    let (s, fl) = (model.num_betas(), 6 + model.articulated_len());
+    let ks = [s, s + 1, s + 2, s + 3, s + 4, s + 5, s + 8, s + fl + 4];
+    assert_sdf_gradient_matches(&obj, &x, &ks, 1e-12);
     // Fitting the pushed hand to the field with and without the term.
     let plain = FitConfig::default();
     let with = FitConfig {
@@ -747,45 +769,20 @@ fn contact_gradient_and_effect() {
         before > 0.002,
         "the lifted hand is off the apple ({before} m)"
     );
-    let only = FitWeights {
-        corr: 0.0,
-        pose_velocity: 0.0,
-        joint_accel: 0.0,
-        shape: 0.0,
-        pose: 0.0,
-        contact: 100.0,
-        ..FitWeights::default()
-    };
+    let only = object_terms_only(0.0, 100.0);
     let obj = Objective::new(&model, &template.faces, &corrs, only, PoseParam::AxisAngle)
         .with_object(&grid, false)
         .with_contact_frames(vec![true; seq.len()]);
-    let mut x = vec![0.0; obj.len()];
-    let (s, fl) = (model.num_betas(), 6 + model.articulated_len());
-    for t in 0..seq.len() {
-        let o = s + t * fl;
-        x[o..o + 3].copy_from_slice(&seq.hand_global_orient[t].to_array());
-        x[o + 3..o + 6].copy_from_slice(&seq.hand_transl[t].to_array());
-        x[o + 6..o + fl].copy_from_slice(&seq.hand_pose[t]);
-    }
+    let x = parameters_of(&obj, &model, &seq);
     let e = obj.evaluate(&x);
     assert!(e.cost < 0.0, "vertices within reach sit in the well");
-    let h = 2e-5;
     // Relative to at least 1 % of the largest component checked: the rotations are 100×
     // smaller than the translations here, near a cancellation where f32 SDF rounding shows.
+    let (s, fl) = (model.num_betas(), 6 + model.articulated_len());
     let ks = [s, s + 1, s + 2, s + 3, s + 4, s + 5, s + 8, s + fl + 4];
     let scale = ks.iter().map(|&k| e.gradient[k].abs()).fold(0.0, f64::max);
     assert!(scale > 0.0);
-    for k in ks {
-        let f = |d: f64| {
-            let mut y = x.clone();
-            y[k] += d;
-            obj.evaluate(&y).cost
-        };
-        let fd = (f(h) - f(-h)) / (2.0 * h);
-        let g = e.gradient[k];
-        let err = (fd - g).abs() / fd.abs().max(g.abs()).max(1e-2 * scale);
-        assert!(err < 3e-2, "param {k}: analytic {g} vs FD {fd}");
-    }
+    assert_sdf_gradient_matches(&obj, &x, &ks, 1e-2 * scale);
     // No frames flagged: no cost.
     let none = Objective::new(&model, &template.faces, &corrs, only, PoseParam::AxisAngle)
         .with_object(&grid, false)
