@@ -53,8 +53,10 @@ pub struct BuildArgs {
     #[arg(long, default_value = "B", value_delimiter = ',')]
     pub protocol: Vec<String>,
     /// Which hand the noisy fields are computed from: `input` (the perturbed hand, as
-    /// TOCH) or `temporal-fit` (refine's fitter run on it with no correspondences: the
-    /// training data of a denoiser used with `refine --field-source temporal-fit`).
+    /// TOCH) or `temporal-fit` (what refine computes its fields from with
+    /// `--field-source temporal-fit`, with refine's defaults: hold averaging, then the
+    /// fitter with no correspondences and the object's terms; the training data of a
+    /// cascade checkpoint).
     #[arg(long, default_value = "input", value_parser = ["input", "temporal-fit"])]
     pub field_source: String,
     /// Seed of point sampling and noise.
@@ -127,12 +129,21 @@ fn build(args: &BuildArgs) -> Result<()> {
     if let Some(v) = &args.val {
         split.val = v.clone();
     }
+    // The prefit is refine's own (toch::field_source_hand with refine's defaults), so
+    // that a cascade checkpoint is trained on the fields refine will give it.
+    let refine = toch::RefineOptions::default();
+    let temporal = args.field_source == "temporal-fit";
     let config = BuildConfig {
         num_points: args.points,
         window: args.window,
         stride: args.stride,
         noise,
         input_hand: args.field_source.clone(),
+        prefit_settings: if temporal {
+            toch::field_source_settings(&refine)
+        } else {
+            serde_json::Value::Null
+        },
         noisy_variants: args.variants,
         seed: args.seed,
         overwrite: args.overwrite,
@@ -144,15 +155,26 @@ fn build(args: &BuildArgs) -> Result<()> {
         ),
         ..BuildConfig::default()
     };
-    let bar = progress(sequences.len(), "shards");
-    let fit = toch_fit::FitConfig::default();
+    // One signed-distance grid per object, shared by its sequences (lazy: each node is
+    // computed once, by whichever fit reaches it first).
+    let grids = if temporal {
+        objects
+            .iter()
+            .map(|o| Ok((o.name.clone(), toch::object_grid(&o.mesh, &refine)?)))
+            .collect::<Result<std::collections::HashMap<_, _>>>()?
+    } else {
+        Default::default()
+    };
     let temporal_fit = |seq: &toch_field::Sequence, model: &HandModel| {
-        toch::temporal_fit(model, seq, &fit).map_err(|e| e.to_string())
+        // build_one has matched the sequence's object_name to an object already.
+        let name = seq.object_name.as_deref().unwrap_or_default();
+        let grid = grids
+            .get(name)
+            .ok_or_else(|| format!("no object named `{name}`"))?;
+        toch::field_source_hand(model, seq, grid.as_ref(), &refine).map_err(|e| e.to_string())
     };
-    let prefit: Option<Prefit> = match args.field_source.as_str() {
-        "temporal-fit" => Some(&temporal_fit),
-        _ => None,
-    };
+    let prefit: Option<Prefit> = temporal.then_some(&temporal_fit);
+    let bar = progress(sequences.len(), "shards");
     let manifest = build_dataset_with(
         &sequences,
         &objects,

@@ -180,6 +180,7 @@ fn report_json(
             "denoiser": if transfer { "transfer" } else { options.denoiser.name() },
             "field_source": field_source.name(),
             "checkpoint_input_hand": ck.meta.input_hand,
+            "checkpoint_prefit_differs": options.prefit_differs_from_training(ck),
             "checkpoint_hand_models": ck.meta.hand_models,
             "template_map_through": r.mapped_through,
             "points": options.num_points,
@@ -238,6 +239,18 @@ fn finish(
     let frames = r.sequence.len();
     let source = denoiser_words(options, options.resolved_field_source(ck), transfer);
     warn_if_empty(&source, counts, frames, options);
+    if options.prefit_differs_from_training(ck) {
+        eprintln!(
+            "warning: the checkpoint was trained on fields of a temporal fit made with \
+             other settings (hold averaging, the fit's weights) than this run's{}, so the \
+             network sees fields unlike its training fields",
+            if ck.meta.training.get("prefit").is_none() {
+                " (it records none: it predates hold averaging and the object's terms)"
+            } else {
+                ""
+            }
+        );
+    }
     if json {
         println!("{}", serde_json::to_string_pretty(&rep)?);
     } else {

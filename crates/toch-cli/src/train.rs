@@ -151,6 +151,7 @@ pub fn run(args: &Args) -> Result<()> {
             "num_points": m.num_points,
             "noise": m.noise,
             "noisy_variants": m.noisy_variants,
+            "prefit": m.prefit,
             "dataset_seed": m.seed,
             "run": run,
             "command": std::env::args().collect::<Vec<_>>().join(" "),

@@ -74,6 +74,10 @@ pub struct BuildConfig {
     /// Which hand the noisy variants' fields are computed from: `"input"` (the perturbed
     /// hand, as TOCH) or the name of the [`Prefit`] given to [`build_dataset_with`].
     pub input_hand: String,
+    /// What the [`Prefit`] does, in its own words (`Null` without one): recorded in the
+    /// settings and the manifest, so that a resumed build cannot mix shards of two
+    /// prefits and a checkpoint can say which one its fields came from.
+    pub prefit_settings: serde_json::Value,
     /// Noisy variants per clip (each an independent draw; training picks a different one
     /// each epoch).
     pub noisy_variants: usize,
@@ -99,6 +103,7 @@ impl Default for BuildConfig {
             stride: 15,
             noise: vec![PerturbConfig::protocol(Protocol::B, None)],
             input_hand: "input".into(),
+            prefit_settings: serde_json::Value::Null,
             noisy_variants: 4,
             seed: 0,
             field: FieldConfig::default(),
@@ -129,6 +134,7 @@ fn shard_settings(
         "noisy_variants": config.noisy_variants,
         "noise": serde_json::to_value(&config.noise).map_err(|e| DataError::Invalid(e.to_string()))?,
         "input_hand": config.input_hand,
+        "prefit": config.prefit_settings,
         "seed": config.seed,
     }))
 }
@@ -166,7 +172,8 @@ fn check_folder_settings(out: &Path, settings: &serde_json::Value, overwrite: bo
             .as_object()
             .into_iter()
             .flatten()
-            .filter(|(k, v)| old.get(k.as_str()) != Some(v))
+            // A setting newer than the folder's record is absent there: null.
+            .filter(|(k, v)| old.get(k.as_str()).unwrap_or(&serde_json::Value::Null) != *v)
             .map(|(k, v)| {
                 let was = old
                     .get(k.as_str())
@@ -382,6 +389,7 @@ pub fn build_dataset_with(
         noise: serde_json::to_value(&config.noise)
             .map_err(|e| DataError::Invalid(e.to_string()))?,
         input_hand: config.input_hand.clone(),
+        prefit: config.prefit_settings.clone(),
         seed: config.seed,
         objects: manifest_objects,
         shards: manifest_shards,

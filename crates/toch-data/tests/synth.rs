@@ -212,6 +212,18 @@ fn shards_hold_the_fields_and_a_rebuild_resumes() {
         build_dataset(&files, &objects, &right, &left, &out, &other, &|| {}).unwrap(),
         m7
     );
+    // A folder recorded before the prefit was a setting (no `prefit` in its record) was
+    // built without one, and resumes as such.
+    let record = out.join(toch_data::dataset::SETTINGS_FILE);
+    let mut old: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&record).unwrap()).unwrap();
+    assert!(old["prefit"].is_null());
+    old.as_object_mut().unwrap().remove("prefit").unwrap();
+    std::fs::write(&record, old.to_string()).unwrap();
+    assert_eq!(
+        build_dataset(&files, &objects, &right, &left, &out, &other, &|| {}).unwrap(),
+        m7
+    );
 
     // A prefit that maps every perturbed sequence back to the clean one makes every noisy
     // variant the clean field: the noisy fields are computed from the prefit's hand.
@@ -233,6 +245,7 @@ fn shards_hold_the_fields_and_a_rebuild_resumes() {
             PerturbConfig::protocol(Protocol::B, None).drifting(),
         ],
         input_hand: "clean".into(),
+        prefit_settings: serde_json::json!({"maps": "back to the clean sequence"}),
         ..config.clone()
     };
     let out2 = dir.path().join("ds-prefit");
@@ -249,6 +262,7 @@ fn shards_hold_the_fields_and_a_rebuild_resumes() {
     )
     .unwrap();
     assert_eq!(m2.input_hand, "clean");
+    assert_eq!(m2.prefit, mixed.prefit_settings);
     assert_eq!(m2.noise.as_array().map(Vec::len), Some(2));
     let shard = FieldShard::read(out2.join(&m2.shards[0].file)).unwrap();
     assert!(shard.noisy.iter().all(|v| *v == shard.clean));
@@ -257,4 +271,22 @@ fn shards_hold_the_fields_and_a_rebuild_resumes() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("needs a prefit"), "{e}");
+    // Shards of another prefit are not mixed in: the folder is refused, naming it.
+    let another = BuildConfig {
+        prefit_settings: serde_json::json!({"maps": "elsewhere"}),
+        ..mixed.clone()
+    };
+    let e = build_dataset_with(
+        &files,
+        &objects,
+        &right,
+        &left,
+        &out2,
+        &another,
+        Some(prefit),
+        &|| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("`prefit`") && e.contains("elsewhere"), "{e}");
 }

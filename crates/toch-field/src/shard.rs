@@ -410,6 +410,10 @@ pub struct Manifest {
     /// the builder's prefit (e.g. `temporal-fit`). Older manifests: `input`.
     #[serde(default = "input_hand_default")]
     pub input_hand: String,
+    /// What the builder's prefit did, as it recorded it (`null` without a prefit, and in
+    /// older manifests).
+    #[serde(default)]
+    pub prefit: serde_json::Value,
     /// Seed of point sampling and noise.
     pub seed: u64,
     /// Objects with their splits.

@@ -169,6 +169,17 @@ pub fn calibrated_threshold(pos_weight: f64) -> f32 {
 }
 
 impl RefineOptions {
+    /// Whether the network would see fields of a temporal fit unlike those it was trained
+    /// on: the fields come from the temporal fit, and the checkpoint's training record
+    /// (`training.prefit`, written by `train` from the dataset's manifest) names other
+    /// settings than [`field_source_settings`] of these options, or none (checkpoints
+    /// trained before the prefit was recorded: before hold averaging and the object's
+    /// terms).
+    pub fn prefit_differs_from_training(&self, checkpoint: &Checkpoint) -> bool {
+        self.resolved_field_source(checkpoint) == FieldSource::TemporalFit
+            && checkpoint.meta.training.get("prefit") != Some(&field_source_settings(self))
+    }
+
     /// The hand the fields are computed from with `checkpoint` (see
     /// [`RefineOptions::field_source`]).
     pub fn resolved_field_source(&self, checkpoint: &Checkpoint) -> FieldSource {
@@ -489,13 +500,7 @@ fn pipeline(
         check_object(t)?;
     }
     seq.validate(Some(model))?;
-    let (held, hold) = match &options.hold {
-        Some(cfg) => {
-            let (s, r) = toch_fit::average_holds(seq, model, cfg)?;
-            (Some(s), r)
-        }
-        None => (None, toch_fit::HoldReport::default()),
-    };
+    let (held, hold) = held_input(seq, model, options)?;
     let seq = held.as_ref().unwrap_or(seq);
     let points = ObjectPoints::sample(source, options.num_points, options.seed)?;
     let fc = FieldComputer::new(source, &points, model, options.field)?;
@@ -510,14 +515,10 @@ fn pipeline(
     let input_field = fc.compute(&hands(seq, model)?)?;
     // The object's terms (penetration, contact) need the object the hand is fitted to:
     // the source for the temporal fit, the target (when there is one) for the final fit.
-    let grid_of = |mesh: &Mesh| -> Result<Option<toch_geom::SdfGrid>> {
-        Ok(if options.fit.weights.uses_object() {
-            Some(toch_fit::penetration_grid(mesh)?)
-        } else {
-            None
-        })
-    };
+    let grid_of = |mesh: &Mesh| object_grid(mesh, options);
     let source_grid = grid_of(source)?;
+    // With the temporal fit as the source, this is [`field_source_hand`] (the hold
+    // averaging is done above, as the final fit needs it too).
     let prefit = match options.resolved_field_source(checkpoint) {
         FieldSource::Input => None,
         FieldSource::TemporalFit => Some(temporal_fit_with_object(
@@ -594,6 +595,72 @@ fn pipeline(
             fit_s: t2.elapsed().as_secs_f64(),
             total_s: start.elapsed().as_secs_f64(),
         },
+    })
+}
+
+/// `seq` after refine's hold averaging (`options.hold`; `None` when it is off, so that
+/// the input is not copied), with what it did.
+fn held_input(
+    seq: &Sequence,
+    model: &HandModel,
+    options: &RefineOptions,
+) -> Result<(Option<Sequence>, toch_fit::HoldReport)> {
+    Ok(match &options.hold {
+        Some(cfg) => {
+            let (s, r) = toch_fit::average_holds(seq, model, cfg)?;
+            (Some(s), r)
+        }
+        None => (None, toch_fit::HoldReport::default()),
+    })
+}
+
+/// The signed-distance grid of `object` that refine's fits need for the object's terms
+/// ([`toch_fit::penetration_grid`]), or `None` when `options.fit` weights neither.
+pub fn object_grid(object: &Mesh, options: &RefineOptions) -> Result<Option<toch_geom::SdfGrid>> {
+    Ok(if options.fit.weights.uses_object() {
+        Some(toch_fit::penetration_grid(object)?)
+    } else {
+        None
+    })
+}
+
+/// The hand refine computes its fields from with [`FieldSource::TemporalFit`]: `seq`
+/// after hold averaging (`options.hold`), then its temporal fit with `options.fit`
+/// and, for the object's terms, `object` ([`object_grid`] of the object `seq` holds).
+/// `dataset build --field-source temporal-fit` calls it, so that a cascade checkpoint
+/// is trained on the fields refine gives it.
+pub fn field_source_hand(
+    model: &HandModel,
+    seq: &Sequence,
+    object: Option<&toch_geom::SdfGrid>,
+    options: &RefineOptions,
+) -> Result<Sequence> {
+    seq.validate(Some(model))?;
+    let (held, _) = held_input(seq, model, options)?;
+    temporal_fit_with_object(model, held.as_ref().unwrap_or(seq), &options.fit, object)
+}
+
+/// What [`field_source_hand`] does with `options`, as JSON (the fit's settings in Rust's
+/// exact notation, and hold averaging's): recorded by `dataset build` and carried into a
+/// checkpoint, so that fields from two different prefits are never mixed unnoticed. The
+/// correspondence settings (their weight and scale, the gate, the distance cap) are
+/// recorded as the fitter's defaults whatever `options` say: the temporal fit has no
+/// correspondences, so they do not shape it.
+pub fn field_source_settings(options: &RefineOptions) -> serde_json::Value {
+    let d = FitConfig::default();
+    let fit = FitConfig {
+        weights: toch_fit::FitWeights {
+            corr: d.weights.corr,
+            corr_scale_m: d.weights.corr_scale_m,
+            ..options.fit.weights
+        },
+        gate_m: d.gate_m,
+        max_distance_m: d.max_distance_m,
+        ..options.fit
+    };
+    serde_json::json!({
+        "fit": format!("{fit:?}"),
+        "hold": options.hold,
     })
 }
 

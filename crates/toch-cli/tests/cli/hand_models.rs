@@ -78,6 +78,7 @@ fn refine_with_a_model_the_checkpoint_was_not_trained_on() {
     // The shipped checkpoint: mapped, whatever it then produces.
     let report = refine(&[], "refined.npz");
     assert_eq!(report["template_map_through"], builtin_right.name());
+    assert_eq!(report["checkpoint_prefit_differs"], false, "{report}");
     // A checkpoint that does produce correspondences, on the mapped fields.
     let residual = root()
         .join("fixtures/checkpoints/residual-cascade")
@@ -88,6 +89,10 @@ fn refine_with_a_model_the_checkpoint_was_not_trained_on() {
         "refined_residual.npz",
     );
     assert_eq!(report["template_map_through"], builtin_right.name());
+    // It was trained on temporal-fit fields before hold averaging and the object's terms,
+    // and records no prefit: refine says the fields differ from its training fields.
+    assert_eq!(report["field_source"], "temporal-fit");
+    assert_eq!(report["checkpoint_prefit_differs"], true, "{report}");
     assert!(
         report["correspondences"]["fitted_field"].as_u64().unwrap() > 0,
         "{report}"

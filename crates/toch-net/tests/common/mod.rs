@@ -103,6 +103,7 @@ pub fn dataset(dir: &Path, n: usize, clips: usize, frames: usize) -> Manifest {
         noisy_variants: 2,
         noise: serde_json::Value::Null,
         input_hand: "input".into(),
+        prefit: serde_json::Value::Null,
         seed: 0,
         objects: vec![ManifestObject {
             name: "ball".into(),

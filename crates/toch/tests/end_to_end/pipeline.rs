@@ -4,7 +4,10 @@
 use std::path::Path;
 
 use candle_core::Device;
-use toch::{RefineOptions, TochError, calibrated_threshold, refine, smooth_parameters, transfer};
+use toch::{
+    Denoiser, FieldSource, RefineOptions, TochError, calibrated_threshold, refine,
+    smooth_parameters, transfer,
+};
 use toch_data::grasp::GraspObject;
 use toch_data::motion::{MotionConfig, synthesize_sequence};
 use toch_data::perturb::{PerturbConfig, Protocol, perturb};
@@ -118,4 +121,74 @@ fn smoothing_averages_and_the_threshold_is_calibrated() {
     );
     assert_eq!(smooth_parameters(&gt, 0).hand_pose, gt.hand_pose);
     assert!((calibrated_threshold(6.0) - 6.0 / 7.0).abs() < 1e-7);
+}
+
+#[test]
+fn the_dataset_prefit_is_the_hand_refine_computes_its_fields_from() {
+    // `dataset build --field-source temporal-fit` trains a cascade on the fields of
+    // field_source_hand; refine must give the network the same fields.
+    let can = mesh("005_tomato_soup_can");
+    let device = Device::Cpu;
+    let ck = toch::default_checkpoint(&device).unwrap();
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let (_, noisy) = noisy_sequence(&can, Side::Right);
+    let options = RefineOptions {
+        denoiser: Denoiser::None,
+        field_source: Some(FieldSource::TemporalFit),
+        ..options()
+    };
+    let r = refine(&noisy, &can, &model, &ck, &options, &device).unwrap();
+    // Both parts of the prefit are exercised: hold averaging and the object's terms.
+    assert!(r.hold.frames() > 0, "{:?}", r.hold);
+    let grid = toch::object_grid(&can, &options).unwrap();
+    assert!(grid.is_some());
+    let hand = toch::field_source_hand(&model, &noisy, grid.as_ref(), &options).unwrap();
+    let points = toch_field::ObjectPoints::sample(&can, options.num_points, options.seed).unwrap();
+    let fc = toch_field::FieldComputer::new(&can, &points, &model, options.field).unwrap();
+    let field = fc
+        .compute(&hand.hand_vertices_object_frame(&model).unwrap())
+        .unwrap();
+    assert!(field.correspondence_counts().total > 0);
+    assert_eq!(field.c, r.target_field.c);
+    assert_eq!(field.d, r.target_field.d);
+    assert_eq!(field.y, r.target_field.y);
+    // Without the hold averaging the prefit is another hand.
+    let plain =
+        toch::temporal_fit_with_object(&model, &noisy, &options.fit, grid.as_ref()).unwrap();
+    assert_ne!(plain.hand_pose, hand.hand_pose);
+    // And its settings say what it was.
+    let settings = toch::field_source_settings(&options);
+    assert!(settings["fit"].as_str().unwrap().contains("contact: 3.0"));
+    assert_eq!(settings["hold"]["window_s"], 1.0);
+    let off = RefineOptions {
+        hold: None,
+        ..options.clone()
+    };
+    assert!(toch::field_source_settings(&off)["hold"].is_null());
+    // The correspondence settings do not shape a fit without correspondences; the
+    // object's terms do.
+    let mut capped = options.clone();
+    capped.fit.max_distance_m = Some(0.01);
+    capped.fit.weights.corr = 5.0;
+    assert_eq!(toch::field_source_settings(&capped), settings);
+    let mut no_contact = options.clone();
+    no_contact.fit.weights.contact = 0.0;
+    assert_ne!(toch::field_source_settings(&no_contact), settings);
+    // A cascade checkpoint is compared with what refine would give it.
+    let cascade =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/checkpoints/residual-cascade");
+    let mut ck = toch::load_checkpoint(Some(&cascade), &device).unwrap();
+    let network = RefineOptions {
+        field_source: None,
+        denoiser: Denoiser::Network,
+        ..options.clone()
+    };
+    assert!(ck.meta.training.get("prefit").is_none());
+    assert!(network.prefit_differs_from_training(&ck));
+    ck.meta.training["prefit"] = settings.clone();
+    assert!(!network.prefit_differs_from_training(&ck));
+    assert!(no_contact.prefit_differs_from_training(&ck));
+    // The shipped checkpoint reads the input's fields: nothing to compare.
+    let shipped = toch::default_checkpoint(&device).unwrap();
+    assert!(!network.prefit_differs_from_training(&shipped));
 }
