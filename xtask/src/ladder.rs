@@ -1,8 +1,9 @@
 //! `cargo xtask field-ladder`: what a denoiser has to get right for refine to gain. The
 //! fields of refine's temporal fit, with pieces of the ground-truth field put in, fitted
 //! from the noisy input as refine's final fit is, with the observability weighting off
-//! (refine's default) and on (the fitter's default, 1e5). Validation objects only; the
-//! table is printed (docs/TRAINING.md keeps the figures).
+//! (refine's default) and on (the fitter's default, 1e5), without hold averaging and the
+//! object's terms (as its table was measured). Validation objects only; the table is
+//! printed (docs/TRAINING.md keeps the figures).
 
 use anyhow::Result;
 use toch::RefineOptions;
@@ -125,7 +126,15 @@ impl Mean {
 /// Runs the ladder on the validation objects' sequences `ks` under `protocols`.
 pub fn run(ks: std::ops::Range<usize>, protocols: &str) -> Result<()> {
     let model = HandModel::builtin(Side::Right)?;
-    let options = RefineOptions::default();
+    // The ladder's table (docs/TRAINING.md) was measured before hold averaging and the
+    // object's terms; without both, the command reproduces it (and its fits need no
+    // object grid).
+    let mut options = RefineOptions {
+        hold: None,
+        ..RefineOptions::default()
+    };
+    options.fit.weights.penetration = 0.0;
+    options.fit.weights.contact = 0.0;
     let split = toch_data::dataset::SplitSpec::default();
     let names = split_names(&split, "val")?;
     let keys: Vec<&str> = protocols.split(',').map(str::trim).collect();
