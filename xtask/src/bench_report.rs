@@ -147,6 +147,8 @@ pub struct Overrides {
     pub snap_mm: Option<f64>,
     /// `--threshold` (σ(logit) of a correspondence).
     pub threshold: Option<f64>,
+    /// `--confidence` (weight network correspondences by their confidence).
+    pub confidence: bool,
     /// `--hold` (`average` or `off`).
     pub hold: Option<String>,
     /// `--consensus-radius`.
@@ -198,6 +200,10 @@ impl Overrides {
             }
             o.infer.threshold = t as f32;
             flags += &format!(" --threshold {t}");
+        }
+        if self.confidence {
+            o.infer.confidence = true;
+            flags += " --confidence";
         }
         for w in &self.weights {
             o.fit.weights.assign(w)?;

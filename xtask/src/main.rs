@@ -139,6 +139,10 @@ enum Cmd {
         /// (printed only).
         #[arg(long)]
         threshold: Option<f64>,
+        /// Weight the network's correspondences by their confidence (refine's
+        /// `--confidence`).
+        #[arg(long)]
+        confidence: bool,
         /// Refine's hold averaging, `average` or `off`; default: refine's (`average`).
         #[arg(long, value_parser = ["average", "off"])]
         hold: Option<String>,
@@ -255,6 +259,7 @@ fn main() -> Result<()> {
             field_source,
             snap_mm,
             threshold,
+            confidence,
             hold,
             consensus_radius,
             consensus_share,
@@ -274,6 +279,7 @@ fn main() -> Result<()> {
                 field_source,
                 snap_mm,
                 threshold,
+                confidence,
                 hold,
                 consensus_radius,
                 consensus_share,

@@ -110,6 +110,11 @@ pub struct Args {
     /// 0.5) [default: 6/7 ≈ 0.857, a calibrated 0.5 for the official positive weight 6].
     #[arg(long, value_name = "P")]
     pub threshold: Option<f32>,
+    /// Weight each network correspondence by its confidence (0 at the threshold, 1 at
+    /// certainty; off by default, as in the official code, where every correspondence
+    /// counts fully; see docs/TRAINING.md).
+    #[arg(long)]
+    pub confidence: bool,
     /// How overlapping windows are combined: `blend` (triangular weights) or `owner`
     /// (each frame from the window whose centre is nearest, as the official script).
     #[arg(long, default_value = "blend", value_parser = ["blend", "owner"])]
@@ -190,6 +195,7 @@ fn report_json(
                 "input_field": input_c,
                 "fitted_field": target_c,
                 "fitted_field_frames": target_frames,
+                "fitted_field_mean_confidence": r.target_field.mean_confidence(),
             },
             "fit": {
                 "weights": crate::common::weights_json(&options.fit.weights),
@@ -316,8 +322,12 @@ fn outcome_lines(
     if options.hold.is_some() {
         lines.push(hold_words(&r.hold, frames));
     }
+    let confidence = match r.target_field.mean_confidence() {
+        Some(w) => format!("mean confidence {w:.2}; "),
+        None => String::new(),
+    };
     lines.push(format!(
-        "{source}: {} correspondences in {} of {frames} frames (input field: {input_c})",
+        "{source}: {} correspondences in {} of {frames} frames ({confidence}input field: {input_c})",
         counts.total, counts.frames
     ));
     lines.push(object_terms_words(
@@ -445,6 +455,7 @@ pub fn run(args: &Args) -> Result<()> {
     if let Some(t) = args.threshold {
         options.infer.threshold = t;
     }
+    options.infer.confidence = args.confidence;
     options.infer.stitch = match args.stitch.as_str() {
         "owner" => toch_net::Stitch::Owner,
         _ => toch_net::Stitch::Blend,

@@ -17,7 +17,7 @@ pub struct Args {
     /// Output folder: best.{safetensors,json}, last.*, resume.safetensors, log.json.
     #[arg(long)]
     pub out: PathBuf,
-    /// Model configuration: paper, small or tiny.
+    /// Model configuration: paper, small, residual, residual-confidence or tiny.
     #[arg(long, default_value = "small")]
     pub config: String,
     /// Encoder points and query points per training window (default: the
@@ -50,6 +50,13 @@ pub struct Args {
     /// configurations see the input's c at their queries.
     #[arg(long, default_value_t = TrainConfig::default().change_weight)]
     pub change_weight: f64,
+    /// Weight of the confidence head's loss (residual-confidence: the probability that a
+    /// correspondence's y and d are right, which `refine --confidence` weights it by).
+    #[arg(long, default_value_t = TrainConfig::default().confidence_weight)]
+    pub confidence_weight: f64,
+    /// Train only the confidence head, every other weight frozen at --init's.
+    #[arg(long)]
+    pub train_only_confidence: bool,
     /// Seed of initialisation, sampling and augmentation.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -71,6 +78,7 @@ pub fn run(args: &Args) -> Result<()> {
     crate::common::require_non_negative(&[
         ("--y-weight", args.y_weight),
         ("--d-weight", args.d_weight),
+        ("--confidence-weight", args.confidence_weight),
     ])?;
     if !(args.change_weight.is_finite() && args.change_weight > 0.0) {
         bail!(
@@ -80,10 +88,23 @@ pub fn run(args: &Args) -> Result<()> {
     }
     let Some(mut config) = NetConfig::by_name(&args.config) else {
         bail!(
-            "--config must be paper, small, residual or tiny, not `{}`",
+            "--config must be paper, small, residual, residual-confidence or tiny, not `{}`",
             args.config
         );
     };
+    if args.train_only_confidence && !config.confidence_head {
+        bail!(
+            "--train-only-confidence needs a configuration with the confidence head \
+             (residual-confidence); `{}` has none",
+            config.name
+        );
+    }
+    if args.train_only_confidence && args.init.is_none() {
+        bail!(
+            "--train-only-confidence trains the head on a frozen network: name the network \
+             with --init"
+        );
+    }
     if args.change_weight != 1.0 && !config.query_field {
         bail!(
             "--change-weight needs a configuration whose queries see the input field \
@@ -135,6 +156,8 @@ pub fn run(args: &Args) -> Result<()> {
         y_weight: args.y_weight,
         d_weight: args.d_weight,
         change_weight: args.change_weight,
+        confidence_weight: args.confidence_weight,
+        train_only_confidence: args.train_only_confidence,
         ..TrainConfig::default()
     };
     let meta = CheckpointMeta {

@@ -166,6 +166,7 @@ mod tests {
             },
             model: "test".into(),
             mirrored: false,
+            confidence: None,
         }
     }
 

@@ -80,6 +80,8 @@ pub fn temporal_consensus(field: &TochField, config: &ConsensusConfig) -> Result
     config.validate()?;
     let (t_len, n) = (field.num_frames(), field.num_points());
     let mut out = field.clone();
+    // The consensus replaces the values a confidence would describe.
+    out.confidence = None;
     let mut ds = Vec::with_capacity(2 * config.radius + 1);
     let mut ys: Vec<glam::Vec3> = Vec::with_capacity(2 * config.radius + 1);
     for t in 0..t_len {
@@ -139,6 +141,7 @@ mod tests {
             },
             model: "test".into(),
             mirrored: false,
+            confidence: None,
         }
     }
 

@@ -118,6 +118,10 @@ pub struct TochField {
     pub model: String,
     /// True when a left hand was mirrored into the right-hand frame (x → −x), as TOCH does.
     pub mirrored: bool,
+    /// How far a fit should trust each correspondence, in [0, 1], T × N: a denoiser's own
+    /// estimate (`toch_net::InferOptions::confidence`). `None`, as for every field
+    /// computed from a hand, trusts each one fully. Read only where `c` holds.
+    pub confidence: Option<Vec<Vec<f32>>>,
 }
 
 impl TochField {
@@ -144,6 +148,26 @@ impl TochField {
             })
     }
 
+    /// The mean confidence of the field's correspondences, `None` when it carries no
+    /// confidence or has no correspondence.
+    pub fn mean_confidence(&self) -> Option<f32> {
+        let conf = self.confidence.as_ref()?;
+        let (mut sum, mut n) = (0.0f64, 0usize);
+        for (c, w) in self.c.iter().flatten().zip(conf.iter().flatten()) {
+            if *c {
+                sum += *w as f64;
+                n += 1;
+            }
+        }
+        (n > 0).then(|| (sum / n as f64) as f32)
+    }
+
+    /// The confidence of point `i`'s correspondence in frame `t` (1 without
+    /// [`TochField::confidence`]).
+    pub fn confidence_of(&self, t: usize, i: usize) -> f32 {
+        self.confidence.as_ref().map_or(1.0, |c| c[t][i])
+    }
+
     /// The fitting targets of frame `t`: `o + d·n` where `c` holds (the hand surface point
     /// the correspondence found), else `None`.
     pub fn targets(&self, t: usize) -> Vec<Option<Vec3>> {
@@ -154,7 +178,8 @@ impl TochField {
 
     /// Writes the field as `.npz`: `points` (N,3) f32, `normals` (N,3) f32, `c` (T,N) u8,
     /// `d` (T,N) f32, `y` (T,N,3) f32, `cutoff` () f32, `canonical_scale` () f64,
-    /// `canonical_centre` (3,) f64, `model` (text), `mirrored` () u8.
+    /// `canonical_centre` (3,) f64, `model` (text), `mirrored` () u8, and `confidence`
+    /// (T,N) f32 when the field has one.
     pub fn to_npz(&self) -> Result<Npz> {
         let (t, n) = (self.num_frames(), self.num_points());
         let fmt = |e: toch_formats::FormatError| FieldError::Mismatch(e.to_string());
@@ -191,6 +216,10 @@ impl TochField {
             "mirrored",
             Array::from_u8(&[], &[self.mirrored as u8]).map_err(fmt)?,
         );
+        if let Some(conf) = &self.confidence {
+            let v: Vec<f32> = conf.iter().flatten().copied().collect();
+            z.insert("confidence", Array::from_f32(&[t, n], &v).map_err(fmt)?);
+        }
         Ok(z)
     }
 
@@ -211,6 +240,7 @@ impl TochField {
         "canonical_centre",
         "model",
         "mirrored",
+        "confidence",
     ];
 
     /// Reads a field file (its [`TochField::MEMBERS`] only).
@@ -272,6 +302,16 @@ impl TochField {
         if centre.len() != 3 {
             return Err(invalid("`canonical_centre` must hold 3 values".into()));
         }
+        let confidence = match z.get("confidence") {
+            None => None,
+            Some(_) => {
+                let v = f32s("confidence", &[t, n])?;
+                if v.iter().any(|w| !(0.0..=1.0).contains(w)) {
+                    return Err(invalid("`confidence` holds values outside [0, 1]".into()));
+                }
+                Some(v.chunks(n.max(1)).take(t).map(<[f32]>::to_vec).collect())
+            }
+        };
         Ok(TochField {
             points,
             normals,
@@ -297,6 +337,7 @@ impl TochField {
             },
             model: get("model")?.to_text().unwrap_or_default(),
             mirrored: scalar("mirrored")? != 0.0,
+            confidence,
         })
     }
 }
@@ -432,6 +473,7 @@ impl FieldComputer {
             space: self.template.space,
             model: self.model_name.clone(),
             mirrored: self.side == Side::Left,
+            confidence: None,
         })
     }
 

@@ -106,8 +106,8 @@ pub struct FitReport {
     pub contact_frames: usize,
 }
 
-/// The fitting targets of a field: per frame, Proj_Y of every stored `y` (computed once)
-/// and its target `o + d·n`.
+/// The fitting targets of a field: per frame, Proj_Y of every stored `y` (computed once),
+/// its target `o + d·n` and its weight (the field's confidence, 1 when it has none).
 pub fn correspondences(
     field: &TochField,
     template: &CanonicalTemplate,
@@ -137,6 +137,7 @@ pub fn correspondences_within(
                         triangle,
                         barycentric,
                         target,
+                        weight: field.confidence_of(t, i),
                     })
                 })
                 .collect()

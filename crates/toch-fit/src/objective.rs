@@ -264,6 +264,11 @@ pub struct Correspondence {
     pub barycentric: [f32; 3],
     /// Where the point should be (object frame, metres).
     pub target: Vec3,
+    /// How much it counts, in [0, 1]: its squared residual is multiplied by this
+    /// (1 for a fully trusted correspondence; see [`toch_field::TochField::confidence`]).
+    /// The term stays a mean over the correspondences' number, so a set of uncertain
+    /// correspondences pulls less in all than as many certain ones.
+    pub weight: f32,
 }
 
 /// How the articulated pose is parametrised.
@@ -782,12 +787,15 @@ impl<'a> Objective<'a> {
                     .step_by(stride)
                     .count();
                 let mut a = faer::Mat::<f64>::zeros(n_rows, fl + s);
-                for (i, pairs) in self.stencils[t]
+                for (i, (pairs, corr)) in self.stencils[t]
                     .iter()
+                    .zip(corrs.iter())
                     .take(sampled)
                     .step_by(stride)
                     .enumerate()
                 {
+                    // The rows of a weighted residual are scaled by √weight.
+                    let root_w = (corr.weight as f64).sqrt();
                     cols.iter_mut().for_each(|col| *col = DVec3::ZERO);
                     cols[3..6].copy_from_slice(&[DVec3::X, DVec3::Y, DVec3::Z]);
                     for &(v, b) in pairs {
@@ -804,9 +812,9 @@ impl<'a> Objective<'a> {
                         }
                     }
                     for (k, col) in cols.iter().enumerate() {
-                        a[(3 * i, k)] = col.x;
-                        a[(3 * i + 1, k)] = col.y;
-                        a[(3 * i + 2, k)] = col.z;
+                        a[(3 * i, k)] = col.x * root_w;
+                        a[(3 * i + 1, k)] = col.y * root_w;
+                        a[(3 * i + 2, k)] = col.z * root_w;
                     }
                 }
                 if n_rows > 0 {
@@ -1014,8 +1022,9 @@ impl<'a> Objective<'a> {
                         } else {
                             (q, 1.0)
                         };
-                        robust += rho;
-                        let g = r * (2.0 * sc.corr * drho);
+                        let w = c.weight as f64;
+                        robust += w * rho;
+                        let g = r * (2.0 * sc.corr * w * drho);
                         for &(v, b) in pairs {
                             vres[v as usize] += g * b;
                         }

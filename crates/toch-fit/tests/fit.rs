@@ -169,6 +169,96 @@ fn observability_weighting_is_exact_and_only_acts_where_the_field_sees() {
     assert_eq!(a.gradient, b.gradient);
 }
 
+/// Per-correspondence weights: the gradient stays exact with mixed weights; a weight
+/// scales its residual's share exactly (all at 0.5 is the correspondence weight halved);
+/// and a correspondence at weight 0 is one left out (the term being a mean over the
+/// number of correspondences, its weight rescaled by the share kept).
+#[test]
+fn correspondence_weights_scale_their_residuals() {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let (apple, seq) = ground_truth(&model, 3);
+    let field = field_of(&apple, &seq, &model, 600);
+    let template = CanonicalTemplate::new(&model).unwrap();
+    let corrs = correspondences(&field, &template);
+    let total: usize = corrs.iter().map(Vec::len).sum();
+    assert!(total >= 20, "{total} correspondences");
+    let faces = &template.faces;
+    let weights = |corr: f64| FitWeights {
+        corr,
+        ..FitWeights::default()
+    };
+    let objective = |corrs: &[Vec<toch_fit::Correspondence>], corr: f64| {
+        let obj = Objective::new(&model, faces, corrs, weights(corr), PoseParam::AxisAngle);
+        let n = obj.len();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let x: Vec<f64> = (0..n).map(|_| rng.random_range(-0.15..0.15)).collect();
+        obj.evaluate(&x)
+    };
+    let reweighted = |w: &dyn Fn(usize, usize) -> f32| -> Vec<Vec<toch_fit::Correspondence>> {
+        corrs
+            .iter()
+            .enumerate()
+            .map(|(t, f)| {
+                f.iter()
+                    .enumerate()
+                    .map(|(i, c)| toch_fit::Correspondence {
+                        weight: w(t, i),
+                        ..*c
+                    })
+                    .collect()
+            })
+            .collect()
+    };
+    let close = |a: &toch_fit::Evaluation, b: &toch_fit::Evaluation, what: &str| {
+        assert!(
+            (a.cost - b.cost).abs() <= 1e-9 * a.cost.abs(),
+            "{what}: cost {} vs {}",
+            a.cost,
+            b.cost
+        );
+        for (k, (p, q)) in a.gradient.iter().zip(&b.gradient).enumerate() {
+            assert!(
+                (p - q).abs() <= 1e-9 * p.abs().max(q.abs()).max(1e-6),
+                "{what}: gradient {k}: {p} vs {q}"
+            );
+        }
+    };
+    // Every weight 1 is the unweighted objective the fits always had (the field has no
+    // confidence).
+    assert!(corrs.iter().flatten().all(|c| c.weight == 1.0));
+    // Halved.
+    close(
+        &objective(&reweighted(&|_, _| 0.5), 20.0),
+        &objective(&corrs, 10.0),
+        "all at 0.5",
+    );
+    // Every other correspondence at weight 0, against those left out.
+    let zeroed = reweighted(&|_, i| if i % 2 == 0 { 1.0 } else { 0.0 });
+    let kept: Vec<Vec<toch_fit::Correspondence>> = corrs
+        .iter()
+        .map(|f| f.iter().step_by(2).copied().collect())
+        .collect();
+    let n_kept: usize = kept.iter().map(Vec::len).sum();
+    close(
+        &objective(&zeroed, 20.0),
+        &objective(&kept, 20.0 * n_kept as f64 / total as f64),
+        "weight 0",
+    );
+    // Mixed weights: the gradient is the cost's.
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let mixed_w: Vec<Vec<f32>> = corrs
+        .iter()
+        .map(|f| f.iter().map(|_| rng.random_range(0.0..1.0)).collect())
+        .collect();
+    let mixed = reweighted(&|t, i| mixed_w[t][i]);
+    let obj = Objective::new(&model, faces, &mixed, weights(20.0), PoseParam::AxisAngle);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let x: Vec<f64> = (0..obj.len())
+        .map(|_| rng.random_range(-0.15..0.15))
+        .collect();
+    assert_gradient_matches(&obj, &x, 7, "mixed weights");
+}
+
 /// Weights are refused by name: unknown names, NaN, infinities and negatives.
 #[test]
 fn weights_are_checked_by_name() {
@@ -534,6 +624,7 @@ fn degenerate_correspondences_give_finite_fits() {
         triangle: 100,
         barycentric: [1.0 / 3.0; 3],
         target: glam::Vec3::new(0.01, 0.02, 0.03),
+        weight: 1.0,
     };
     for (label, corrs) in [
         ("no correspondences", vec![Vec::new(); 5]),

@@ -193,15 +193,20 @@ impl Checkpoint {
     /// at the query point) start at zero, and so do its correction heads, so the
     /// warm-started model outputs the plain model's field with the input's own y and d
     /// wherever the input has a correspondence.
+    ///
+    /// Likewise a model with the confidence head ([`NetConfig::confidence_head`]) starts
+    /// from one without: every other layer is copied, and the head starts at zero (a
+    /// confidence of 0.5 everywhere).
     pub fn copy_weights_from(&mut self, src: &Checkpoint) -> Result<()> {
         let (a, b) = (&self.meta.config, &src.meta.config);
-        let to_residual = a.query_field
-            && !b.query_field
-            && NetConfig {
-                query_field: true,
-                ..b.architecture()
-            } == a.architecture();
-        if a.architecture() != b.architecture() && !to_residual {
+        let to_residual = a.query_field && !b.query_field;
+        let to_confident = a.confidence_head && !b.confidence_head;
+        let reachable = NetConfig {
+            query_field: b.query_field || to_residual,
+            confidence_head: b.confidence_head || to_confident,
+            ..b.architecture()
+        } == a.architecture();
+        if !reachable {
             return Err(NetError::Invalid(format!(
                 "the checkpoint is the `{}` configuration, this model is `{}`: their layers differ",
                 b.name, a.name
@@ -222,7 +227,8 @@ impl Checkpoint {
         // model's weights fill its first columns. Its correction heads are its own.
         let widened = |k: &str| to_residual && k == "dec0.w0.weight";
         let own = |k: &str| {
-            to_residual && (k.starts_with("dec_corr_res.") || k.starts_with("dec_dist_res."))
+            (to_residual && (k.starts_with("dec_corr_res.") || k.starts_with("dec_dist_res.")))
+                || (to_confident && k.starts_with("dec_conf."))
         };
         if to.iter().filter(|(k, _)| !own(k)).count() != from.len() {
             return Err(NetError::Invalid(format!(

@@ -34,6 +34,13 @@ pub struct NetConfig {
     /// checkpoints: false.
     #[serde(default)]
     pub query_field: bool,
+    /// One more head after the y and d heads: the logit of the probability that a query
+    /// point is a contact whose predicted y and d are right (within
+    /// [`crate::train::TrainConfig::confidence_tolerance_y`] and `…_d_m`): the
+    /// confidence refine's fit weights each correspondence by
+    /// ([`crate::InferOptions::confidence`]). Older checkpoints: false.
+    #[serde(default)]
+    pub confidence_head: bool,
 }
 
 impl NetConfig {
@@ -65,6 +72,7 @@ impl NetConfig {
             query_points: 2000,
             window: 30,
             query_field: false,
+            confidence_head: false,
         }
     }
 
@@ -93,6 +101,17 @@ impl NetConfig {
             name: "residual".into(),
             query_field: true,
             ..NetConfig::small()
+        }
+    }
+
+    /// `residual` with the confidence head ([`NetConfig::confidence_head`]): warm-started
+    /// from a `residual` checkpoint, the head can be trained alone
+    /// ([`crate::train::TrainConfig::train_only_confidence`]).
+    pub fn residual_confidence() -> NetConfig {
+        NetConfig {
+            name: "residual-confidence".into(),
+            confidence_head: true,
+            ..NetConfig::residual()
         }
     }
 
@@ -125,6 +144,7 @@ impl NetConfig {
             "small" => Some(NetConfig::small()),
             "tiny" => Some(NetConfig::tiny()),
             "residual" => Some(NetConfig::residual()),
+            "residual-confidence" => Some(NetConfig::residual_confidence()),
             _ => None,
         }
     }

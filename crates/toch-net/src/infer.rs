@@ -35,6 +35,10 @@ pub struct InferOptions {
     pub threshold: f32,
     /// Windows per forward pass.
     pub batch: usize,
+    /// Whether the denoised field carries each correspondence's confidence
+    /// ([`TochField::confidence`], from [`contact_confidence`]), so that a fit weights a
+    /// correspondence barely over the threshold less than a certain one.
+    pub confidence: bool,
 }
 
 impl Default for InferOptions {
@@ -44,8 +48,21 @@ impl Default for InferOptions {
             stitch: Stitch::Blend,
             threshold: 0.5,
             batch: 4,
+            confidence: false,
         }
     }
+}
+
+/// The confidence of a correspondence whose mean contact probability σ(logit) is `p`,
+/// when c = 1 above `threshold`: the probability recalibrated so that the threshold reads
+/// as 0.5 (σ(logit − log w) with w = threshold / (1 − threshold), as a positive-class
+/// weight w shifts the logit by log w), mapped linearly from [0.5, 1] onto [0, 1]. So the
+/// weight grows continuously from 0 at the threshold, and a correspondence that only just
+/// passed it barely pulls.
+pub fn contact_confidence(p: f32, threshold: f32) -> f32 {
+    let w = threshold / (1.0 - threshold);
+    let calibrated = p / (p + w * (1.0 - p));
+    (2.0 * calibrated - 1.0).clamp(0.0, 1.0)
 }
 
 /// The window starts used for `frames` frames.
@@ -126,7 +143,7 @@ pub fn transfer(
     // first frame a later window can reach); a frame is final, and leaves the
     // accumulators, once no remaining window covers it. The buffers stay a window long
     // whatever the sequence's length.
-    let mut acc = Stitcher::new(nt);
+    let mut acc = Stitcher::new(nt, cfg.confidence_head);
     let mut out = TochField {
         points: target.points.clone(),
         normals: target.normals.clone(),
@@ -137,6 +154,7 @@ pub fn transfer(
         space: source.space,
         model: source.model.clone(),
         mirrored: source.mirrored,
+        confidence: opts.confidence.then(|| Vec::with_capacity(frames)),
     };
     let query: Vec<f32> = dst
         .points
@@ -192,6 +210,10 @@ pub fn transfer(
             .to_vec1()?;
         let y: Vec<f32> = pred.y.flatten_all()?.to_vec1()?;
         let d: Vec<f32> = pred.d_dm.flatten_all()?.to_vec1()?;
+        let head: Option<Vec<f32>> = match &pred.conf_logit {
+            Some(q) => Some(candle_nn::ops::sigmoid(q)?.flatten_all()?.to_vec1()?),
+            None => None,
+        };
         for (bi, &s) in chunk.iter().enumerate() {
             for ft in 0..t {
                 let f = s + ft;
@@ -216,6 +238,9 @@ pub fn transfer(
                     &y[3 * base..3 * (base + nt)],
                     &d[base..base + nt],
                 );
+                if let Some(h) = &head {
+                    acc.add_confidence(f, w, &h[base..base + nt]);
+                }
             }
         }
         // Frames before the earliest window still to come are final.
@@ -243,10 +268,14 @@ struct Stitcher {
     p: Vec<f32>,
     y: Vec<Vec3>,
     d: Vec<f32>,
+    /// Σ w·(the confidence head's probability) with `head`, else empty.
+    q: Vec<f32>,
+    head: bool,
 }
 
 impl Stitcher {
-    fn new(points: usize) -> Stitcher {
+    /// For `points` query points, with the confidence head's sums when `head`.
+    fn new(points: usize, head: bool) -> Stitcher {
         Stitcher {
             points,
             lo: 0,
@@ -255,6 +284,8 @@ impl Stitcher {
             p: Vec::new(),
             y: Vec::new(),
             d: Vec::new(),
+            q: Vec::new(),
+            head,
         }
     }
 
@@ -268,8 +299,21 @@ impl Stitcher {
             self.p.extend(std::iter::repeat_n(0.0, more * n));
             self.y.extend(std::iter::repeat_n(Vec3::ZERO, more * n));
             self.d.extend(std::iter::repeat_n(0.0, more * n));
+            if self.head {
+                self.q.extend(std::iter::repeat_n(0.0, more * n));
+            }
         }
         k
+    }
+
+    /// Adds one window's confidence-head probabilities for frame `f` with weight `w`
+    /// (after [`Stitcher::add`] of the same window and frame).
+    fn add_confidence(&mut self, f: usize, w: f32, q: &[f32]) {
+        let k = self.slot(f);
+        let n = self.points;
+        for i in 0..n {
+            self.q[k * n + i] += w * q[i];
+        }
     }
 
     /// `Owner`: whether the window at `centre_dist` from its centre takes frame `f` (it
@@ -285,6 +329,9 @@ impl Stitcher {
         self.p[k * n..(k + 1) * n].fill(0.0);
         self.y[k * n..(k + 1) * n].fill(Vec3::ZERO);
         self.d[k * n..(k + 1) * n].fill(0.0);
+        if self.head {
+            self.q[k * n..(k + 1) * n].fill(0.0);
+        }
         true
     }
 
@@ -302,26 +349,38 @@ impl Stitcher {
     }
 
     /// Closes the frames before `end`: each becomes a frame of `out` (c where the mean
-    /// probability exceeds `threshold`; y and d their weighted means there).
+    /// probability exceeds `threshold`; y and d their weighted means there; and, when
+    /// `out` carries confidences, there the confidence head's mean probability, or
+    /// [`contact_confidence`] for a model without the head, 0 elsewhere).
     fn finish_before(&mut self, end: usize, threshold: f32, out: &mut TochField) {
         let n = self.points;
         let count = end.saturating_sub(self.lo);
         for k in 0..count {
             let w = self.weight.get(k).copied().unwrap_or(0.0).max(1e-12);
             let (mut c, mut d, mut y) = (vec![false; n], vec![0.0; n], vec![Vec3::ZERO; n]);
+            let mut conf = vec![0.0; n];
             if k < self.weight.len() {
                 for i in 0..n {
                     let j = k * n + i;
-                    if self.p[j] / w > threshold {
+                    let p = self.p[j] / w;
+                    if p > threshold {
                         c[i] = true;
                         d[i] = (self.d[j] / w).min(out.cutoff_m);
                         y[i] = self.y[j] / w;
+                        conf[i] = if self.head {
+                            (self.q[j] / w).clamp(0.0, 1.0)
+                        } else {
+                            contact_confidence(p, threshold)
+                        };
                     }
                 }
             }
             out.c.push(c);
             out.d.push(d);
             out.y.push(y);
+            if let Some(all) = out.confidence.as_mut() {
+                all.push(conf);
+            }
         }
         let drop = count.min(self.weight.len());
         self.weight.drain(..drop);
@@ -329,6 +388,9 @@ impl Stitcher {
         self.p.drain(..drop * n);
         self.y.drain(..drop * n);
         self.d.drain(..drop * n);
+        if self.head {
+            self.q.drain(..drop * n);
+        }
         self.lo = self.lo.max(end);
     }
 }
@@ -396,8 +458,9 @@ mod tests {
                         },
                         model: String::new(),
                         mirrored: false,
+                        confidence: None,
                     };
-                    let mut acc = Stitcher::new(n);
+                    let mut acc = Stitcher::new(n, false);
                     for (ci, chunk) in starts.chunks(batch).enumerate() {
                         for &s in chunk {
                             for ft in 0..t {

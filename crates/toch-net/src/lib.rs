@@ -29,5 +29,7 @@ pub mod train;
 pub use checkpoint::{CHECKPOINT_FORMAT, Checkpoint, CheckpointMeta};
 pub use config::NetConfig;
 pub use error::{NetError, Result};
-pub use infer::{InferOptions, Stitch, check_compatible, check_space, denoise, transfer};
+pub use infer::{
+    InferOptions, Stitch, check_compatible, check_space, contact_confidence, denoise, transfer,
+};
 pub use model::{INFER_POINTS_PER_PASS, Prediction, TemporalPointAE};

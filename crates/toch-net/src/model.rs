@@ -16,6 +16,9 @@ pub struct Prediction {
     pub y: Tensor,
     /// Signed distances in decimetres (the official head's unit), `(B, T, N)`.
     pub d_dm: Tensor,
+    /// With [`NetConfig::confidence_head`]: logits of the probability that the point is a
+    /// contact with a right y and d, `(B, T, N)`.
+    pub conf_logit: Option<Tensor>,
 }
 
 /// The auto-encoder. Encoder: four per-frame PointNet blocks (the last global), a
@@ -37,6 +40,8 @@ pub struct TemporalPointAE {
     dec_dist: PointLinear,
     /// With [`NetConfig::query_field`]: the corrections of the input's y and d.
     dec_res: Option<(PointLinear, PointLinear)>,
+    /// With [`NetConfig::confidence_head`]: the confidence head.
+    dec_conf: Option<PointLinear>,
 }
 
 impl TemporalPointAE {
@@ -74,6 +79,15 @@ impl TemporalPointAE {
                     PointLinear::new(2 * config.head_width, 3, vb.pp("dec_corr_res"))?,
                     PointLinear::new(2 * config.head_width, 1, vb.pp("dec_dist_res"))?,
                 ))
+            } else {
+                None
+            },
+            dec_conf: if config.confidence_head {
+                Some(PointLinear::new(
+                    2 * config.head_width,
+                    1,
+                    vb.pp("dec_conf"),
+                )?)
             } else {
                 None
             },
@@ -129,20 +143,23 @@ impl TemporalPointAE {
         let r = r.reshape((b * t, hd))?;
         let q = query.reshape((b * t, n, self.config.query_dim()))?;
         let out = in_passes(b * t, frames_per_pass, |start, len| {
-            let (c, y, d) =
-                self.decode_frames(&r.narrow(0, start, len)?, &q.narrow(0, start, len)?)?;
-            Ok(vec![c, y, d])
+            self.decode_frames(&r.narrow(0, start, len)?, &q.narrow(0, start, len)?)
         })?;
         Ok(Prediction {
             c_logit: out[0].reshape((b, t, n))?,
             y: out[1].reshape((b, t, n, 3))?,
             d_dm: out[2].reshape((b, t, n))?,
+            conf_logit: match out.get(3) {
+                Some(q) => Some(q.reshape((b, t, n))?),
+                None => None,
+            },
         })
     }
 
     /// The per-point part of the decoder on F frames: the GRU state `(F, 2Hd)` and the
-    /// queries `(F, N, Q)` → the contact logit `(F, N, 1)`, y `(F, N, 3)` and d `(F, N, 1)`.
-    fn decode_frames(&self, r: &Tensor, q: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+    /// queries `(F, N, Q)` → the contact logit `(F, N, 1)`, y `(F, N, 3)`, d `(F, N, 1)`
+    /// and, with the confidence head, its logit `(F, N, 1)`.
+    fn decode_frames(&self, r: &Tensor, q: &Tensor) -> Result<Vec<Tensor>> {
         // [GRU state broadcast to every point | query position and normal (| field)]
         let mut h = self.dec[0].forward_parts(Some(r), &[q])?;
         for block in &self.dec[1..] {
@@ -164,7 +181,12 @@ impl TemporalPointAE {
             y = (y.broadcast_mul(&keep)? + y_in.broadcast_mul(&c_in)?)?;
             d_dm = (d_dm.broadcast_mul(&keep)? + d_in.broadcast_mul(&c_in)?)?;
         }
-        Ok((c_logit, y, d_dm))
+        let mut out = vec![c_logit, y, d_dm];
+        if let Some(head) = &self.dec_conf {
+            // From the features the y and d heads read: what they know of their own error.
+            out.push(head.forward(&h)?);
+        }
+        Ok(out)
     }
 
     /// Encode the noisy fields, decode on the query points.

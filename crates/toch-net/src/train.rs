@@ -42,6 +42,24 @@ pub struct TrainConfig {
     /// query field ignore it (their queries carry no input c). Older runs: 1.
     #[serde(default = "one")]
     pub change_weight: f64,
+    /// Weight of the confidence head's loss ([`crate::NetConfig::confidence_head`]): a BCE,
+    /// over the points that are or would be correspondences (the truth's contacts and
+    /// the points the contact head puts above 0.5), against the soft target
+    /// `c·exp(−‖Δy‖²/τ_y² − Δd²/τ_d²)` of the prediction's own (detached) errors.
+    /// Configurations without the head ignore it. Older runs: 1.
+    #[serde(default = "one")]
+    pub confidence_weight: f64,
+    /// τ_y of the confidence target, canonical units (0.05 ≈ 10 mm at TOCH's scale of
+    /// 5.18 per metre).
+    #[serde(default = "confidence_tolerance_y")]
+    pub confidence_tolerance_y: f64,
+    /// τ_d of the confidence target, metres.
+    #[serde(default = "confidence_tolerance_d_m")]
+    pub confidence_tolerance_d_m: f64,
+    /// Train the confidence head alone, every other weight frozen at its warm start: the
+    /// denoised field stays the warm start's, and only its weighting is learned.
+    #[serde(default)]
+    pub train_only_confidence: bool,
     /// Seed of sampling and augmentation.
     pub seed: u64,
     /// Cap on training windows per epoch (0: all).
@@ -63,6 +81,10 @@ impl Default for TrainConfig {
             y_weight: 20.0,
             d_weight: 5.0,
             change_weight: 1.0,
+            confidence_weight: 1.0,
+            confidence_tolerance_y: confidence_tolerance_y(),
+            confidence_tolerance_d_m: confidence_tolerance_d_m(),
+            train_only_confidence: false,
             seed: 0,
             max_windows_per_epoch: 0,
             augment: true,
@@ -72,6 +94,14 @@ impl Default for TrainConfig {
 
 fn one() -> f64 {
     1.0
+}
+
+fn confidence_tolerance_y() -> f64 {
+    0.05
+}
+
+fn confidence_tolerance_d_m() -> f64 {
+    0.005
 }
 
 impl TrainConfig {
@@ -95,6 +125,31 @@ pub struct LossParts {
     pub y: f64,
     /// Weighted MSE on d (decimetres) over ground-truth contact points.
     pub d: f64,
+    /// The confidence head's BCE (0 without the head). Older logs: 0.
+    #[serde(default)]
+    pub conf: f64,
+}
+
+impl LossParts {
+    /// The parts times `w` added to these (for running sums).
+    fn add_scaled(&mut self, p: &LossParts, w: f64) {
+        self.total += p.total * w;
+        self.c += p.c * w;
+        self.y += p.y * w;
+        self.d += p.d * w;
+        self.conf += p.conf * w;
+    }
+
+    /// The parts divided by `n`.
+    fn divided(&self, n: f64) -> LossParts {
+        LossParts {
+            total: self.total / n,
+            c: self.c / n,
+            y: self.y / n,
+            d: self.d / n,
+            conf: self.conf / n,
+        }
+    }
 }
 
 /// Batch targets as tensors.
@@ -173,14 +228,45 @@ pub fn loss(
     let ld = ((pred.d_dm.broadcast_sub(&(&t.d * 10.0)?)?.sqr()? * &t.w)? * &contacts)?
         .sum_all()?
         .affine(1.0 / m, 0.0)?;
-    let total = ((&bce + (&ly * config.y_weight)?)? + (&ld * config.d_weight)?)?;
+    let mut total = ((&bce + (&ly * config.y_weight)?)? + (&ld * config.d_weight)?)?;
+    let mut conf = 0.0;
+    if let Some(q) = &pred.conf_logit {
+        let lq = confidence_loss(pred, q, t, config)?;
+        conf = lq.to_scalar::<f32>()? as f64;
+        total = (total + (lq * config.confidence_weight)?)?;
+    }
     let parts = LossParts {
         total: total.to_scalar::<f32>()? as f64,
         c: bce.to_scalar::<f32>()? as f64,
         y: ly.to_scalar::<f32>()? as f64,
         d: ld.to_scalar::<f32>()? as f64,
+        conf,
     };
     Ok((total, parts))
+}
+
+/// The confidence head's loss (see [`TrainConfig::confidence_weight`]): its target is
+/// how right the prediction's own y and d are, so no gradient flows into them from it.
+fn confidence_loss(
+    pred: &Prediction,
+    q: &Tensor,
+    t: &BatchTensors,
+    config: &TrainConfig,
+) -> Result<Tensor> {
+    let c = &t.c;
+    let ty = config.confidence_tolerance_y;
+    let td_dm = config.confidence_tolerance_d_m * 10.0;
+    let ey = pred.y.detach().broadcast_sub(&t.y)?.sqr()?.sum(D::Minus1)?;
+    let ed = (pred.d_dm.detach() - (&t.d * 10.0)?)?.sqr()?;
+    let target =
+        ((ey.affine(-1.0 / (ty * ty), 0.0)? + ed.affine(-1.0 / (td_dm * td_dm), 0.0)?)?.exp()?
+            * c)?;
+    // The points that are, or would be, correspondences.
+    let candidate = pred.c_logit.detach().gt(0.0)?.to_dtype(c.dtype())?;
+    let mask = c.maximum(&candidate)?;
+    let bce = ((&target * softplus(&q.neg()?)?)? + (target.affine(-1.0, 1.0)? * softplus(q)?)?)?;
+    let m = (mask.sum_all()?.to_scalar::<f32>()? as f64).max(1.0);
+    Ok((bce * mask)?.sum_all()?.affine(1.0 / m, 0.0)?)
 }
 
 /// Adam with L2 weight decay added to the gradient (PyTorch `Adam(weight_decay=…)`).
@@ -344,19 +430,10 @@ pub fn evaluate(
         let pred = ck.model.forward(&t.input, &t.query)?;
         let (_, p) = loss(&pred, &t, config)?;
         let w = chunk.len() as f64;
-        sum.total += p.total * w;
-        sum.c += p.c * w;
-        sum.y += p.y * w;
-        sum.d += p.d * w;
+        sum.add_scaled(&p, w);
         count += w;
     }
-    let n = count.max(1.0);
-    Ok(LossParts {
-        total: sum.total / n,
-        c: sum.c / n,
-        y: sum.y / n,
-        d: sum.d / n,
-    })
+    Ok(sum.divided(count.max(1.0)))
 }
 
 /// Name of the file that holds everything a resumed run needs (weights, Adam moments and
@@ -497,7 +574,17 @@ pub fn train(
         path: out.display().to_string(),
         source: e,
     })?;
-    let named = ck.named_vars()?;
+    let mut named = ck.named_vars()?;
+    if config.train_only_confidence {
+        if !ck.meta.config.confidence_head {
+            return Err(NetError::Invalid(format!(
+                "training the confidence head alone needs a configuration with one \
+                 (residual-confidence); `{}` has none",
+                ck.meta.config.name
+            )));
+        }
+        named.retain(|(k, _)| k.starts_with("dec_conf."));
+    }
     let mut opt = Adam::new(named, config.weight_decay)?;
     let mut log = RunLog {
         config: config.clone(),
@@ -554,10 +641,7 @@ pub fn train(
             }
             lr = config.lr_at((epoch - 1) as f64 + bi as f64 / batches as f64);
             opt.backward_step(&total, lr)?;
-            sum.total += parts.total;
-            sum.c += parts.c;
-            sum.y += parts.y;
-            sum.d += parts.d;
+            sum.add_scaled(&parts, 1.0);
             let k = (bi + 1) as f64;
             progress(Progress {
                 epoch,
@@ -568,13 +652,7 @@ pub fn train(
                     / started.elapsed().as_secs_f64().max(1e-9),
             });
         }
-        let nb = batches.max(1) as f64;
-        let train_parts = LossParts {
-            total: sum.total / nb,
-            c: sum.c / nb,
-            y: sum.y / nb,
-            d: sum.d / nb,
-        };
+        let train_parts = sum.divided(batches.max(1) as f64);
         let val_parts = match val {
             Some(v) => Some(evaluate(ck, v, config, device)?),
             None => None,
@@ -636,6 +714,7 @@ mod tests {
             c_logit: Tensor::zeros((1, 1, 2), candle_core::DType::F32, &dev).unwrap(),
             y: Tensor::new(&[[[[0.3f32, 0.0, 0.0], [0.6, 0.0, 0.0]]]], &dev).unwrap(),
             d_dm: Tensor::new(&[[[1.0f32, 2.0]]], &dev).unwrap(),
+            conf_logit: None,
         };
         let base = TrainConfig {
             y_weight: 1.0,
@@ -667,6 +746,58 @@ mod tests {
         assert!(
             (parts.d - (1.0 + 4.0 * 4.0) / 5.0).abs() < 1e-6,
             "{parts:?}"
+        );
+    }
+
+    /// The confidence loss by hand. Points: A a true contact predicted exactly (target
+    /// 1); B not a contact and not a candidate (logit < 0: left out); C not a contact but
+    /// a candidate (target 0); D a true contact whose y is τ_y off (target e⁻¹).
+    #[test]
+    fn the_confidence_target_is_how_right_the_prediction_is() {
+        let dev = Device::Cpu;
+        let t = BatchTensors {
+            input: Tensor::zeros((1, 1, 1, 11), candle_core::DType::F32, &dev).unwrap(),
+            query: Tensor::zeros((1, 1, 4, 11), candle_core::DType::F32, &dev).unwrap(),
+            c: Tensor::new(&[[[1.0f32, 0.0, 0.0, 1.0]]], &dev).unwrap(),
+            y: Tensor::zeros((1, 1, 4, 3), candle_core::DType::F32, &dev).unwrap(),
+            d: Tensor::zeros((1, 1, 4), candle_core::DType::F32, &dev).unwrap(),
+            w: Tensor::ones((1, 1, 4), candle_core::DType::F32, &dev).unwrap(),
+        };
+        let config = TrainConfig::default();
+        let ty = config.confidence_tolerance_y as f32;
+        let pred = Prediction {
+            c_logit: Tensor::new(&[[[1.0f32, -1.0, 1.0, 1.0]]], &dev).unwrap(),
+            y: Tensor::new(
+                &[[[
+                    [0.0f32, 0.0, 0.0],
+                    [0.3, 0.0, 0.0],
+                    [0.0, 0.0, 0.0],
+                    [0.0, ty, 0.0],
+                ]]],
+                &dev,
+            )
+            .unwrap(),
+            d_dm: Tensor::zeros((1, 1, 4), candle_core::DType::F32, &dev).unwrap(),
+            conf_logit: Some(Tensor::new(&[[[2.0f32, 5.0, -1.0, 1.0]]], &dev).unwrap()),
+        };
+        let sp = |x: f64| (1.0 + x.exp()).ln();
+        let e = (-1.0f64).exp();
+        let want = (sp(-2.0) + sp(-1.0) + (e * sp(-1.0) + (1.0 - e) * sp(1.0))) / 3.0;
+        let (_, parts) = loss(&pred, &t, &config).unwrap();
+        assert!((parts.conf - want).abs() < 1e-5, "{} vs {want}", parts.conf);
+        let (_, without) = loss(
+            &Prediction {
+                conf_logit: None,
+                ..pred.clone()
+            },
+            &t,
+            &config,
+        )
+        .unwrap();
+        assert_eq!(without.conf, 0.0);
+        assert!(
+            (parts.total - without.total - config.confidence_weight * want).abs() < 1e-4,
+            "{parts:?} {without:?}"
         );
     }
 

@@ -340,6 +340,204 @@ fn inference_on_short_and_long_sequences() {
     assert!(denoise(&ck, &empty, &InferOptions::default(), &cpu()).is_err());
 }
 
+/// The confidence a denoised field can carry: 0 at the threshold, 1 at certainty,
+/// growing with the probability; turning it on changes nothing else; it is 0 where c
+/// is false and shrinks for the same correspondence as the threshold rises.
+#[test]
+fn denoised_correspondences_carry_their_confidence() {
+    use toch_net::contact_confidence;
+    for thr in [0.5f32, 6.0 / 7.0, 0.95] {
+        assert!(contact_confidence(thr, thr).abs() < 1e-6, "{thr}");
+        assert_eq!(contact_confidence(1.0, thr), 1.0);
+        assert_eq!(contact_confidence(thr * 0.9, thr), 0.0);
+        let mut last = 0.0;
+        for k in 1..=20 {
+            let p = thr + (1.0 - thr) * k as f32 / 20.0;
+            let w = contact_confidence(p, thr);
+            assert!(w > last && w <= 1.0, "{thr} {p}: {w} after {last}");
+            last = w;
+        }
+    }
+    // With the official threshold it is 2p − 1.
+    assert!((contact_confidence(0.8, 0.5) - 0.6).abs() < 1e-6);
+
+    let config = NetConfig::tiny();
+    let ck = Checkpoint::init(&config, common::meta(&config), 0, &cpu()).unwrap();
+    let pts = common::points(120);
+    let f = common::field(&pts, 40, 0.3, 0.002);
+    let at = |threshold: f32, confidence: bool| {
+        let opts = InferOptions {
+            threshold,
+            confidence,
+            ..InferOptions::default()
+        };
+        denoise(&ck, &f, &opts, &cpu()).unwrap()
+    };
+    // The untrained model's probabilities sit near 0.5: thresholds either side of it.
+    let (lo, hi) = (at(0.45, true), at(0.5, true));
+    let plain = at(0.45, false);
+    assert_eq!(plain.confidence, None);
+    assert_eq!(
+        (&plain.c, &plain.d, &plain.y),
+        (&lo.c, &lo.d, &lo.y),
+        "the confidence changes nothing else"
+    );
+    let (conf_lo, conf_hi) = (
+        lo.confidence.as_ref().unwrap(),
+        hi.confidence.as_ref().unwrap(),
+    );
+    assert_eq!(conf_lo.len(), 40);
+    let (mut both, mut only_lo) = (0, 0);
+    for t in 0..40 {
+        assert_eq!(conf_lo[t].len(), 120);
+        for i in 0..120 {
+            let (a, b) = (conf_lo[t][i], conf_hi[t][i]);
+            if !lo.c[t][i] {
+                assert_eq!(a, 0.0);
+            } else {
+                assert!(a > 0.0 && a <= 1.0, "{a}");
+            }
+            if hi.c[t][i] {
+                assert!(lo.c[t][i], "a higher threshold keeps a subset");
+                assert!(b < a, "the same correspondence: {b} at 0.5, {a} at 0.45");
+                both += 1;
+            } else if lo.c[t][i] {
+                only_lo += 1;
+            }
+        }
+    }
+    assert!(both > 0 && only_lo > 0, "{both} kept, {only_lo} dropped");
+    let mean = lo.mean_confidence().unwrap();
+    assert!(mean > 0.0 && mean < 1.0, "{mean}");
+}
+
+/// The confidence head: 2·head_width + 1 more parameters; warm-started from a model
+/// without it, every other output is the source's and the head starts at a confidence
+/// of 0.5, which the denoised field then carries; trained alone, it learns (its loss
+/// falls) while every other weight stays where the warm start put it; and a model
+/// without the head cannot be trained that way.
+#[test]
+fn the_confidence_head_is_learned_on_a_frozen_network() {
+    let residual = NetConfig {
+        name: "tiny-residual".into(),
+        query_field: true,
+        ..NetConfig::tiny()
+    };
+    let confident = NetConfig {
+        name: "tiny-confident".into(),
+        confidence_head: true,
+        ..residual.clone()
+    };
+    let src = Checkpoint::init(&residual, common::meta(&residual), 1, &cpu()).unwrap();
+    let mut ck = Checkpoint::init(&confident, common::meta(&confident), 2, &cpu()).unwrap();
+    assert_eq!(
+        ck.num_parameters(),
+        src.num_parameters() + 2 * confident.head_width + 1
+    );
+    ck.copy_weights_from(&src).unwrap();
+    // Only the head is new; the reverse (dropping a head) is refused.
+    let mut back = Checkpoint::init(&residual, common::meta(&residual), 3, &cpu()).unwrap();
+    assert!(back.copy_weights_from(&ck).is_err());
+    let x = Tensor::rand(0f32, 1f32, (1, 30, 40, 11), &cpu()).unwrap();
+    let q = Tensor::rand(0f32, 1f32, (1, 30, 40, 11), &cpu()).unwrap();
+    let (a, b) = (
+        src.model.forward(&x, &q).unwrap(),
+        ck.model.forward(&x, &q).unwrap(),
+    );
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(a.conf_logit.is_none());
+    assert_eq!(flat(&a.c_logit), flat(&b.c_logit));
+    assert_eq!(flat(&a.y), flat(&b.y));
+    assert_eq!(flat(&a.d_dm), flat(&b.d_dm));
+    assert!(
+        flat(b.conf_logit.as_ref().unwrap())
+            .iter()
+            .all(|v| *v == 0.0)
+    );
+
+    // Denoised: the head's probability is each correspondence's confidence.
+    let pts = common::points(120);
+    let f = common::field(&pts, 40, 0.3, 0.002);
+    let opts = InferOptions {
+        threshold: 0.3,
+        confidence: true,
+        ..InferOptions::default()
+    };
+    let out = denoise(&ck, &f, &opts, &cpu()).unwrap();
+    let conf = out.confidence.as_ref().unwrap();
+    let mut seen = 0;
+    for t in 0..40 {
+        for i in 0..120 {
+            if out.c[t][i] {
+                assert!((conf[t][i] - 0.5).abs() < 1e-6, "{}", conf[t][i]);
+                seen += 1;
+            } else {
+                assert_eq!(conf[t][i], 0.0);
+            }
+        }
+    }
+    assert!(seen > 0);
+
+    // Trained alone.
+    let dir = tempfile::tempdir().unwrap();
+    common::dataset(dir.path(), 300, 1, 45);
+    let data = FieldDataset::open(dir.path(), "train").unwrap();
+    let run = TrainConfig {
+        train_only_confidence: true,
+        ..tiny_run(30)
+    };
+    let before = evaluate(&ck, &data, &run, &cpu()).unwrap();
+    let frozen: Vec<(String, Vec<f32>)> = ck
+        .named_vars()
+        .unwrap()
+        .into_iter()
+        .filter(|(k, _)| !k.starts_with("dec_conf."))
+        .map(|(k, v)| (k, flat(v.as_tensor())))
+        .collect();
+    train(
+        &mut ck,
+        &data,
+        None,
+        &dir.path().join("run"),
+        &run,
+        false,
+        &cpu(),
+        &mut |_| {},
+    )
+    .unwrap();
+    let after = evaluate(&ck, &data, &run, &cpu()).unwrap();
+    assert!(
+        before.conf > 0.0 && after.conf < 0.9 * before.conf,
+        "{before:?} -> {after:?}"
+    );
+    assert_eq!((after.c, after.y, after.d), (before.c, before.y, before.d));
+    let vars: std::collections::HashMap<String, candle_core::Var> =
+        ck.named_vars().unwrap().into_iter().collect();
+    for (k, v) in &frozen {
+        assert_eq!(&flat(vars[k].as_tensor()), v, "{k} moved");
+    }
+    assert!(
+        flat(vars["dec_conf.weight"].as_tensor())
+            .iter()
+            .any(|w| *w != 0.0)
+    );
+    // A model without the head refuses the run.
+    let mut plain = Checkpoint::init(&residual, common::meta(&residual), 1, &cpu()).unwrap();
+    let e = train(
+        &mut plain,
+        &data,
+        None,
+        &dir.path().join("run2"),
+        &run,
+        false,
+        &cpu(),
+        &mut |_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("confidence head"), "{e}");
+}
+
 /// Loading sets subnormal weights to zero (Adam's L2 decay shrinks idle weights
 /// geometrically; `small-continued` as first saved had 3.2 % of them, which made its
 /// inference 2.2× slower): a saved checkpoint with subnormals written into two of its

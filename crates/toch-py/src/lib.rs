@@ -705,12 +705,14 @@ fn refined_info(
     serde_json::json!({
         "denoiser": options.denoiser.name(),
         "field_source": options.resolved_field_source(ck).name(),
+        "checkpoint_prefit_differs": options.prefit_differs_from_training(ck),
         "template_map_through": r.mapped_through,
         "hold": options.hold.map(|_| &r.hold),
         "correspondences": {
             "input_field": r.input_correspondences.total,
             "fitted_field": counts.total,
             "fitted_field_frames": counts.frames,
+            "fitted_field_mean_confidence": r.target_field.mean_confidence(),
         },
         "fit": {
             "correspondences": r.fit.correspondences,
@@ -744,9 +746,10 @@ fn network_inputs(
 /// off (the hand averaged in the object's frame while the object moves; refine's
 /// `--hold`); `penetration_weight` and `contact_weight` set the fit's object terms
 /// (refine's `--penetration-weight`, `--contact-weight`; default 100 and 3, 0 turns
-/// one off). The GIL is released while it runs.
+/// one off); `confidence=True` weights the network's correspondences by their
+/// confidence (refine's `--confidence`). The GIL is released while it runs.
 #[pyfunction]
-#[pyo3(signature = (sequence, object, checkpoint = None, hand_model = None, denoiser = "network", points = 2000, corr_weight = None, max_distance_mm = None, hold = true, penetration_weight = None, contact_weight = None))]
+#[pyo3(signature = (sequence, object, checkpoint = None, hand_model = None, denoiser = "network", points = 2000, corr_weight = None, max_distance_mm = None, hold = true, penetration_weight = None, contact_weight = None, confidence = false))]
 #[allow(clippy::too_many_arguments)] // the keyword arguments a user names
 fn refine<'py>(
     py: Python<'py>,
@@ -761,6 +764,7 @@ fn refine<'py>(
     hold: bool,
     penetration_weight: Option<f64>,
     contact_weight: Option<f64>,
+    confidence: bool,
 ) -> PyResult<(Sequence, Bound<'py, PyAny>)> {
     let seq = &sequence.inner;
     let device = Device::Cpu;
@@ -795,6 +799,7 @@ fn refine<'py>(
         }
     }
     options.fit.max_distance_m = max_distance_mm.map(|m| m * 1e-3);
+    options.infer.confidence = confidence;
     let r = py
         .detach(|| toch::refine(seq, &object.inner, &model, &ck, &options, &device))
         .map_err(pipeline_err)?;

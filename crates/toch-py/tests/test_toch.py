@@ -177,6 +177,9 @@ def test_refine_equals_the_cli_bit_for_bit(data):
     refined, info = toch.refine(toch.Sequence.load(data["noisy"]), toch.Mesh.load(CAN), points=500)
     assert info["frames"] == len(refined)
     assert set(info["times_s"]) >= {"field_s", "network_s", "fit_s", "total_s"}
+    # The shipped checkpoint's training fields are refine's (it reads the input's).
+    assert info["checkpoint_prefit_differs"] is False
+    assert info["correspondences"]["fitted_field_mean_confidence"] is None
     mine = refined.to_arrays()
     theirs = toch.Sequence.load(out).to_arrays()
     for k in ["hand_pose", "hand_global_orient", "hand_transl", "hand_betas", "hand_verts",

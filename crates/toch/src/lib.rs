@@ -690,6 +690,7 @@ pub fn temporal_fit_with_object(
         space: toch_field::CanonicalTemplate::new(model)?.space,
         model: model.name().into(),
         mirrored: seq.side == toch_mano::Side::Left,
+        confidence: None,
     };
     Ok(fit_sequence_with_object(model, &empty, seq, fit, object)?.0)
 }

@@ -1,7 +1,7 @@
 //! The data and refinement commands end to end on fixture objects: synth → perturb →
 //! dataset build → refine → eval → export, the demo, and bad inputs failing cleanly.
 
-use crate::common::{fixture, toch, toch_ok};
+use crate::common::{fixture, root, toch, toch_ok};
 use toch_field::{Manifest, Sequence};
 
 fn one_line_error(out: &std::process::Output, needles: &[&str]) {
@@ -213,6 +213,61 @@ fn synth_perturb_build_refine_eval_export() {
     assert_eq!(recorded["fit"]["weights"], report["fit"]["weights"]);
     assert_eq!(recorded["fit"]["weights"]["observability"], 0.0);
     assert_eq!(report["hold"]["report"]["frames"], held);
+    assert!(
+        report["correspondences"]["fitted_field_mean_confidence"].is_null(),
+        "{report}"
+    );
+    // `--confidence` with a checkpoint that produces correspondences: the same ones, each
+    // weighted (the mean is reported in the JSON and the summary line), so another hand.
+    let residual = root()
+        .join("fixtures/checkpoints/residual-cascade")
+        .display()
+        .to_string();
+    let cascade = |extra: &[&str], out: &str| {
+        let (noisy, out) = (d("noisy.npz"), d(out));
+        let mut args = vec![
+            "refine",
+            "--object",
+            &can,
+            "--seq",
+            &noisy,
+            "--out",
+            &out,
+            "--points",
+            "500",
+            "--checkpoint",
+            &residual,
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        let o = toch(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        (report, String::from_utf8_lossy(&o.stderr).into_owned())
+    };
+    let (full, _) = cascade(&[], "refined_full.npz");
+    let (weighted, stderr) = cascade(&["--confidence"], "refined_weighted.npz");
+    let counts = |r: &serde_json::Value| r["correspondences"]["fitted_field"].as_u64().unwrap();
+    assert!(counts(&full) > 0);
+    assert_eq!(counts(&full), counts(&weighted));
+    assert!(full["correspondences"]["fitted_field_mean_confidence"].is_null());
+    let mean = weighted["correspondences"]["fitted_field_mean_confidence"]
+        .as_f64()
+        .unwrap();
+    assert!(mean > 0.0 && mean < 1.0, "{mean}");
+    assert!(
+        stderr.contains(&format!("mean confidence {mean:.2}")),
+        "{stderr}"
+    );
+    let verts = |f: &str| {
+        toch_formats::Npz::read(d(f))
+            .unwrap()
+            .get("hand_verts")
+            .unwrap()
+            .to_f32()
+            .unwrap()
+    };
+    assert_ne!(verts("refined_full.npz"), verts("refined_weighted.npz"));
     let (report, stderr) = denoise("consensus", "refined_consensus.npz");
     assert_eq!(report["denoiser"], "consensus");
     assert!(report["correspondences"]["fitted_field"].as_u64().unwrap() > 0);

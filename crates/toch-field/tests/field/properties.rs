@@ -213,6 +213,54 @@ fn identical_for_any_thread_count_and_round_trips() {
     let path = dir.path().join("f.npz");
     one.write(&path).unwrap();
     assert_eq!(TochField::read(&path).unwrap(), one);
+    assert_eq!(
+        one.confidence, None,
+        "a computed field trusts every correspondence"
+    );
+    assert_eq!(one.mean_confidence(), None);
+
+    // A confidence travels through the file; values outside [0, 1] or of the wrong shape
+    // are refused by name.
+    let (t, n) = (one.num_frames(), one.num_points());
+    let mut weighted = one.clone();
+    weighted.confidence = Some(
+        (0..t)
+            .map(|f| (0..n).map(|i| ((f * n + i) % 7) as f32 / 6.0).collect())
+            .collect(),
+    );
+    weighted.write(&path).unwrap();
+    let back = TochField::read(&path).unwrap();
+    assert_eq!(back, weighted);
+    let (mut sum, mut k) = (0.0, 0);
+    for f in 0..t {
+        for i in 0..n {
+            if one.c[f][i] {
+                sum += weighted.confidence_of(f, i);
+                k += 1;
+            }
+        }
+    }
+    let mean = back.mean_confidence().unwrap();
+    assert!((mean - sum / k as f32).abs() < 1e-5, "{mean}");
+    for (bad, says) in [
+        (
+            toch_formats::Array::from_f32(&[t, n], &vec![1.5; t * n]).unwrap(),
+            "outside [0, 1]",
+        ),
+        (
+            toch_formats::Array::from_f32(&[t, n], &vec![f32::NAN; t * n]).unwrap(),
+            "NaN",
+        ),
+        (
+            toch_formats::Array::from_f32(&[t + 1, n], &vec![0.5; (t + 1) * n]).unwrap(),
+            "confidence",
+        ),
+    ] {
+        let mut z = weighted.to_npz().unwrap();
+        z.insert("confidence", bad);
+        let e = TochField::from_npz(&z, "w.npz").unwrap_err().to_string();
+        assert!(e.contains(says), "{says}: {e}");
+    }
 }
 
 #[test]

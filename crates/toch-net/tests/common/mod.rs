@@ -38,6 +38,7 @@ pub fn field(pts: &ObjectPoints, frames: usize, phase: f32, noise: f32) -> TochF
         space: SPACE,
         model: "toy".into(),
         mirrored: false,
+        confidence: None,
     };
     for t in 0..frames {
         let a = phase + t as f32 * 0.1;
