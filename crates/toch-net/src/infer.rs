@@ -311,8 +311,8 @@ impl Stitcher {
     fn add_confidence(&mut self, f: usize, w: f32, q: &[f32]) {
         let k = self.slot(f);
         let n = self.points;
-        for i in 0..n {
-            self.q[k * n + i] += w * q[i];
+        for (sum, q) in self.q[k * n..(k + 1) * n].iter_mut().zip(q) {
+            *sum += w * q;
         }
     }
 

@@ -465,15 +465,14 @@ fn the_confidence_head_is_learned_on_a_frozen_network() {
     };
     let out = denoise(&ck, &f, &opts, &cpu()).unwrap();
     let conf = out.confidence.as_ref().unwrap();
+    assert_eq!(conf.len(), 40);
     let mut seen = 0;
-    for t in 0..40 {
-        for i in 0..120 {
-            if out.c[t][i] {
-                assert!((conf[t][i] - 0.5).abs() < 1e-6, "{}", conf[t][i]);
-                seen += 1;
-            } else {
-                assert_eq!(conf[t][i], 0.0);
-            }
+    for (c, w) in out.c.iter().flatten().zip(conf.iter().flatten()) {
+        if *c {
+            assert!((w - 0.5).abs() < 1e-6, "{w}");
+            seen += 1;
+        } else {
+            assert_eq!(*w, 0.0);
         }
     }
     assert!(seen > 0);
@@ -676,12 +675,14 @@ fn residual_model_corrects_the_input_field() {
 }
 
 /// Inference runs the per-frame layers in passes of ~16 k points; the result must be the
-/// one-pass forward's to the bit, for the paper's decoder and the residual one.
+/// one-pass forward's to the bit, for the paper's decoder, the residual one and the
+/// residual one with the confidence head.
 #[test]
 fn inference_in_passes_is_the_forward_to_the_bit() {
-    for query_field in [false, true] {
+    for (query_field, confidence_head) in [(false, false), (true, false), (true, true)] {
         let mut config = NetConfig::tiny();
         config.query_field = query_field;
+        config.confidence_head = confidence_head;
         let ck = Checkpoint::init(&config, common::meta(&config), 3, &cpu()).unwrap();
         // 2 windows × 30 frames × 1,000 points: 16 frames per pass, 4 passes.
         let n = 1000;
@@ -706,5 +707,11 @@ fn inference_in_passes_is_the_forward_to_the_bit() {
         );
         assert_eq!(bits(&one.y), bits(&passes.y), "y, {query_field}");
         assert_eq!(bits(&one.d_dm), bits(&passes.d_dm), "d, {query_field}");
+        assert_eq!(
+            one.conf_logit.as_ref().map(bits),
+            passes.conf_logit.as_ref().map(bits),
+            "confidence, {query_field}"
+        );
+        assert_eq!(one.conf_logit.is_some(), confidence_head);
     }
 }
