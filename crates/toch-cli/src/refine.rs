@@ -2,7 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use toch::{Denoiser, FieldSource, RefineOptions, Refined, TochError};
 use toch_field::ConsensusConfig;
@@ -231,11 +231,11 @@ fn finish(
 ) -> Result<()> {
     let mut rep = report_json(&r, options, ck, transfer, inputs.files);
     rep["input_pose"] = inputs.pose;
-    let counts = r.target_field.correspondence_counts();
+    let counts = Outcome::of(&r.target_field);
     // The field is counted; its memory (~34 kB per frame) is not held while the output is
     // written.
     let f = &mut r.target_field;
-    (f.c, f.d, f.y) = (Vec::new(), Vec::new(), Vec::new());
+    (f.c, f.d, f.y, f.confidence) = (Vec::new(), Vec::new(), Vec::new(), None);
     // The file records how it was made, not how long that took: the same input gives
     // the same bytes.
     crate::common::write_sequence(&r.sequence, out, &crate::common::provenance_of(&rep))?;
@@ -244,7 +244,7 @@ fn finish(
     crate::common::log(|| format!("fit stage 2: {:?}", r.fit.stage2));
     let frames = r.sequence.len();
     let source = denoiser_words(options, options.resolved_field_source(ck), transfer);
-    warn_if_empty(&source, counts, frames, options);
+    warn_if_empty(&source, counts.counts, frames, options);
     if options.prefit_differs_from_training(ck) {
         eprintln!(
             "warning: the checkpoint was trained on fields of a temporal fit made with \
@@ -314,15 +314,16 @@ fn outcome_lines(
     r: &Refined,
     options: &RefineOptions,
     source: &str,
-    counts: toch_field::CorrespondenceCounts,
+    outcome: Outcome,
 ) -> Vec<String> {
+    let counts = outcome.counts;
     let frames = r.sequence.len();
     let input_c = r.input_correspondences.total;
     let mut lines = Vec::new();
     if options.hold.is_some() {
         lines.push(hold_words(&r.hold, frames));
     }
-    let confidence = match r.target_field.mean_confidence() {
+    let confidence = match outcome.mean_confidence {
         Some(w) => format!("mean confidence {w:.2}; "),
         None => String::new(),
     };
@@ -361,11 +362,27 @@ fn object_terms_words(w: &toch_fit::FitWeights, contact_frames: usize, frames: u
 /// correspondences, then [`outcome_lines`].
 pub(crate) fn print_outcome(r: &Refined, options: &RefineOptions, ck: &Checkpoint) {
     let source = denoiser_words(options, options.resolved_field_source(ck), false);
-    let counts = r.target_field.correspondence_counts();
+    let counts = Outcome::of(&r.target_field);
     let frames = r.sequence.len();
-    warn_if_empty(&source, counts, frames, options);
+    warn_if_empty(&source, counts.counts, frames, options);
     for line in outcome_lines(r, options, &source, counts) {
         println!("{line}");
+    }
+}
+
+/// What the fitted field held, kept for the summary once the field itself is freed.
+#[derive(Debug, Clone, Copy)]
+struct Outcome {
+    counts: toch_field::CorrespondenceCounts,
+    mean_confidence: Option<f32>,
+}
+
+impl Outcome {
+    fn of(field: &toch_field::TochField) -> Outcome {
+        Outcome {
+            counts: field.correspondence_counts(),
+            mean_confidence: field.mean_confidence(),
+        }
     }
 }
 
@@ -414,6 +431,13 @@ pub fn run(args: &Args) -> Result<()> {
         ("--max-distance-mm", args.max_distance_mm.unwrap_or(0.0)),
         ("--snap-mm", args.snap_mm.unwrap_or(0.0) as f64),
     ])?;
+    if args.confidence && args.denoiser != "network" {
+        bail!(
+            "--confidence weights the network's correspondences by its confidence; the \
+             `{}` denoiser gives none",
+            args.denoiser
+        );
+    }
     let weights = args.fit_weights.resolve(
         RefineOptions::default().fit.weights,
         &[

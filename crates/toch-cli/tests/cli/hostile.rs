@@ -375,6 +375,20 @@ fn every_command_refuses_broken_input_cleanly() {
             ],
         ),
         (
+            // Only the network gives a confidence.
+            args(&[
+                "refine",
+                "--object",
+                &cube,
+                "--seq",
+                &p("gt.npz"),
+                "--denoiser",
+                "consensus",
+                "--confidence",
+            ]),
+            vec!["--confidence", "`consensus` denoiser gives none"],
+        ),
+        (
             args(&["perturb", "--seq", &p("betas_rows.npz")]),
             vec!["betas_rows.npz", "`hand_betas`", "expected (B,)"],
         ),

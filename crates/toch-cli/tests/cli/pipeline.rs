@@ -246,7 +246,7 @@ fn synth_perturb_build_refine_eval_export() {
         (report, String::from_utf8_lossy(&o.stderr).into_owned())
     };
     let (full, _) = cascade(&[], "refined_full.npz");
-    let (weighted, stderr) = cascade(&["--confidence"], "refined_weighted.npz");
+    let (weighted, _) = cascade(&["--confidence"], "refined_weighted.npz");
     let counts = |r: &serde_json::Value| r["correspondences"]["fitted_field"].as_u64().unwrap();
     assert!(counts(&full) > 0);
     assert_eq!(counts(&full), counts(&weighted));
@@ -255,9 +255,24 @@ fn synth_perturb_build_refine_eval_export() {
         .as_f64()
         .unwrap();
     assert!(mean > 0.0 && mean < 1.0, "{mean}");
+    // The summary says so too.
+    let summary = toch_ok(&[
+        "refine",
+        "--object",
+        &can,
+        "--seq",
+        &d("noisy.npz"),
+        "--out",
+        &d("refined_weighted_text.npz"),
+        "--points",
+        "500",
+        "--checkpoint",
+        &residual,
+        "--confidence",
+    ]);
     assert!(
-        stderr.contains(&format!("mean confidence {mean:.2}")),
-        "{stderr}"
+        summary.contains(&format!("mean confidence {mean:.2}; input field")),
+        "{summary}"
     );
     let verts = |f: &str| {
         toch_formats::Npz::read(d(f))
