@@ -231,7 +231,7 @@ fn finish(
 ) -> Result<()> {
     let mut rep = report_json(&r, options, ck, transfer, inputs.files);
     rep["input_pose"] = inputs.pose;
-    let counts = Outcome::of(&r.target_field);
+    let outcome = Outcome::of(&r.target_field);
     // The field is counted; its memory (~34 kB per frame) is not held while the output is
     // written.
     let f = &mut r.target_field;
@@ -244,7 +244,7 @@ fn finish(
     crate::common::log(|| format!("fit stage 2: {:?}", r.fit.stage2));
     let frames = r.sequence.len();
     let source = denoiser_words(options, options.resolved_field_source(ck), transfer);
-    warn_if_empty(&source, counts.counts, frames, options);
+    warn_if_empty(&source, outcome.counts, frames, options);
     if options.prefit_differs_from_training(ck) {
         eprintln!(
             "warning: the checkpoint was trained on fields of a temporal fit made with \
@@ -267,7 +267,7 @@ fn finish(
                 "the checkpoint was trained on another hand model: fields were mapped to `{m}`'s canonical space for the network and back (template map)"
             );
         }
-        for line in outcome_lines(&r, options, &source, counts) {
+        for line in outcome_lines(&r, options, &source, outcome) {
             println!("{line}");
         }
         println!(
@@ -362,10 +362,10 @@ fn object_terms_words(w: &toch_fit::FitWeights, contact_frames: usize, frames: u
 /// correspondences, then [`outcome_lines`].
 pub(crate) fn print_outcome(r: &Refined, options: &RefineOptions, ck: &Checkpoint) {
     let source = denoiser_words(options, options.resolved_field_source(ck), false);
-    let counts = Outcome::of(&r.target_field);
+    let outcome = Outcome::of(&r.target_field);
     let frames = r.sequence.len();
-    warn_if_empty(&source, counts.counts, frames, options);
-    for line in outcome_lines(r, options, &source, counts) {
+    warn_if_empty(&source, outcome.counts, frames, options);
+    for line in outcome_lines(r, options, &source, outcome) {
         println!("{line}");
     }
 }

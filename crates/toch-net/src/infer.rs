@@ -143,7 +143,8 @@ pub fn transfer(
     // first frame a later window can reach); a frame is final, and leaves the
     // accumulators, once no remaining window covers it. The buffers stay a window long
     // whatever the sequence's length.
-    let mut acc = Stitcher::new(nt, cfg.confidence_head);
+    // The head's probabilities are stitched only when the field is to carry them.
+    let mut acc = Stitcher::new(nt, cfg.confidence_head && opts.confidence);
     let mut out = TochField {
         points: target.points.clone(),
         normals: target.normals.clone(),
@@ -211,8 +212,8 @@ pub fn transfer(
         let y: Vec<f32> = pred.y.flatten_all()?.to_vec1()?;
         let d: Vec<f32> = pred.d_dm.flatten_all()?.to_vec1()?;
         let head: Option<Vec<f32>> = match &pred.conf_logit {
-            Some(q) => Some(candle_nn::ops::sigmoid(q)?.flatten_all()?.to_vec1()?),
-            None => None,
+            Some(q) if acc.head => Some(candle_nn::ops::sigmoid(q)?.flatten_all()?.to_vec1()?),
+            _ => None,
         };
         for (bi, &s) in chunk.iter().enumerate() {
             for ft in 0..t {
@@ -268,7 +269,8 @@ struct Stitcher {
     p: Vec<f32>,
     y: Vec<Vec3>,
     d: Vec<f32>,
-    /// Σ w·(the confidence head's probability) with `head`, else empty.
+    /// Σ w·(the confidence head's probability) with `head` (a model with the head, and
+    /// a field that carries confidences), else empty.
     q: Vec<f32>,
     head: bool,
 }
@@ -358,7 +360,7 @@ impl Stitcher {
         for k in 0..count {
             let w = self.weight.get(k).copied().unwrap_or(0.0).max(1e-12);
             let (mut c, mut d, mut y) = (vec![false; n], vec![0.0; n], vec![Vec3::ZERO; n]);
-            let mut conf = vec![0.0; n];
+            let mut conf = out.confidence.as_ref().map(|_| vec![0.0; n]);
             if k < self.weight.len() {
                 for i in 0..n {
                     let j = k * n + i;
@@ -367,18 +369,20 @@ impl Stitcher {
                         c[i] = true;
                         d[i] = (self.d[j] / w).min(out.cutoff_m);
                         y[i] = self.y[j] / w;
-                        conf[i] = if self.head {
-                            (self.q[j] / w).clamp(0.0, 1.0)
-                        } else {
-                            contact_confidence(p, threshold)
-                        };
+                        if let Some(conf) = conf.as_mut() {
+                            conf[i] = if self.head {
+                                (self.q[j] / w).clamp(0.0, 1.0)
+                            } else {
+                                contact_confidence(p, threshold)
+                            };
+                        }
                     }
                 }
             }
             out.c.push(c);
             out.d.push(d);
             out.y.push(y);
-            if let Some(all) = out.confidence.as_mut() {
+            if let (Some(all), Some(conf)) = (out.confidence.as_mut(), conf) {
                 all.push(conf);
             }
         }
