@@ -181,6 +181,9 @@ enum Cmd {
         /// Number of each object's first sequence (see `bench-report --first-sequence`).
         #[arg(long, default_value_t = 0)]
         first_sequence: usize,
+        /// Protocol key (bench-report's: T1, T2, R3, R5, B, Bc), with bench-report's noise.
+        #[arg(long, default_value = "B")]
+        protocol: String,
         /// Also fit the hand to ground-truth fields with the network's d and/or y put in,
         /// to see which part of the field limits the refinement.
         #[arg(long)]
@@ -293,11 +296,13 @@ fn main() -> Result<()> {
             split,
             sequences,
             first_sequence,
+            protocol,
             fit_ablation,
         } => net_eval::run(
             checkpoint.as_deref(),
             &split,
             bench_report::sequence_range(first_sequence, sequences)?,
+            &protocol,
             fit_ablation,
         ),
         Cmd::Fuzz {

@@ -5,6 +5,10 @@
 //! field is scored the same way, as the baseline a network must beat. Choices made from
 //! these figures (stitching, threshold) are made on the validation split.
 //!
+//! A checkpoint trained on the fields of the temporal fit (a cascade) is given those, as
+//! refine gives them, and the rows "new" score only the points where that input field
+//! has no correspondence: the contacts the denoiser must generate, not copy.
+//!
 //! With `--fit-ablation` it also fits the hand (refine's fit settings, from the noisy
 //! start) to fields that mix the ground truth with the network's output on the
 //! correspondences both hold, to say which part of the field (which points, d or y)
@@ -21,9 +25,9 @@ use toch_field::{FieldComputer, ObjectPoints, TochField};
 use toch_mano::{HandModel, Side};
 use toch_net::{InferOptions, Stitch};
 
-use crate::bench_report::{SplitObject, sequence_flags, split_names, split_objects};
+use crate::bench_report::{SplitObject, protocol_row, sequence_flags, split_names, split_objects};
 use toch_data::dataset::SplitSpec;
-use toch_data::perturb::{PerturbConfig, Protocol, perturb};
+use toch_data::perturb::perturb;
 
 /// The fields of the fit ablation, in table order.
 const ABLATION: [&str; 10] = [
@@ -33,7 +37,7 @@ const ABLATION: [&str; 10] = [
     "true positives: true d, network y",
     "true positives: network d and y",
     "network field (what refine fits)",
-    "noisy input field",
+    "input field (noisy, or its temporal fit's for a cascade)",
     "network field, \\|d̂\\| ≤ 3 cm",
     "network field, \\|d̂\\| ≤ 1.5 cm",
     "network field, \\|d̂\\| ≤ 0.75 cm",
@@ -45,6 +49,17 @@ fn within(field: &TochField, max_m: f32) -> TochField {
     for (c, d) in f.c.iter_mut().zip(&field.d) {
         for (c, d) in c.iter_mut().zip(d) {
             *c &= d.abs() <= max_m;
+        }
+    }
+    f
+}
+
+/// `field` without the correspondences `input` holds: what a denoiser added.
+fn not_in(field: &TochField, input: &TochField) -> TochField {
+    let mut f = field.clone();
+    for (c, c_in) in f.c.iter_mut().zip(&input.c) {
+        for (c, c_in) in c.iter_mut().zip(c_in) {
+            *c &= !c_in;
         }
     }
     f
@@ -73,8 +88,10 @@ pub fn run(
     checkpoint: Option<&Path>,
     split_name: &str,
     ks: Range<usize>,
+    protocol: &str,
     fit_ablation: bool,
 ) -> Result<()> {
+    let (place, row) = protocol_row(protocol)?;
     let device = Device::Cpu;
     let ck = toch::load_checkpoint(checkpoint, &device)?;
     let split = SplitSpec::default();
@@ -86,6 +103,8 @@ pub fn run(
     let stitches = [Stitch::Blend, Stitch::Owner];
     let mut input = FieldAgreement::default();
     let mut denoised = vec![FieldAgreement::default(); thresholds.len() * stitches.len()];
+    let mut denoised_new = denoised.clone();
+    let cascade = refine.resolved_field_source(&ck) == toch::FieldSource::TemporalFit;
     let mut sequences = 0;
     let ecfg = EvalConfig::default();
     // Σ MPJPE [mm] and Σ contact IoU [%] per ablation field, over sequences.
@@ -101,16 +120,23 @@ pub fn run(
         // ablation's "network field" is the field refine fits.
         let points = ObjectPoints::sample(mesh, refine.num_points, refine.seed)?;
         let fc = FieldComputer::new(mesh, &points, &model, refine.field)?;
+        let grid = if cascade {
+            toch::object_grid(mesh, &refine)?
+        } else {
+            None
+        };
         for (k, seed, gt) in object.sequences(&model, ks.clone())? {
             eprintln!("{name} #{k}");
-            let noisy = perturb(
-                &gt,
-                &model,
-                &PerturbConfig::protocol(Protocol::B, None),
-                seed ^ 4,
-            )?;
+            // The seed of bench-report's row for this protocol.
+            let noisy = perturb(&gt, &model, &row.config, seed ^ place as u64)?;
             let truth = fc.compute(&gt.hand_vertices_object_frame(&model)?)?;
-            let noisy_field = fc.compute(&noisy.hand_vertices_object_frame(&model)?)?;
+            let source = if cascade {
+                toch::field_source_hand(&model, &noisy, grid.as_ref(), &refine)?
+            } else {
+                noisy.clone()
+            };
+            let noisy_field = fc.compute(&source.hand_vertices_object_frame(&model)?)?;
+            let truth_new = not_in(&truth, &noisy_field);
             input.add(&noisy_field, &truth)?;
             let mut refined_field = None;
             for (ti, &threshold) in thresholds.iter().enumerate() {
@@ -122,6 +148,8 @@ pub fn run(
                     };
                     let pred = toch_net::denoise(&ck, &noisy_field, &opts, &device)?;
                     denoised[ti * stitches.len() + si].add(&pred, &truth)?;
+                    denoised_new[ti * stitches.len() + si]
+                        .add(&not_in(&pred, &noisy_field), &truth_new)?;
                     if opts == refine.infer {
                         refined_field = Some(pred);
                     }
@@ -157,16 +185,18 @@ pub fn run(
         }
     }
     let mut md = format!(
-        "`cargo xtask net-eval --split {split_name} {}`: {sequences} sequences ({} frames) on {}, protocol B, {} points; checkpoint `{}` ({}).\n\n\
+        "`cargo xtask net-eval --split {split_name} {} --protocol {protocol}`: {sequences} sequences ({} frames) on {}, protocol {}, {} points; checkpoint `{}` ({}, {} fields). Rows \"new\": only the points where the input field has no correspondence.\n\n\
          | field | threshold | stitching | precision [%] | recall [%] | IoU [%] | d MAE [mm] | d bias [mm] | y error [mm] | y error, \\|d\\| ≤ 1 cm [mm] | d bias, \\|d\\| ≤ 1 cm [mm] |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
         sequence_flags(&ks),
         input.frames,
         names.join(", "),
+        row.label,
         refine.num_points,
         checkpoint.map_or("shipped".to_string(), |p| p.display().to_string()),
         ck.meta.config.name,
+        if cascade { "temporal-fit" } else { "input" },
     );
-    let row = |label: &str, t: &str, s: &str, a: &FieldAgreement| {
+    let line = |label: &str, t: &str, s: &str, a: &FieldAgreement| {
         format!(
             "| {label} | {t} | {s} | {:.1} | {:.1} | {:.1} | {:.2} | {:+.2} | {:.1} | {:.1} | {:+.2} |\n",
             a.precision_pct(),
@@ -179,15 +209,17 @@ pub fn run(
             a.near_d_bias_mm()
         )
     };
-    md += &row("noisy input", "—", "—", &input);
-    for (ti, threshold) in thresholds.iter().enumerate() {
-        for (si, stitch) in stitches.iter().enumerate() {
-            md += &row(
-                "denoised",
-                &format!("{threshold:.3}"),
-                &format!("{stitch:?}"),
-                &denoised[ti * stitches.len() + si],
-            );
+    md += &line("input field", "—", "—", &input);
+    for (label, table) in [("denoised", &denoised), ("denoised, new", &denoised_new)] {
+        for (ti, threshold) in thresholds.iter().enumerate() {
+            for (si, stitch) in stitches.iter().enumerate() {
+                md += &line(
+                    label,
+                    &format!("{threshold:.3}"),
+                    &format!("{stitch:?}"),
+                    &table[ti * stitches.len() + si],
+                );
+            }
         }
     }
     if fit_ablation {

@@ -17,7 +17,7 @@ pub struct Args {
     /// Output folder: best.{safetensors,json}, last.*, resume.safetensors, log.json.
     #[arg(long)]
     pub out: PathBuf,
-    /// Model configuration: paper, small, residual, residual-confidence or tiny.
+    /// Model configuration: paper, small, residual, residual-confidence, residual-anchors or tiny.
     #[arg(long, default_value = "small")]
     pub config: String,
     /// Encoder points and query points per training window (default: the
@@ -54,6 +54,10 @@ pub struct Args {
     /// correspondence's y and d are right, which `refine --confidence` weights it by).
     #[arg(long, default_value_t = TrainConfig::default().confidence_weight)]
     pub confidence_weight: f64,
+    /// Weight of the y-anchor classification's cross-entropy (residual-anchors: the
+    /// decoder's own y is a choice among anchor points on the hand).
+    #[arg(long, default_value_t = TrainConfig::default().anchor_weight)]
+    pub anchor_weight: f64,
     /// Train only the confidence head, every other weight frozen at --init's.
     #[arg(long)]
     pub train_only_confidence: bool,
@@ -79,6 +83,7 @@ pub fn run(args: &Args) -> Result<()> {
         ("--y-weight", args.y_weight),
         ("--d-weight", args.d_weight),
         ("--confidence-weight", args.confidence_weight),
+        ("--anchor-weight", args.anchor_weight),
     ])?;
     if !(args.change_weight.is_finite() && args.change_weight > 0.0) {
         bail!(
@@ -88,7 +93,7 @@ pub fn run(args: &Args) -> Result<()> {
     }
     let Some(mut config) = NetConfig::by_name(&args.config) else {
         bail!(
-            "--config must be paper, small, residual, residual-confidence or tiny, not `{}`",
+            "--config must be paper, small, residual, residual-confidence, residual-anchors or tiny, not `{}`",
             args.config
         );
     };
@@ -158,6 +163,7 @@ pub fn run(args: &Args) -> Result<()> {
         change_weight: args.change_weight,
         confidence_weight: args.confidence_weight,
         train_only_confidence: args.train_only_confidence,
+        anchor_weight: args.anchor_weight,
         ..TrainConfig::default()
     };
     let meta = CheckpointMeta {
@@ -187,6 +193,18 @@ pub fn run(args: &Args) -> Result<()> {
     if let (Some(path), Some(src)) = (&args.init, &init) {
         ck.copy_weights_from(src)
             .with_context(|| format!("--init {}", path.display()))?;
+    }
+    if config.y_anchors > 0
+        && init
+            .as_ref()
+            .is_none_or(|src| src.meta.config.y_anchors == 0)
+    {
+        let anchors = toch_net::y_anchors_from(&train_set, &config)?;
+        ck.set_y_anchors(&anchors)?;
+        eprintln!(
+            "placed {} y anchors on the hand (k-means of the training contacts' y)",
+            anchors.len()
+        );
     }
     eprintln!(
         "training `{}` ({} parameters) on {} windows ({} frames){}",

@@ -196,14 +196,22 @@ impl Checkpoint {
     ///
     /// Likewise a model with the confidence head ([`NetConfig::confidence_head`]) starts
     /// from one without: every other layer is copied, and the head starts at zero (a
-    /// confidence of 0.5 everywhere).
+    /// confidence of 0.5 everywhere). So does a model with y anchors
+    /// ([`NetConfig::y_anchors`]): its anchor head and anchors start at zero, and the
+    /// anchors must then be set ([`Checkpoint::set_y_anchors`]).
     pub fn copy_weights_from(&mut self, src: &Checkpoint) -> Result<()> {
         let (a, b) = (&self.meta.config, &src.meta.config);
         let to_residual = a.query_field && !b.query_field;
         let to_confident = a.confidence_head && !b.confidence_head;
+        let to_anchored = a.y_anchors > 0 && b.y_anchors == 0;
         let reachable = NetConfig {
             query_field: b.query_field || to_residual,
             confidence_head: b.confidence_head || to_confident,
+            y_anchors: if to_anchored {
+                a.y_anchors
+            } else {
+                b.y_anchors
+            },
             ..b.architecture()
         } == a.architecture();
         if !reachable {
@@ -229,6 +237,7 @@ impl Checkpoint {
         let own = |k: &str| {
             (to_residual && (k.starts_with("dec_corr_res.") || k.starts_with("dec_dist_res.")))
                 || (to_confident && k.starts_with("dec_conf."))
+                || (to_anchored && (k.starts_with("dec_anchor.") || k == "y_anchors"))
         };
         if to.iter().filter(|(k, _)| !own(k)).count() != from.len() {
             return Err(NetError::Invalid(format!(
@@ -269,6 +278,30 @@ impl Checkpoint {
             };
             va.set(&v)?;
         }
+        Ok(())
+    }
+
+    /// Sets the anchors of [`NetConfig::y_anchors`] (`K` canonical points, for example
+    /// from [`crate::y_anchors_from`]); an error if the model has none or `K` differs.
+    pub fn set_y_anchors(&mut self, anchors: &[[f32; 3]]) -> Result<()> {
+        let k = self.meta.config.y_anchors;
+        if k == 0 || anchors.len() != k {
+            return Err(NetError::Invalid(format!(
+                "the `{}` configuration has {k} y anchors, {} were given",
+                self.meta.config.name,
+                anchors.len()
+            )));
+        }
+        let data = self
+            .vars
+            .data()
+            .lock()
+            .map_err(|_| NetError::Invalid("variable map poisoned".into()))?;
+        let var = data
+            .get("y_anchors")
+            .ok_or_else(|| NetError::Invalid("the model has no `y_anchors`".into()))?;
+        let flat: Vec<f32> = anchors.iter().flatten().copied().collect();
+        var.set(&Tensor::from_vec(flat, (k, 3), var.device())?)?;
         Ok(())
     }
 

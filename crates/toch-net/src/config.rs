@@ -41,6 +41,15 @@ pub struct NetConfig {
     /// ([`crate::InferOptions::confidence`]). Older checkpoints: false.
     #[serde(default)]
     pub confidence_head: bool,
+    /// With K > 0, the decoder's own y (where the input has no correspondence) is a
+    /// classification over K anchor points on the canonical hand instead of a regression:
+    /// `y = Σ_k softmax(l)_k · a_k`, trained with a cross-entropy on the anchor nearest the
+    /// true y. A regression under an MSE predicts the mean of the hand parts that may touch
+    /// a point, which lies between them, off the hand; a classification picks one. The
+    /// anchors `a_k` are weights of the model (initialised by k-means over the training
+    /// set's contacts, [`crate::y_anchors_from`]). Older checkpoints: 0.
+    #[serde(default)]
+    pub y_anchors: usize,
 }
 
 impl NetConfig {
@@ -73,6 +82,7 @@ impl NetConfig {
             window: 30,
             query_field: false,
             confidence_head: false,
+            y_anchors: 0,
         }
     }
 
@@ -115,6 +125,16 @@ impl NetConfig {
         }
     }
 
+    /// `residual` with its own y classified over 128 anchors on the hand
+    /// ([`NetConfig::y_anchors`]); warm-starts from a `residual` checkpoint.
+    pub fn residual_anchors() -> NetConfig {
+        NetConfig {
+            name: "residual-anchors".into(),
+            y_anchors: 128,
+            ..NetConfig::residual()
+        }
+    }
+
     /// Per-point channels of a query: position and normal (6), plus the input field's
     /// `c, y, d` (5) with [`NetConfig::query_field`].
     pub fn query_dim(&self) -> usize {
@@ -145,6 +165,7 @@ impl NetConfig {
             "tiny" => Some(NetConfig::tiny()),
             "residual" => Some(NetConfig::residual()),
             "residual-confidence" => Some(NetConfig::residual_confidence()),
+            "residual-anchors" => Some(NetConfig::residual_anchors()),
             _ => None,
         }
     }

@@ -33,3 +33,4 @@ pub use infer::{
     InferOptions, Stitch, check_compatible, check_space, contact_confidence, denoise, transfer,
 };
 pub use model::{INFER_POINTS_PER_PASS, Prediction, TemporalPointAE};
+pub use train::y_anchors_from;

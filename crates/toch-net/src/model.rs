@@ -19,6 +19,9 @@ pub struct Prediction {
     /// With [`NetConfig::confidence_head`]: logits of the probability that the point is a
     /// contact with a right y and d, `(B, T, N)`.
     pub conf_logit: Option<Tensor>,
+    /// With [`NetConfig::y_anchors`], in training ([`TemporalPointAE::forward`]) only: the
+    /// anchor logits `(B, T, N, K)` and the anchors `(K, 3)` (canonical), for the loss.
+    pub y_anchor_logit: Option<(Tensor, Tensor)>,
 }
 
 /// The auto-encoder. Encoder: four per-frame PointNet blocks (the last global), a
@@ -42,6 +45,8 @@ pub struct TemporalPointAE {
     dec_res: Option<(PointLinear, PointLinear)>,
     /// With [`NetConfig::confidence_head`]: the confidence head.
     dec_conf: Option<PointLinear>,
+    /// With [`NetConfig::y_anchors`]: the anchor logits' head and the anchors `(K, 3)`.
+    dec_anchor: Option<(PointLinear, Tensor)>,
 }
 
 impl TemporalPointAE {
@@ -91,7 +96,20 @@ impl TemporalPointAE {
             } else {
                 None
             },
+            dec_anchor: if config.y_anchors > 0 {
+                Some((
+                    PointLinear::new(2 * config.head_width, config.y_anchors, vb.pp("dec_anchor"))?,
+                    vb.get((config.y_anchors, 3), "y_anchors")?,
+                ))
+            } else {
+                None
+            },
         })
+    }
+
+    /// The anchors of [`NetConfig::y_anchors`] `(K, 3)`, canonical; `None` without.
+    pub fn y_anchors(&self) -> Option<&Tensor> {
+        self.dec_anchor.as_ref().map(|(_, a)| a)
     }
 
     /// The configuration.
@@ -126,16 +144,18 @@ impl TemporalPointAE {
     /// normal, then with [`NetConfig::query_field`] the input field there, `c, y, d`
     /// (metres) (`Q` = [`NetConfig::query_dim`]).
     pub fn decode(&self, z: &Tensor, query: &Tensor) -> Result<Prediction> {
-        self.decode_in_passes(z, query, usize::MAX)
+        self.decode_in_passes(z, query, usize::MAX, true)
     }
 
     /// [`TemporalPointAE::decode`] with the per-point layers run on at most
-    /// `frames_per_pass` frames at a time (the same result to the bit).
+    /// `frames_per_pass` frames at a time (the same result to the bit). `with_logits`
+    /// keeps the anchor logits (training's loss needs them; inference does not).
     fn decode_in_passes(
         &self,
         z: &Tensor,
         query: &Tensor,
         frames_per_pass: usize,
+        with_logits: bool,
     ) -> Result<Prediction> {
         let (b, t, n, _) = query.dims4()?;
         let r = self.dec_rnn.forward(z)?; // (B, T, 2Hd)
@@ -143,23 +163,38 @@ impl TemporalPointAE {
         let r = r.reshape((b * t, hd))?;
         let q = query.reshape((b * t, n, self.config.query_dim()))?;
         let out = in_passes(b * t, frames_per_pass, |start, len| {
-            self.decode_frames(&r.narrow(0, start, len)?, &q.narrow(0, start, len)?)
+            self.decode_frames(
+                &r.narrow(0, start, len)?,
+                &q.narrow(0, start, len)?,
+                with_logits,
+            )
         })?;
+        let mut extra = out[3..].iter();
+        let conf_logit = match &self.dec_conf {
+            Some(_) => extra.next().map(|q| q.reshape((b, t, n))).transpose()?,
+            None => None,
+        };
+        let y_anchor_logit = match (&self.dec_anchor, with_logits) {
+            (Some((_, anchors)), true) => match extra.next() {
+                Some(l) => Some((l.reshape((b, t, n, ()))?, anchors.clone())),
+                None => None,
+            },
+            _ => None,
+        };
         Ok(Prediction {
             c_logit: out[0].reshape((b, t, n))?,
             y: out[1].reshape((b, t, n, 3))?,
             d_dm: out[2].reshape((b, t, n))?,
-            conf_logit: match out.get(3) {
-                Some(q) => Some(q.reshape((b, t, n))?),
-                None => None,
-            },
+            conf_logit,
+            y_anchor_logit,
         })
     }
 
     /// The per-point part of the decoder on F frames: the GRU state `(F, 2Hd)` and the
     /// queries `(F, N, Q)` → the contact logit `(F, N, 1)`, y `(F, N, 3)`, d `(F, N, 1)`
-    /// and, with the confidence head, its logit `(F, N, 1)`.
-    fn decode_frames(&self, r: &Tensor, q: &Tensor) -> Result<Vec<Tensor>> {
+    /// and, with the confidence head, its logit `(F, N, 1)`, then with the anchors and
+    /// `with_logits` their logits `(F, N, K)`.
+    fn decode_frames(&self, r: &Tensor, q: &Tensor, with_logits: bool) -> Result<Vec<Tensor>> {
         // [GRU state broadcast to every point | query position and normal (| field)]
         let mut h = self.dec[0].forward_parts(Some(r), &[q])?;
         for block in &self.dec[1..] {
@@ -169,7 +204,18 @@ impl TemporalPointAE {
         // The y and d heads see the contact probability: [h | σ(c)].
         let p = candle_nn::ops::sigmoid(&c_logit)?;
         let h = self.dec_block3.forward_parts(None, &[&h, &p])?;
-        let mut y = self.dec_corr.forward(&h)?;
+        let mut anchor_logit = None;
+        let mut y = match &self.dec_anchor {
+            Some((head, anchors)) => {
+                // y = Σ_k softmax(l)_k · a_k: a point on the hand, not between its parts.
+                let l = head.forward(&h)?; // (F, N, K)
+                let p = candle_nn::ops::softmax_last_dim(&l)?;
+                let y = p.broadcast_matmul(anchors)?;
+                anchor_logit = Some(l);
+                y
+            }
+            None => self.dec_corr.forward(&h)?,
+        };
         let mut d_dm = self.dec_dist.forward(&h)?;
         if let Some((corr_res, dist_res)) = &self.dec_res {
             // Where the input has a correspondence, a correction of its y and d (d in
@@ -185,6 +231,9 @@ impl TemporalPointAE {
         if let Some(head) = &self.dec_conf {
             // From the features the y and d heads read: what they know of their own error.
             out.push(head.forward(&h)?);
+        }
+        if let (Some(l), true) = (anchor_logit, with_logits) {
+            out.push(l);
         }
         Ok(out)
     }
@@ -202,7 +251,7 @@ impl TemporalPointAE {
         let n = input.dim(2)?.max(query.dim(2)?).max(1);
         let frames_per_pass = (INFER_POINTS_PER_PASS / n).max(1);
         let z = self.encode_in_passes(input, frames_per_pass)?;
-        self.decode_in_passes(&z, query, frames_per_pass)
+        self.decode_in_passes(&z, query, frames_per_pass, false)
     }
 }
 

@@ -5,6 +5,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use candle_core::{D, Device, Tensor, Var};
+use glam::Vec3;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
@@ -60,6 +61,11 @@ pub struct TrainConfig {
     /// denoised field stays the warm start's, and only its weighting is learned.
     #[serde(default)]
     pub train_only_confidence: bool,
+    /// Weight of the anchor classification's cross-entropy ([`crate::NetConfig::y_anchors`]),
+    /// over the truth's contacts: the target is the anchor nearest the true y.
+    /// Configurations without anchors ignore it. Older runs: 1.
+    #[serde(default = "one")]
+    pub anchor_weight: f64,
     /// Seed of sampling and augmentation.
     pub seed: u64,
     /// Cap on training windows per epoch (0: all).
@@ -85,6 +91,7 @@ impl Default for TrainConfig {
             confidence_tolerance_y: confidence_tolerance_y(),
             confidence_tolerance_d_m: confidence_tolerance_d_m(),
             train_only_confidence: false,
+            anchor_weight: 1.0,
             seed: 0,
             max_windows_per_epoch: 0,
             augment: true,
@@ -128,6 +135,9 @@ pub struct LossParts {
     /// The confidence head's BCE (0 without the head). Older logs: 0.
     #[serde(default)]
     pub conf: f64,
+    /// The anchor classification's cross-entropy (0 without anchors). Older logs: 0.
+    #[serde(default)]
+    pub anchor: f64,
 }
 
 impl LossParts {
@@ -138,6 +148,7 @@ impl LossParts {
         self.y += p.y * w;
         self.d += p.d * w;
         self.conf += p.conf * w;
+        self.anchor += p.anchor * w;
     }
 
     /// The parts divided by `n`.
@@ -148,6 +159,7 @@ impl LossParts {
             y: self.y / n,
             d: self.d / n,
             conf: self.conf / n,
+            anchor: self.anchor / n,
         }
     }
 }
@@ -235,14 +247,44 @@ pub fn loss(
         conf = lq.to_scalar::<f32>()? as f64;
         total = (total + (lq * config.confidence_weight)?)?;
     }
+    let mut anchor = 0.0;
+    if let Some((logits, anchors)) = &pred.y_anchor_logit {
+        let la = anchor_loss(logits, anchors, &t.y, &contacts, m)?;
+        anchor = la.to_scalar::<f32>()? as f64;
+        total = (total + (la * config.anchor_weight)?)?;
+    }
     let parts = LossParts {
         total: total.to_scalar::<f32>()? as f64,
         c: bce.to_scalar::<f32>()? as f64,
         y: ly.to_scalar::<f32>()? as f64,
         d: ld.to_scalar::<f32>()? as f64,
         conf,
+        anchor,
     };
     Ok((total, parts))
+}
+
+/// The anchor classification's cross-entropy: `−log softmax(l)_{k*}` with `k*` the anchor
+/// nearest the true y, weighted per point by `contacts` and divided by `m`.
+fn anchor_loss(
+    logits: &Tensor,
+    anchors: &Tensor,
+    y: &Tensor,
+    contacts: &Tensor,
+    m: f64,
+) -> Result<Tensor> {
+    let k = anchors.dim(0)?;
+    let dims = y.dims().to_vec(); // (B, T, N, 3)
+    let flat_y = y.reshape(((), 3))?;
+    let a = anchors.detach();
+    // ‖y − a‖² = ‖y‖² − 2 y·a + ‖a‖²; the ‖y‖² term does not change the argmin.
+    let score = (flat_y.matmul(&a.t()?)? * -2.0)?.broadcast_add(&a.sqr()?.sum(1)?.unsqueeze(0)?)?;
+    let nearest = score.argmin_keepdim(1)?; // (P, 1) u32
+    let logp = candle_nn::ops::log_softmax(&logits.reshape(((), k))?, 1)?;
+    let picked = logp.gather(&nearest, 1)?.reshape(&dims[..3])?;
+    Ok((picked.neg()? * contacts)?
+        .sum_all()?
+        .affine(1.0 / m, 0.0)?)
 }
 
 /// The confidence head's loss (see [`TrainConfig::confidence_weight`]): its target is
@@ -553,6 +595,74 @@ fn with_resume_recorded(
     meta
 }
 
+/// Anchors for [`crate::NetConfig::y_anchors`]: a k-means (farthest-point start, 20
+/// Lloyd steps) of the true y of the contacts in up to 200 windows of `train`, spread
+/// evenly over it. Deterministic; canonical units.
+pub fn y_anchors_from(train: &FieldDataset, config: &crate::NetConfig) -> Result<Vec<[f32; 3]>> {
+    let k = config.y_anchors;
+    let n = train.num_windows();
+    let take = n.min(200);
+    let ids: Vec<usize> = (0..take).map(|i| i * n / take.max(1)).collect();
+    let mut ys: Vec<Vec3> = Vec::new();
+    for chunk in ids.chunks(16) {
+        let b = train.batch(
+            chunk,
+            config,
+            Sampling {
+                augment: false,
+                epoch: 1,
+                seed: 0,
+            },
+        )?;
+        for (i, &c) in b.c.iter().enumerate() {
+            if c > 0.5 {
+                ys.push(Vec3::new(b.y[3 * i], b.y[3 * i + 1], b.y[3 * i + 2]));
+            }
+        }
+    }
+    // Every 1 in `stride`: at most 40,000 points for the k-means.
+    let stride = ys.len().div_ceil(40_000).max(1);
+    let ys: Vec<Vec3> = ys.into_iter().step_by(stride).collect();
+    if ys.len() < k {
+        return Err(NetError::Data(format!(
+            "{} contacts in the training windows, fewer than the {k} y anchors",
+            ys.len()
+        )));
+    }
+    let mut centres = vec![ys[0]];
+    let mut nearest: Vec<f32> = ys.iter().map(|y| y.distance_squared(ys[0])).collect();
+    while centres.len() < k {
+        let (far, _) = nearest
+            .iter()
+            .enumerate()
+            .fold((0, -1.0f32), |b, (i, &d)| if d > b.1 { (i, d) } else { b });
+        centres.push(ys[far]);
+        for (d, y) in nearest.iter_mut().zip(&ys) {
+            *d = d.min(y.distance_squared(ys[far]));
+        }
+    }
+    for _ in 0..20 {
+        let mut sum = vec![Vec3::ZERO; k];
+        let mut count = vec![0usize; k];
+        for y in &ys {
+            let j = (0..k)
+                .min_by(|&a, &b| {
+                    y.distance_squared(centres[a])
+                        .total_cmp(&y.distance_squared(centres[b]))
+                })
+                .unwrap_or(0);
+            sum[j] += *y;
+            count[j] += 1;
+        }
+        for j in 0..k {
+            if count[j] > 0 {
+                centres[j] = sum[j] / count[j] as f32;
+            }
+        }
+    }
+    Ok(centres.iter().map(|c| c.to_array()).collect())
+}
+
 // The run's inputs are all distinct things a caller chooses; a struct would only rename them.
 #[allow(clippy::too_many_arguments)]
 /// Trains `ck` on `train` (validating on `val`) writing into `out`: after every epoch the
@@ -715,6 +825,7 @@ mod tests {
             y: Tensor::new(&[[[[0.3f32, 0.0, 0.0], [0.6, 0.0, 0.0]]]], &dev).unwrap(),
             d_dm: Tensor::new(&[[[1.0f32, 2.0]]], &dev).unwrap(),
             conf_logit: None,
+            y_anchor_logit: None,
         };
         let base = TrainConfig {
             y_weight: 1.0,
@@ -779,6 +890,7 @@ mod tests {
             .unwrap(),
             d_dm: Tensor::zeros((1, 1, 4), candle_core::DType::F32, &dev).unwrap(),
             conf_logit: Some(Tensor::new(&[[[2.0f32, 5.0, -1.0, 1.0]]], &dev).unwrap()),
+            y_anchor_logit: None,
         };
         let sp = |x: f64| (1.0 + x.exp()).ln();
         let e = (-1.0f64).exp();
@@ -788,6 +900,7 @@ mod tests {
         let (_, without) = loss(
             &Prediction {
                 conf_logit: None,
+                y_anchor_logit: None,
                 ..pred.clone()
             },
             &t,
@@ -804,6 +917,29 @@ mod tests {
     /// The moments hold values, not the expressions that made them: a moment that
     /// recorded its operation would keep every earlier step's moments alive (a leak of a
     /// few parameter-sized tensors per step, which is what training had).
+    /// The anchor loss by hand: two anchors, three points (the third not a contact); the
+    /// target of each contact is its nearest anchor, and the loss is the mean over the
+    /// contacts of `−log softmax(l)` there.
+    #[test]
+    fn the_anchor_loss_is_the_cross_entropy_of_the_nearest_anchor() {
+        let dev = Device::Cpu;
+        let anchors = Tensor::new(&[[0.0f32, 0.0, 0.0], [1.0, 0.0, 0.0]], &dev).unwrap();
+        let logits = Tensor::new(&[[[[2.0f32, 0.0], [0.5, 1.5], [3.0, -3.0]]]], &dev).unwrap();
+        let y = Tensor::new(
+            &[[[[0.1f32, 0.0, 0.0], [0.9, 0.2, 0.0], [1.0, 0.0, 0.0]]]],
+            &dev,
+        )
+        .unwrap();
+        let contacts = Tensor::new(&[[[1.0f32, 1.0, 0.0]]], &dev).unwrap();
+        let got = anchor_loss(&logits, &anchors, &y, &contacts, 2.0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64;
+        let nll = |own: f64, other: f64| -(own - (own.exp() + other.exp()).ln());
+        let want = (nll(2.0, 0.0) + nll(1.5, 0.5)) / 2.0;
+        assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+    }
+
     #[test]
     fn adam_moments_do_not_record_their_history() {
         let dev = Device::Cpu;

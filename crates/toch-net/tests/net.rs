@@ -89,6 +89,17 @@ fn tiny_run(epochs: usize) -> TrainConfig {
     }
 }
 
+/// Trains `ck` on `data` without validation (quietly, into `out`) and evaluates it there.
+fn train_and_evaluate(
+    ck: &mut Checkpoint,
+    data: &FieldDataset,
+    out: &std::path::Path,
+    run: &TrainConfig,
+) -> toch_net::train::LossParts {
+    train(ck, data, None, out, run, false, &cpu(), &mut |_| {}).unwrap();
+    evaluate(ck, data, run, &cpu()).unwrap()
+}
+
 #[test]
 fn a_tiny_model_overfits_a_few_windows() {
     let dir = tempfile::tempdir().unwrap();
@@ -493,18 +504,7 @@ fn the_confidence_head_is_learned_on_a_frozen_network() {
         .filter(|(k, _)| !k.starts_with("dec_conf."))
         .map(|(k, v)| (k, flat(v.as_tensor())))
         .collect();
-    train(
-        &mut ck,
-        &data,
-        None,
-        &dir.path().join("run"),
-        &run,
-        false,
-        &cpu(),
-        &mut |_| {},
-    )
-    .unwrap();
-    let after = evaluate(&ck, &data, &run, &cpu()).unwrap();
+    let after = train_and_evaluate(&mut ck, &data, &dir.path().join("run"), &run);
     assert!(
         before.conf > 0.0 && after.conf < 0.9 * before.conf,
         "{before:?} -> {after:?}"
@@ -674,15 +674,162 @@ fn residual_model_corrects_the_input_field() {
     assert!(e.contains("cannot decode on another object"), "{e}");
 }
 
+/// The y anchors: a residual model with them starts from one without (the anchor head at
+/// zero, so until the anchors are set every output but y is the source's); wherever the
+/// input has no correspondence y is then a convex combination of the anchors (their mean
+/// from the zero head), elsewhere the input's own y corrected as before; the anchors
+/// are checked for number; and the weights carry the anchors through a save and load.
+#[test]
+fn y_anchors_make_the_decoders_own_y_a_point_among_them() {
+    let residual = NetConfig {
+        name: "tiny-residual".into(),
+        query_field: true,
+        ..NetConfig::tiny()
+    };
+    let k = 4;
+    let anchored = NetConfig {
+        name: "tiny-anchored".into(),
+        y_anchors: k,
+        ..residual.clone()
+    };
+    let src = Checkpoint::init(&residual, common::meta(&residual), 1, &cpu()).unwrap();
+    let mut ck = Checkpoint::init(&anchored, common::meta(&anchored), 2, &cpu()).unwrap();
+    let hw = anchored.head_width;
+    assert_eq!(
+        ck.num_parameters(),
+        src.num_parameters() + (2 * hw + 1) * k + 3 * k
+    );
+    ck.copy_weights_from(&src).unwrap();
+    assert!(
+        ck.set_y_anchors(&[[0.0; 3]; 3]).is_err(),
+        "three anchors for four"
+    );
+    let anchors = [
+        [0.1f32, 0.0, 0.0],
+        [0.0, 0.3, 0.0],
+        [0.0, 0.0, -0.2],
+        [0.5, 0.5, 0.5],
+    ];
+    ck.set_y_anchors(&anchors).unwrap();
+    let x = Tensor::rand(0f32, 1f32, (1, 30, 40, 11), &cpu()).unwrap();
+    // Query channel 6 is the input's c: 0 on the first 20 points, 1 on the rest.
+    let q = Tensor::rand(0f32, 1f32, (1, 30, 40, 11), &cpu()).unwrap();
+    let c_in = Tensor::cat(
+        &[
+            Tensor::zeros((1, 30, 20, 1), candle_core::DType::F32, &cpu()).unwrap(),
+            Tensor::ones((1, 30, 20, 1), candle_core::DType::F32, &cpu()).unwrap(),
+        ],
+        2,
+    )
+    .unwrap();
+    let q = Tensor::cat(
+        &[q.narrow(3, 0, 6).unwrap(), c_in, q.narrow(3, 7, 4).unwrap()],
+        3,
+    )
+    .unwrap();
+    let (a, b) = (
+        src.model.forward(&x, &q).unwrap(),
+        ck.model.forward(&x, &q).unwrap(),
+    );
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(flat(&a.c_logit), flat(&b.c_logit));
+    assert_eq!(flat(&a.d_dm), flat(&b.d_dm));
+    let (ya, yb) = (flat(&a.y), flat(&b.y));
+    let mean: Vec<f32> = (0..3)
+        .map(|j| anchors.iter().map(|p| p[j]).sum::<f32>() / k as f32)
+        .collect();
+    for p in 0..30 * 40 {
+        for j in 0..3 {
+            if p % 40 < 20 {
+                assert!(
+                    (yb[3 * p + j] - mean[j]).abs() < 1e-6,
+                    "point {p}: {}",
+                    yb[3 * p + j]
+                );
+            } else {
+                assert_eq!(ya[3 * p + j], yb[3 * p + j], "point {p}: the input's own y");
+            }
+        }
+    }
+    let (logits, got) = b.y_anchor_logit.as_ref().unwrap();
+    assert_eq!(logits.dims(), &[1, 30, 40, k]);
+    assert_eq!(
+        flat(got),
+        anchors.iter().flatten().copied().collect::<Vec<_>>()
+    );
+    assert!(ck.model.infer(&x, &q).unwrap().y_anchor_logit.is_none());
+
+    let dir = tempfile::tempdir().unwrap();
+    ck.save(&dir.path().join("a")).unwrap();
+    let back = Checkpoint::load(&dir.path().join("a"), &cpu()).unwrap();
+    assert_eq!(
+        flat(back.model.y_anchors().unwrap()),
+        flat(ck.model.y_anchors().unwrap())
+    );
+
+    // Anchors from data: deterministic, distinct, inside the box of the contacts' y;
+    // trained from there, the classification learns (its cross-entropy falls).
+    common::dataset(dir.path(), 300, 1, 45);
+    let data = FieldDataset::open(dir.path(), "train").unwrap();
+    let placed = toch_net::y_anchors_from(&data, &anchored).unwrap();
+    assert_eq!(placed, toch_net::y_anchors_from(&data, &anchored).unwrap());
+    assert_eq!(placed.len(), k);
+    let batch = data
+        .batch(
+            &(0..data.num_windows()).collect::<Vec<_>>(),
+            &anchored,
+            Sampling {
+                augment: false,
+                epoch: 1,
+                seed: 0,
+            },
+        )
+        .unwrap();
+    for j in 0..3 {
+        let ys = batch
+            .c
+            .iter()
+            .enumerate()
+            .filter(|(_, c)| **c > 0.5)
+            .map(|(i, _)| batch.y[3 * i + j]);
+        let (lo, hi) = ys.fold((f32::MAX, f32::MIN), |(a, b), v| (a.min(v), b.max(v)));
+        assert!(
+            placed.iter().all(|a| a[j] >= lo && a[j] <= hi),
+            "{placed:?}"
+        );
+    }
+    for (i, a) in placed.iter().enumerate() {
+        assert!(placed[..i].iter().all(|b| b != a), "{placed:?}");
+    }
+    ck.set_y_anchors(&placed).unwrap();
+    // Two windows, one step an epoch; from a zero head the cross-entropy moves slowly.
+    let run = TrainConfig {
+        anchor_weight: 10.0,
+        ..tiny_run(80)
+    };
+    let before = evaluate(&ck, &data, &run, &cpu()).unwrap();
+    let after = train_and_evaluate(&mut ck, &data, &dir.path().join("run"), &run);
+    assert!(
+        before.anchor > 0.0 && after.anchor < 0.8 * before.anchor,
+        "{before:?} -> {after:?}"
+    );
+}
+
 /// Inference runs the per-frame layers in passes of ~16 k points; the result must be the
-/// one-pass forward's to the bit, for the paper's decoder, the residual one and the
-/// residual one with the confidence head.
+/// one-pass forward's to the bit, for the paper's decoder, the residual one, the residual
+/// one with the confidence head, and with it and y anchors.
 #[test]
 fn inference_in_passes_is_the_forward_to_the_bit() {
-    for (query_field, confidence_head) in [(false, false), (true, false), (true, true)] {
+    for (query_field, confidence_head, y_anchors) in [
+        (false, false, 0),
+        (true, false, 0),
+        (true, true, 0),
+        (true, true, 6),
+    ] {
         let mut config = NetConfig::tiny();
         config.query_field = query_field;
         config.confidence_head = confidence_head;
+        config.y_anchors = y_anchors;
         let ck = Checkpoint::init(&config, common::meta(&config), 3, &cpu()).unwrap();
         // 2 windows × 30 frames × 1,000 points: 16 frames per pass, 4 passes.
         let n = 1000;
