@@ -104,6 +104,11 @@ pub fn run(
     let mut input = FieldAgreement::default();
     let mut denoised = vec![FieldAgreement::default(); thresholds.len() * stitches.len()];
     let mut denoised_new = denoised.clone();
+    // A cascade's input is the temporal fit's field; the tracker's own field is scored
+    // beside it, on all points and on those the temporal fit's field lacks: does it hold
+    // what the cascade does not see?
+    let mut raw = FieldAgreement::default();
+    let mut raw_new = FieldAgreement::default();
     let cascade = refine.resolved_field_source(&ck) == toch::FieldSource::TemporalFit;
     let mut sequences = 0;
     let ecfg = EvalConfig::default();
@@ -137,6 +142,11 @@ pub fn run(
             };
             let noisy_field = fc.compute(&source.hand_vertices_object_frame(&model)?)?;
             let truth_new = not_in(&truth, &noisy_field);
+            if cascade {
+                let raw_field = fc.compute(&noisy.hand_vertices_object_frame(&model)?)?;
+                raw.add(&raw_field, &truth)?;
+                raw_new.add(&not_in(&raw_field, &noisy_field), &truth_new)?;
+            }
             input.add(&noisy_field, &truth)?;
             let mut refined_field = None;
             for (ti, &threshold) in thresholds.iter().enumerate() {
@@ -210,6 +220,10 @@ pub fn run(
         )
     };
     md += &line("input field", "—", "—", &input);
+    if cascade {
+        md += &line("tracker's field", "—", "—", &raw);
+        md += &line("tracker's field, new", "—", "—", &raw_new);
+    }
     for (label, table) in [("denoised", &denoised), ("denoised, new", &denoised_new)] {
         for (ti, threshold) in thresholds.iter().enumerate() {
             for (si, stitch) in stitches.iter().enumerate() {

@@ -145,6 +145,32 @@ pub fn correspondences_within(
         .collect()
 }
 
+/// Refuses a correspondence that no field produces, naming its frame and place: a
+/// triangle outside the template, barycentric coordinates or a target that are not
+/// finite, or a weight outside [0, 1] (a downstream caller's own correspondences are
+/// checked here; those of [`correspondences`] always pass).
+fn check_correspondences(corrs: &[Vec<Correspondence>], triangles: usize) -> Result<()> {
+    for (t, frame) in corrs.iter().enumerate() {
+        for (k, c) in frame.iter().enumerate() {
+            let what = if c.triangle as usize >= triangles {
+                format!("triangle {} (the template has {triangles})", c.triangle)
+            } else if !c.barycentric.iter().all(|b| b.is_finite()) {
+                format!("barycentric coordinates {:?}", c.barycentric)
+            } else if !c.target.is_finite() {
+                format!("target {}", c.target)
+            } else if !(0.0..=1.0).contains(&c.weight) {
+                format!("weight {} (not in [0, 1])", c.weight)
+            } else {
+                continue;
+            };
+            return Err(FitError::Mismatch(format!(
+                "correspondence {k} of frame {t}: {what}"
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Fits one window in the field's frame. `model` must be the right-side model the field
 /// was computed for (its sealed faces are `template.faces`); `init` gives one frame's
 /// parameters each (axis-angle, flat mean) and `betas` the shared shape.
@@ -188,6 +214,7 @@ fn fit_window_impl(
         ));
     }
     config.weights.validate()?;
+    check_correspondences(corrs, template.faces.len())?;
     if init.len() != corrs.len() {
         return Err(FitError::Mismatch(format!(
             "{} initial frames for {} field frames",

@@ -656,6 +656,83 @@ fn degenerate_correspondences_give_finite_fits() {
     }
 }
 
+/// Correspondences no field produces are refused with an error that names them, never a
+/// panic or a silent fit: a triangle past the template's, a NaN barycentric coordinate,
+/// an infinite target, and weights outside [0, 1] (NaN included); weights 0 and 1 pass.
+#[test]
+fn impossible_correspondences_are_refused() {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let template = CanonicalTemplate::new(&model).unwrap();
+    let (_, gt) = ground_truth(&model, 2);
+    let init: Vec<toch_mano::HandParams> = (0..gt.len()).map(|f| gt.hand_params(f)).collect();
+    let good = toch_fit::Correspondence {
+        triangle: 100,
+        barycentric: [1.0 / 3.0; 3],
+        target: glam::Vec3::new(0.01, 0.02, 0.03),
+        weight: 1.0,
+    };
+    let fit = |c: toch_fit::Correspondence| {
+        let corrs = vec![vec![good], vec![good, c]];
+        toch_fit::fit_window(&model, &template, &corrs, &init, &FitConfig::default())
+    };
+    for (c, says) in [
+        (
+            toch_fit::Correspondence {
+                triangle: template.faces.len() as u32,
+                ..good
+            },
+            "triangle",
+        ),
+        (
+            toch_fit::Correspondence {
+                barycentric: [f32::NAN, 0.5, 0.5],
+                ..good
+            },
+            "barycentric",
+        ),
+        (
+            toch_fit::Correspondence {
+                target: glam::Vec3::new(0.0, f32::INFINITY, 0.0),
+                ..good
+            },
+            "target",
+        ),
+        (
+            toch_fit::Correspondence {
+                weight: 1.5,
+                ..good
+            },
+            "weight",
+        ),
+        (
+            toch_fit::Correspondence {
+                weight: -0.1,
+                ..good
+            },
+            "weight",
+        ),
+        (
+            toch_fit::Correspondence {
+                weight: f32::NAN,
+                ..good
+            },
+            "weight",
+        ),
+    ] {
+        let e = fit(c).unwrap_err().to_string();
+        assert!(
+            e.contains("correspondence 1 of frame 1") && e.contains(says),
+            "{says}: {e}"
+        );
+    }
+    for w in [0.0, 1.0] {
+        assert!(
+            fit(toch_fit::Correspondence { weight: w, ..good }).is_ok(),
+            "{w}"
+        );
+    }
+}
+
 /// The template point of `ys` (a frame's, not empty) farthest from `y`: what a network's
 /// wrong y is made of in the tests below.
 fn farthest(ys: &[glam::Vec3], y: glam::Vec3) -> glam::Vec3 {
