@@ -145,8 +145,32 @@ pub struct TransferArgs {
     /// Hand model: `builtin` or a MANO file (mapped to the checkpoint's, as in `refine`).
     #[arg(long, default_value = "builtin")]
     pub hand_model: String,
+    /// σ(logit) above which a decoded point is a correspondence [default: refine's, 6/7].
+    #[arg(long, value_name = "P")]
+    pub threshold: Option<f32>,
+    /// Weight each decoded correspondence by its confidence (as `refine --confidence`).
+    #[arg(long)]
+    pub confidence: bool,
     #[command(flatten)]
     pub pose: crate::common::PoseArgs,
+}
+
+/// `--threshold` and `--confidence` (refine's and transfer's) into `options`.
+fn set_contact_flags(
+    options: &mut RefineOptions,
+    threshold: Option<f32>,
+    confidence: bool,
+) -> Result<()> {
+    if let Some(t) = threshold {
+        // A probability at 0 or 1 keeps every point or none, and the confidence's
+        // recalibration divides by it and by 1 − it.
+        if !(t > 0.0 && t < 1.0) {
+            bail!("--threshold must be a probability strictly between 0 and 1, not {t}");
+        }
+        options.infer.threshold = t;
+    }
+    options.infer.confidence = confidence;
+    Ok(())
 }
 
 /// What the fields the hand was fitted to came from, in words.
@@ -476,10 +500,7 @@ pub fn run(args: &Args) -> Result<()> {
     options.fit.weights = weights;
     options.fit.gate_m = args.gate_mm.map(|g| g * 1e-3);
     options.fit.max_distance_m = args.max_distance_mm.map(|m| m * 1e-3);
-    if let Some(t) = args.threshold {
-        options.infer.threshold = t;
-    }
-    options.infer.confidence = args.confidence;
+    set_contact_flags(&mut options, args.threshold, args.confidence)?;
     options.infer.stitch = match args.stitch.as_str() {
         "owner" => toch_net::Stitch::Owner,
         _ => toch_net::Stitch::Blend,
@@ -517,7 +538,8 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
     let (_, target) = load_object(&args.target_object, ObjectUse::Compute, None)?;
     let device = Device::Cpu;
     let ck = toch::load_checkpoint(args.checkpoint.as_deref(), &device)?;
-    let options = RefineOptions::default();
+    let mut options = RefineOptions::default();
+    set_contact_flags(&mut options, args.threshold, args.confidence)?;
     let r =
         toch::transfer(&seq, &source, &target, &model, &ck, &options, &device).map_err(|e| {
             let objects = format!(

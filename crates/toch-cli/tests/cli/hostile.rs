@@ -389,6 +389,35 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["--confidence", "`consensus` denoiser gives none"],
         ),
         (
+            // A threshold of 1 keeps no point, and NaN none either: refused, not run.
+            args(&[
+                "refine",
+                "--object",
+                &cube,
+                "--seq",
+                &p("gt.npz"),
+                "--threshold",
+                "1",
+            ]),
+            vec!["--threshold", "strictly between 0 and 1", "not 1"],
+        ),
+        (
+            args(&[
+                "transfer",
+                "--source-object",
+                &cube,
+                "--target-object",
+                &cube,
+                "--seq",
+                &p("gt.npz"),
+                "--out",
+                "OUT",
+                "--threshold",
+                "nan",
+            ]),
+            vec!["--threshold", "strictly between 0 and 1", "NaN"],
+        ),
+        (
             args(&["perturb", "--seq", &p("betas_rows.npz")]),
             vec!["betas_rows.npz", "`hand_betas`", "expected (B,)"],
         ),
