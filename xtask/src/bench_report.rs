@@ -34,6 +34,14 @@ struct Acc {
     /// Approach-band distance error × frames, and the frames.
     ad: f64,
     ad_frames: f64,
+    /// MPJPE × frames over all frames, the ground-truth contact frames and the approach
+    /// frames, and those frames (the phase breakdown).
+    phase_mpjpe: [f64; 3],
+    phase_frames: [f64; 3],
+    /// MPJPE × frames and frames over the frames hold averaging averages (the object
+    /// moves, with the pads).
+    held_mpjpe: f64,
+    held_frames: f64,
 }
 
 impl Acc {
@@ -47,6 +55,45 @@ impl Acc {
         self.pd += s.pd_max_mm;
         self.ad += r.approach_distance_error_mm * r.approach_distance_frames as f64;
         self.ad_frames += r.approach_distance_frames as f64;
+        for (i, p) in [&r.all, &r.contact_frames, &r.approach_frames]
+            .into_iter()
+            .enumerate()
+        {
+            self.phase_mpjpe[i] += p.mpjpe_mm * p.frames as f64;
+            self.phase_frames[i] += p.frames as f64;
+        }
+    }
+
+    /// [`Acc::add`], plus the MPJPE over the frames marked `held`.
+    fn add_with_holds(&mut self, r: &Report, held: &[bool]) {
+        self.add(r);
+        for (e, _) in r.per_frame_mpjpe_mm.iter().zip(held).filter(|(_, h)| **h) {
+            self.held_mpjpe += e;
+            self.held_frames += 1.0;
+        }
+    }
+
+    /// MPJPE over the contact frames, the approach frames and the rest (the hand far
+    /// from the object), mm, each with its share of the frames.
+    fn phase_row(&self, label: &str) -> String {
+        let [all, contact, approach] = self.phase_mpjpe;
+        let [n_all, n_contact, n_approach] = self.phase_frames;
+        let n_far = n_all - n_contact - n_approach;
+        let cell = |sum: f64, n: f64| {
+            if n > 0.0 {
+                format!("{:.1} ({:.0} %)", sum / n, 100.0 * n / n_all.max(1.0))
+            } else {
+                "n/a".into()
+            }
+        };
+        format!(
+            "| {label} | {} | {} | {} | {} | {} |\n",
+            cell(contact, n_contact),
+            cell(approach, n_approach),
+            cell(all - contact - approach, n_far),
+            cell(self.held_mpjpe, self.held_frames),
+            cell(all - self.held_mpjpe, n_all - self.held_frames)
+        )
     }
 
     fn row(&self, label: &str) -> String {
@@ -251,6 +298,19 @@ pub struct ProtocolRow {
     pub config: PerturbConfig,
 }
 
+/// The keys of the table's rows (`--methods`), in the order of the table.
+const METHOD_KEYS: [&str; 9] = [
+    "input",
+    "smoothing",
+    "unheld",
+    "objectless",
+    "temporal",
+    "noisy",
+    "consensus",
+    "refine",
+    "oracle",
+];
+
 /// The table's protocol named `key`, with its place among all six (the seed of each
 /// protocol's noise is its place, so that any subset sees the same noise).
 pub fn protocol_row(key: &str) -> Result<(usize, ProtocolRow)> {
@@ -326,9 +386,23 @@ pub fn run(
     checkpoint: Option<&Path>,
     overrides: &Overrides,
     protocols: Option<&str>,
+    only_methods: Option<&str>,
     hand_model: &str,
 ) -> Result<()> {
     let (options, flags) = overrides.apply()?;
+    let wanted: Vec<bool> = match only_methods {
+        None => vec![true; METHOD_KEYS.len()],
+        Some(keys) => {
+            let want: Vec<&str> = keys.split(',').map(str::trim).collect();
+            if let Some(bad) = want.iter().find(|k| !METHOD_KEYS.contains(k)) {
+                bail!(
+                    "--methods: unknown row `{bad}` ({})",
+                    METHOD_KEYS.join(", ")
+                );
+            }
+            METHOD_KEYS.iter().map(|k| want.contains(k)).collect()
+        }
+    };
     let mut rows = protocol_rows();
     if let Some(keys) = protocols {
         let want: Vec<&str> = keys.split(',').map(str::trim).collect();
@@ -346,6 +420,7 @@ pub fn run(
         && checkpoint.is_none()
         && ks.start == 0
         && protocols.is_none()
+        && only_methods.is_none()
         && hand_model == "builtin"
         && options == RefineOptions::default();
     let ecfg = EvalConfig::default();
@@ -429,6 +504,12 @@ pub fn run(
             let truth = PreparedTruth::new(&eobj, &gt, &model, &ecfg)?;
             let truth_field = fc.compute(&gt.hand_vertices_object_frame(&model)?)?;
             gt_acc.add(&truth.score(&gt)?);
+            // The frames hold averaging averages, from the true object poses (the
+            // input's are the same).
+            let mut held = vec![false; gt.len()];
+            for r in toch_fit::hold_segments(&gt, &toch_fit::HoldConfig::default())? {
+                held[r].fill(true);
+            }
             for (pi, row) in rows.iter().enumerate() {
                 eprintln!("{name} #{k}: {}", row.label);
                 // The seed of each protocol is its place among all six, so that a
@@ -441,26 +522,29 @@ pub fn run(
                 let run = |o: &RefineOptions| {
                     toch::refine(&noisy, mesh, &model, &ck, o, &device).map(|r| r.sequence)
                 };
-                let (oracle, _) = toch_fit::fit_sequence_with_object(
-                    &model,
-                    &truth_field,
-                    &noisy,
-                    &oracle_fit,
-                    grid.as_ref(),
-                )?;
-                let results = [
-                    noisy.clone(),
-                    toch::smooth_parameters(&noisy, 2),
-                    run(&unheld_fit_options)?,
-                    run(&objectless_fit_options)?,
-                    run(&temporal_fit_options)?,
-                    run(&temporal)?,
-                    run(&consensus)?,
-                    run(&options)?,
-                    oracle,
-                ];
-                for (mi, seq) in results.iter().enumerate() {
-                    table[pi][mi].add(&truth.score(seq)?);
+                // Each row's sequence, computed only when the row is asked for.
+                for (mi, _) in methods.iter().enumerate().filter(|(mi, _)| wanted[*mi]) {
+                    let seq = match mi {
+                        0 => noisy.clone(),
+                        1 => toch::smooth_parameters(&noisy, 2),
+                        2 => run(&unheld_fit_options)?,
+                        3 => run(&objectless_fit_options)?,
+                        4 => run(&temporal_fit_options)?,
+                        5 => run(&temporal)?,
+                        6 => run(&consensus)?,
+                        7 => run(&options)?,
+                        _ => {
+                            toch_fit::fit_sequence_with_object(
+                                &model,
+                                &truth_field,
+                                &noisy,
+                                &oracle_fit,
+                                grid.as_ref(),
+                            )?
+                            .0
+                        }
+                    };
+                    table[pi][mi].add_with_holds(&truth.score(&seq)?, &held);
                 }
             }
         }
@@ -475,6 +559,9 @@ pub fn run(
     command += &flags;
     if let Some(p) = protocols {
         command += &format!(" --protocols {p}");
+    }
+    if let Some(m) = only_methods {
+        command += &format!(" --methods {m}");
     }
     if hand_model != "builtin" {
         command += &format!(" --hand-model {hand_model}");
@@ -493,8 +580,25 @@ pub fn run(
             "**{}**\n\n| method | MPJPE [mm] | MPVPE [mm] | IV [cm³] | C-IoU [%] | PD [mm] | AD [mm] |\n|---|---|---|---|---|---|---|\n",
             row.label
         );
-        for (mi, m) in methods.iter().enumerate() {
+        for (mi, m) in methods.iter().enumerate().filter(|(mi, _)| wanted[*mi]) {
             md += &table[pi][mi].row(m);
+        }
+        md.push('\n');
+    }
+    // Where the error sits: by phase of the ground truth (the document keeps the issue's
+    // two target protocols, a printed run every protocol).
+    for (pi, row) in rows.iter().enumerate() {
+        if write_doc && !matches!(row.key, "B" | "Bc") {
+            continue;
+        }
+        md += &format!(
+            "**{}**, MPJPE [mm] by phase of the ground truth (share of the frames)\n\n| method | contact (≤ {:.0} mm) | approach (≤ {:.0} mm) | far | held (the object moves, ± the pads) | not held |\n|---|---|---|---|---|---|\n",
+            row.label,
+            ecfg.contact_m * 1000.0,
+            ecfg.approach_m * 1000.0
+        );
+        for (mi, m) in methods.iter().enumerate().filter(|(mi, _)| wanted[*mi]) {
+            md += &table[pi][mi].phase_row(m);
         }
         md.push('\n');
     }

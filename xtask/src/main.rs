@@ -156,6 +156,11 @@ enum Cmd {
         /// only).
         #[arg(long)]
         protocols: Option<String>,
+        /// Only these rows, comma-separated keys: input, smoothing, unheld, objectless,
+        /// temporal, noisy, consensus, refine, oracle (printed only; the rows not asked
+        /// for are not computed, for quick sweeps).
+        #[arg(long)]
+        methods: Option<String>,
         /// A fitting weight of refine's, NAME=VALUE (`toch_fit::FitWeights::named`;
         /// repeatable; printed only).
         #[arg(long = "weight", value_name = "NAME=VALUE")]
@@ -267,6 +272,7 @@ fn main() -> Result<()> {
             consensus_radius,
             consensus_share,
             protocols,
+            methods,
             weights,
             hand_model,
         } => bench_report::run(
@@ -289,6 +295,7 @@ fn main() -> Result<()> {
                 weights,
             },
             protocols.as_deref(),
+            methods.as_deref(),
             &hand_model,
         ),
         Cmd::NetEval {

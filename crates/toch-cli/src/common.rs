@@ -321,12 +321,12 @@ impl PoseArgs {
 pub struct WeightArgs {
     /// Fitting weights from a JSON object, `{"NAME": VALUE, …}`, over the defaults (names:
     /// corr, pose_velocity, joint_accel, shape, pose, input_transl, input_pose,
-    /// penetration, contact, contact_scale_m, corr_scale_m, observability; each is
+    /// input_shape, penetration, contact, contact_scale_m, corr_scale_m, observability; each is
     /// documented on `toch_fit::FitWeights`, measured in docs/BENCHMARKS.md). The
     /// observability weighting (trust the field where it sees the hand) defaults to 1e5
     /// in `fit` and to 0 in `refine`, whose denoised fields are not yet right enough for
-    /// it; the penetration and contact terms default to 0 in `fit` and to 100 and 3 in
-    /// `refine`.
+    /// it; the penetration, contact and input-shape terms default to 0 in `fit` and to
+    /// 100, 3 and 0.1 in `refine`.
     #[arg(long, value_name = "FILE.json")]
     pub weights: Option<PathBuf>,
     /// One fitting weight, NAME=VALUE (repeatable; applied after --weights and the

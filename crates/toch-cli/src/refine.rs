@@ -155,22 +155,24 @@ pub struct TransferArgs {
     pub pose: crate::common::PoseArgs,
 }
 
-/// `--threshold` and `--confidence` (refine's and transfer's) into `options`.
-fn set_contact_flags(
-    options: &mut RefineOptions,
-    threshold: Option<f32>,
-    confidence: bool,
-) -> Result<()> {
-    if let Some(t) = threshold {
+/// `--threshold` (refine's and transfer's), checked before any file is read.
+fn checked_threshold(threshold: Option<f32>) -> Result<Option<f32>> {
+    match threshold {
         // A probability at 0 or 1 keeps every point or none, and the confidence's
         // recalibration divides by it and by 1 − it.
-        if !(t > 0.0 && t < 1.0) {
-            bail!("--threshold must be a probability strictly between 0 and 1, not {t}");
+        Some(t) if !(t > 0.0 && t < 1.0) => {
+            bail!("--threshold must be a probability strictly between 0 and 1, not {t}")
         }
+        t => Ok(t),
+    }
+}
+
+/// A checked `--threshold` and `--confidence` (refine's and transfer's) into `options`.
+fn set_contact_flags(options: &mut RefineOptions, threshold: Option<f32>, confidence: bool) {
+    if let Some(t) = threshold {
         options.infer.threshold = t;
     }
     options.infer.confidence = confidence;
-    Ok(())
 }
 
 /// What the fields the hand was fitted to came from, in words.
@@ -455,6 +457,7 @@ pub fn run(args: &Args) -> Result<()> {
         ("--max-distance-mm", args.max_distance_mm.unwrap_or(0.0)),
         ("--snap-mm", args.snap_mm.unwrap_or(0.0) as f64),
     ])?;
+    let threshold = checked_threshold(args.threshold)?;
     if args.confidence && args.denoiser != "network" {
         bail!(
             "--confidence weights the network's correspondences by its confidence; the \
@@ -500,7 +503,7 @@ pub fn run(args: &Args) -> Result<()> {
     options.fit.weights = weights;
     options.fit.gate_m = args.gate_mm.map(|g| g * 1e-3);
     options.fit.max_distance_m = args.max_distance_mm.map(|m| m * 1e-3);
-    set_contact_flags(&mut options, args.threshold, args.confidence)?;
+    set_contact_flags(&mut options, threshold, args.confidence);
     options.infer.stitch = match args.stitch.as_str() {
         "owner" => toch_net::Stitch::Owner,
         _ => toch_net::Stitch::Blend,
@@ -528,6 +531,7 @@ pub fn run(args: &Args) -> Result<()> {
 
 pub fn transfer(args: &TransferArgs) -> Result<()> {
     crate::common::check_output(&args.out)?;
+    let threshold = checked_threshold(args.threshold)?;
     let seq = crate::common::read_sequence(&args.seq)?;
     let model = HandModel::from_spec(&args.hand_model, Some(seq.side), LoadOptions::default())?;
     let (seq, input_pose) = args
@@ -539,7 +543,7 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
     let device = Device::Cpu;
     let ck = toch::load_checkpoint(args.checkpoint.as_deref(), &device)?;
     let mut options = RefineOptions::default();
-    set_contact_flags(&mut options, args.threshold, args.confidence)?;
+    set_contact_flags(&mut options, threshold, args.confidence);
     let r =
         toch::transfer(&seq, &source, &target, &model, &ck, &options, &device).map_err(|e| {
             let objects = format!(

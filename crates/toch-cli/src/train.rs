@@ -194,7 +194,10 @@ pub fn run(args: &Args) -> Result<()> {
         ck.copy_weights_from(src)
             .with_context(|| format!("--init {}", path.display()))?;
     }
+    // Anchors are placed for a new run only: a resumed one restores its own.
+    let resuming = args.resume && args.out.join(toch_net::train::RESUME_FILE).is_file();
     if config.y_anchors > 0
+        && !resuming
         && init
             .as_ref()
             .is_none_or(|src| src.meta.config.y_anchors == 0)

@@ -258,7 +258,9 @@ fn fit_window_impl(
     }
     // The data terms pull toward the input; from a random start there is none.
     if config.init == Init::Input
-        && (config.weights.input_transl > 0.0 || config.weights.input_pose > 0.0)
+        && (config.weights.input_transl > 0.0
+            || config.weights.input_pose > 0.0
+            || config.weights.input_shape > 0.0)
     {
         objective = objective.with_anchor(input_vector(model, init, config.pose, s, fl)?);
     }

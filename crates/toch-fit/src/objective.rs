@@ -17,7 +17,8 @@ use crate::error::FitError;
 /// (T−1) × pose parameters, (T−2) × joints, S, T × pose parameters).
 ///
 /// The default adds weak data terms to the input (`input_transl` 0.05, `input_pose`
-/// 0.005; used only when the fit starts from the input). The official objective has
+/// 0.005; used only when the fit starts from the input; `input_shape`, off here, is
+/// refine's). The official objective has
 /// nothing that holds a frame without correspondences except the priors, whose optimum
 /// there is the flat hand: a solver that converges (ours does; the official Adam did not)
 /// then pulls such frames toward it. Measured on synthetic validation/training
@@ -46,6 +47,17 @@ pub struct FitWeights {
     /// Data term to the input root orientation and articulation (mean of squared radians;
     /// not in the official code; 0 = off; default 0.005).
     pub input_pose: f64,
+    /// Data term to the input shape β (mean over its S coefficients of the squared
+    /// difference; not in the official code; 0 = off, the default). Without it the shape
+    /// prior is the only term on β besides the correspondences, so a fit with few or none
+    /// (refine's temporal fit) returns the mean shape whatever hand the input had: a
+    /// root-relative error of several millimetres for a hand far from the mean. Off by
+    /// default because a field that is right knows the shape better than an input may:
+    /// from a start with a wrong shape, the observability weighting does not release the
+    /// coefficients whose effect the pose can mimic, and a fit to the true field kept
+    /// the wrong ones (2.2 → 3.4 mm MPJPE at 0.1). `refine`, whose fields come from the
+    /// input hand, turns it on.
+    pub input_shape: f64,
     /// Penetration of the object: mean over frames × hand vertices of the squared depth
     /// (m²) of vertices inside it, from the object's sampled signed distance (not in the
     /// official code; 0 = off; needs the object, see
@@ -105,7 +117,7 @@ impl Default for FitWeights {
 impl FitWeights {
     /// Every weight by its name (the names of the JSON form and of the CLI's
     /// `--weight NAME=VALUE`), in declaration order.
-    pub fn named(&self) -> [(&'static str, f64); 12] {
+    pub fn named(&self) -> [(&'static str, f64); 13] {
         [
             ("corr", self.corr),
             ("pose_velocity", self.pose_velocity),
@@ -114,6 +126,7 @@ impl FitWeights {
             ("pose", self.pose),
             ("input_transl", self.input_transl),
             ("input_pose", self.input_pose),
+            ("input_shape", self.input_shape),
             ("penetration", self.penetration),
             ("contact", self.contact),
             ("contact_scale_m", self.contact_scale_m),
@@ -133,6 +146,7 @@ impl FitWeights {
             "pose" => &mut self.pose,
             "input_transl" => &mut self.input_transl,
             "input_pose" => &mut self.input_pose,
+            "input_shape" => &mut self.input_shape,
             "penetration" => &mut self.penetration,
             "contact" => &mut self.contact,
             "contact_scale_m" => &mut self.contact_scale_m,
@@ -189,6 +203,7 @@ impl FitWeights {
             pose: 1e-4,
             input_transl: 0.0,
             input_pose: 0.0,
+            input_shape: 0.0,
             penetration: 0.0,
             contact: 0.0,
             contact_scale_m: 0.003,
@@ -310,7 +325,7 @@ pub struct Objective<'a> {
 /// scales, fixed when the objective is built so that it stays one smooth function.
 #[derive(Debug, Clone)]
 struct Gains {
-    /// Of the data term to the input (frame parameters; shape entries unused).
+    /// Of the data terms to the input (frame parameters, and the shape).
     input: Vec<f64>,
     /// Of the shape prior (shape entries) and the pose prior (pose entries).
     prior: Vec<f64>,
@@ -395,6 +410,7 @@ struct TermScales {
     velocity: f64,
     input_transl: f64,
     input_pose: f64,
+    input_shape: f64,
     penetration: f64,
     contact: f64,
 }
@@ -576,8 +592,9 @@ impl<'a> Objective<'a> {
             marginal_information(c, &d, n)
         };
         let shape_c = marginal_of(&corr.shape, &others.shape, s);
-        for (g, c) in gains.prior[..s].iter_mut().zip(&shape_c) {
-            *g = gain(*c, sc.shape);
+        for (k, c) in shape_c.iter().enumerate() {
+            gains.prior[k] = gain(*c, sc.shape);
+            gains.input[k] = gain(*c, sc.input_shape);
         }
         let info: Vec<Vec<f64>> = corr
             .frames
@@ -664,6 +681,11 @@ impl<'a> Objective<'a> {
             },
             input_pose: if self.anchor.is_some() {
                 per(w.input_pose, nt * (3 + np))
+            } else {
+                0.0
+            },
+            input_shape: if self.anchor.is_some() {
+                per(w.input_shape, s)
             } else {
                 0.0
             },
@@ -877,7 +899,8 @@ impl<'a> Objective<'a> {
         let mut shape = vec![0.0; s * s];
         if terms != BlockTerms::Correspondences {
             for k in 0..s {
-                shape[k * s + k] = 2.0 * sc.shape * self.prior_gain(k);
+                shape[k * s + k] =
+                    2.0 * sc.shape * self.prior_gain(k) + 2.0 * sc.input_shape * self.input_gain(k);
             }
         }
         let mut frames = Vec::with_capacity(nt);
@@ -1112,6 +1135,12 @@ impl<'a> Objective<'a> {
         }
         let mut cost_input = 0.0;
         if let Some(x0) = &self.anchor {
+            for b in 0..s {
+                let w = sc.input_shape * self.input_gain(b);
+                let r = x[b] - x0[b];
+                cost_input += w * r * r;
+                grad[b] += 2.0 * w * r;
+            }
             for t in 0..nt {
                 let o = s + t * fl;
                 for k in 0..fl {

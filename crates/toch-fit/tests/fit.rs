@@ -27,6 +27,7 @@ fn objective_gradient_matches_finite_differences() {
     let with_input = FitWeights {
         input_transl: 3.0,
         input_pose: 0.5,
+        input_shape: 2.0,
         ..FitWeights::default()
     };
     // And the robust correspondence term, at a scale the random point's residuals
@@ -259,6 +260,39 @@ fn correspondence_weights_scale_their_residuals() {
     assert_gradient_matches(&obj, &x, 7, "mixed weights");
 }
 
+/// A fit that no correspondence reaches (refine's temporal fit) keeps the input's shape
+/// through the shape data term; without it the shape prior alone acts on β and returns
+/// the mean shape, whatever hand the input had.
+#[test]
+fn a_fit_without_correspondences_keeps_the_input_shape() {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let (_, mut seq) = ground_truth(&model, 6);
+    let betas = vec![1.2, -0.9, 0.6, -0.4, 0.3, 0.8, -0.5, 0.2, -0.7, 0.4];
+    seq.hand_betas = betas.clone();
+    let init: Vec<_> = (0..seq.len()).map(|f| seq.hand_params(f)).collect();
+    let template = CanonicalTemplate::new(&model).unwrap();
+    let none = vec![Vec::new(); seq.len()];
+    let fitted_betas = |input_shape: f64| {
+        let mut config = FitConfig::default();
+        config.weights.input_shape = input_shape;
+        let (out, _) = toch_fit::fit_window(&model, &template, &none, &init, &config).unwrap();
+        out[0].betas.clone()
+    };
+    let norm = |b: &[f64]| b.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let off = |b: &[f64]| {
+        let d: Vec<f64> = b.iter().zip(&betas).map(|(a, b)| a - b).collect();
+        norm(&d) / norm(&betas)
+    };
+    // Refine's weight.
+    let kept = fitted_betas(0.1);
+    assert!(off(&kept) < 0.02, "β {kept:?}, {:.3} off", off(&kept));
+    let lost = fitted_betas(0.0);
+    assert!(
+        norm(&lost) < 0.2 * norm(&betas),
+        "without the term: β {lost:?}"
+    );
+}
+
 /// Weights are refused by name: unknown names, NaN, infinities and negatives.
 #[test]
 fn weights_are_checked_by_name() {
@@ -281,7 +315,7 @@ fn weights_are_checked_by_name() {
         let e = w.clone().assign(bad).unwrap_err().to_string();
         assert!(e.contains(says), "{bad}: {e}");
     }
-    assert_eq!(w.named().len(), 12);
+    assert_eq!(w.named().len(), 13);
     let nan = FitWeights {
         penetration: f64::NAN,
         ..FitWeights::default()

@@ -80,7 +80,8 @@ pub struct RefineOptions {
     /// it off, 17.2 mm at the fitter's default; docs/BENCHMARKS.md). Unlike the
     /// fitter's default, it also turns on the object's terms: the penetration penalty
     /// ([`REFINE_PENETRATION_WEIGHT`]) and contact while the object is carried
-    /// ([`REFINE_CONTACT_WEIGHT`]).
+    /// ([`REFINE_CONTACT_WEIGHT`]), and holds the input's hand shape
+    /// ([`REFINE_INPUT_SHAPE_WEIGHT`]).
     pub fit: FitConfig,
     /// What turns the fields into the fields the hand is fitted to.
     pub denoiser: Denoiser,
@@ -207,6 +208,15 @@ pub const REFINE_PENETRATION_WEIGHT: f64 = 100.0;
 /// MPJPE 7.3 → 7.0 mm; 5 and more pull vertices through the surface and cost MPJPE.
 pub const REFINE_CONTACT_WEIGHT: f64 = 3.0;
 
+/// Refine's weight of the data term to the input's hand shape
+/// ([`toch_fit::FitWeights::input_shape`]; the fitter's default is 0). Refine's fields
+/// come from the input hand or a denoiser, neither of which knows the shape better than
+/// the input does; without the term the temporal fit returned the mean shape. Chosen on
+/// the validation object: under noise B the temporal fit's MPJPE 7.0 → 5.4 mm and
+/// contact IoU 46.8 → 54.2 %, the same for any weight from 0.01 to 10
+/// (docs/BENCHMARKS.md, "The input's hand shape in refine").
+pub const REFINE_INPUT_SHAPE_WEIGHT: f64 = 0.1;
+
 impl Default for RefineOptions {
     fn default() -> Self {
         RefineOptions {
@@ -222,6 +232,7 @@ impl Default for RefineOptions {
                     observability: 0.0,
                     penetration: REFINE_PENETRATION_WEIGHT,
                     contact: REFINE_CONTACT_WEIGHT,
+                    input_shape: REFINE_INPUT_SHAPE_WEIGHT,
                     ..toch_fit::FitWeights::default()
                 },
                 ..FitConfig::default()

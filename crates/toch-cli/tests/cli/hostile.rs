@@ -389,13 +389,14 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["--confidence", "`consensus` denoiser gives none"],
         ),
         (
-            // A threshold of 1 keeps no point, and NaN none either: refused, not run.
+            // A threshold of 1 keeps no point, and NaN none either: refused, not run,
+            // and before any file is read (the sequences named here do not exist).
             args(&[
                 "refine",
                 "--object",
                 &cube,
                 "--seq",
-                &p("gt.npz"),
+                &p("no_such_sequence.npz"),
                 "--threshold",
                 "1",
             ]),
@@ -409,7 +410,7 @@ fn every_command_refuses_broken_input_cleanly() {
                 "--target-object",
                 &cube,
                 "--seq",
-                &p("gt.npz"),
+                &p("no_such_sequence.npz"),
                 "--out",
                 "OUT",
                 "--threshold",
