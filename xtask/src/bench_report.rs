@@ -311,6 +311,21 @@ const METHOD_KEYS: [&str; 9] = [
     "oracle",
 ];
 
+/// The comma-separated `keys` of flag `flag`, each one of `known` (else an error naming
+/// the first `what` that is not).
+fn selected_keys<'a>(
+    flag: &str,
+    what: &str,
+    keys: &'a str,
+    known: &[&str],
+) -> Result<Vec<&'a str>> {
+    let want: Vec<&str> = keys.split(',').map(str::trim).collect();
+    if let Some(bad) = want.iter().find(|k| !known.contains(k)) {
+        bail!("{flag}: unknown {what} `{bad}` ({})", known.join(", "));
+    }
+    Ok(want)
+}
+
 /// The table's protocol named `key`, with its place among all six (the seed of each
 /// protocol's noise is its place, so that any subset sees the same noise).
 pub fn protocol_row(key: &str) -> Result<(usize, ProtocolRow)> {
@@ -393,22 +408,14 @@ pub fn run(
     let wanted: Vec<bool> = match only_methods {
         None => vec![true; METHOD_KEYS.len()],
         Some(keys) => {
-            let want: Vec<&str> = keys.split(',').map(str::trim).collect();
-            if let Some(bad) = want.iter().find(|k| !METHOD_KEYS.contains(k)) {
-                bail!(
-                    "--methods: unknown row `{bad}` ({})",
-                    METHOD_KEYS.join(", ")
-                );
-            }
+            let want = selected_keys("--methods", "row", keys, &METHOD_KEYS)?;
             METHOD_KEYS.iter().map(|k| want.contains(k)).collect()
         }
     };
     let mut rows = protocol_rows();
     if let Some(keys) = protocols {
-        let want: Vec<&str> = keys.split(',').map(str::trim).collect();
-        if let Some(bad) = want.iter().find(|k| !rows.iter().any(|r| r.key == **k)) {
-            bail!("--protocols: unknown protocol `{bad}` (T1, T2, R3, R5, B, Bc)");
-        }
+        let known: Vec<&str> = rows.iter().map(|r| r.key).collect();
+        let want = selected_keys("--protocols", "protocol", keys, &known)?;
         rows.retain(|r| want.contains(&r.key));
     }
     let model = HandModel::from_spec(hand_model, Some(Side::Right), LoadOptions::default())?;
@@ -473,7 +480,8 @@ pub fn run(
         "fit to the ground-truth field (oracle; observability {:e})",
         oracle_fit.weights.observability
     );
-    let methods = [
+    // The labels of METHOD_KEYS' rows, in its order.
+    let methods: [&str; METHOD_KEYS.len()] = [
         "input (no refinement)",
         "temporal smoothing (±2 frames)",
         "temporal fit without hold averaging",
@@ -514,25 +522,23 @@ pub fn run(
                 eprintln!("{name} #{k}: {}", row.label);
                 // The seed of each protocol is its place among all six, so that a
                 // `--protocols` subset sees the same noise as the full table.
-                let place = protocol_rows()
-                    .iter()
-                    .position(|r| r.key == row.key)
-                    .expect("a row of the table");
+                let (place, _) = protocol_row(row.key)?;
                 let noisy = perturb(&gt, &model, &row.config, seed ^ place as u64)?;
                 let run = |o: &RefineOptions| {
                     toch::refine(&noisy, mesh, &model, &ck, o, &device).map(|r| r.sequence)
                 };
                 // Each row's sequence, computed only when the row is asked for.
-                for (mi, _) in methods.iter().enumerate().filter(|(mi, _)| wanted[*mi]) {
-                    let seq = match mi {
-                        0 => noisy.clone(),
-                        1 => toch::smooth_parameters(&noisy, 2),
-                        2 => run(&unheld_fit_options)?,
-                        3 => run(&objectless_fit_options)?,
-                        4 => run(&temporal_fit_options)?,
-                        5 => run(&temporal)?,
-                        6 => run(&consensus)?,
-                        7 => run(&options)?,
+                for (mi, key) in METHOD_KEYS.iter().enumerate().filter(|(mi, _)| wanted[*mi]) {
+                    let seq = match *key {
+                        "input" => noisy.clone(),
+                        "smoothing" => toch::smooth_parameters(&noisy, 2),
+                        "unheld" => run(&unheld_fit_options)?,
+                        "objectless" => run(&objectless_fit_options)?,
+                        "temporal" => run(&temporal_fit_options)?,
+                        "noisy" => run(&temporal)?,
+                        "consensus" => run(&consensus)?,
+                        "refine" => run(&options)?,
+                        // "oracle"
                         _ => {
                             toch_fit::fit_sequence_with_object(
                                 &model,

@@ -257,11 +257,7 @@ fn fit_window_impl(
         }
     }
     // The data terms pull toward the input; from a random start there is none.
-    if config.init == Init::Input
-        && (config.weights.input_transl > 0.0
-            || config.weights.input_pose > 0.0
-            || config.weights.input_shape > 0.0)
-    {
+    if config.init == Init::Input && config.weights.uses_input() {
         objective = objective.with_anchor(input_vector(model, init, config.pose, s, fl)?);
     }
     let objective = objective.with_observability(&x);

@@ -181,6 +181,11 @@ impl FitWeights {
         self.set(name, value)
     }
 
+    /// Whether a data term to the input (translation, pose, shape) is on.
+    pub fn uses_input(&self) -> bool {
+        self.input_transl > 0.0 || self.input_pose > 0.0 || self.input_shape > 0.0
+    }
+
     /// Whether a term that needs the object (penetration, contact) is on.
     pub fn uses_object(&self) -> bool {
         self.penetration > 0.0 || self.contact > 0.0

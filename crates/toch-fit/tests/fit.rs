@@ -647,6 +647,16 @@ fn left_hands_fit_as_the_mirror_of_right_hands() {
 /// correspondences are all the same template point pulled to one target. Both fits
 /// finish with finite parameters and a report; without correspondences the hand stays
 /// near its start (the data terms to the input hold it).
+/// A well-formed correspondence: triangle 100's centroid to a point near the origin.
+fn a_correspondence() -> toch_fit::Correspondence {
+    toch_fit::Correspondence {
+        triangle: 100,
+        barycentric: [1.0 / 3.0; 3],
+        target: glam::Vec3::new(0.01, 0.02, 0.03),
+        weight: 1.0,
+    }
+}
+
 #[test]
 fn degenerate_correspondences_give_finite_fits() {
     let model = HandModel::builtin(Side::Right).unwrap();
@@ -654,12 +664,7 @@ fn degenerate_correspondences_give_finite_fits() {
     let (_, gt) = ground_truth(&model, 5);
     let start = perturbed(&gt, 11);
     let init: Vec<toch_mano::HandParams> = (0..start.len()).map(|f| start.hand_params(f)).collect();
-    let one = toch_fit::Correspondence {
-        triangle: 100,
-        barycentric: [1.0 / 3.0; 3],
-        target: glam::Vec3::new(0.01, 0.02, 0.03),
-        weight: 1.0,
-    };
+    let one = a_correspondence();
     for (label, corrs) in [
         ("no correspondences", vec![Vec::new(); 5]),
         ("one point, one target", vec![vec![one; 200]; 5]),
@@ -699,12 +704,7 @@ fn impossible_correspondences_are_refused() {
     let template = CanonicalTemplate::new(&model).unwrap();
     let (_, gt) = ground_truth(&model, 2);
     let init: Vec<toch_mano::HandParams> = (0..gt.len()).map(|f| gt.hand_params(f)).collect();
-    let good = toch_fit::Correspondence {
-        triangle: 100,
-        barycentric: [1.0 / 3.0; 3],
-        target: glam::Vec3::new(0.01, 0.02, 0.03),
-        weight: 1.0,
-    };
+    let good = a_correspondence();
     let fit = |c: toch_fit::Correspondence| {
         let corrs = vec![vec![good], vec![good, c]];
         toch_fit::fit_window(&model, &template, &corrs, &init, &FitConfig::default())

@@ -175,10 +175,11 @@ impl TemporalPointAE {
             None => None,
         };
         let y_anchor_logit = match (&self.dec_anchor, with_logits) {
-            (Some((_, anchors)), true) => match extra.next() {
-                Some(l) => Some((l.reshape((b, t, n, ()))?, anchors.clone())),
-                None => None,
-            },
+            (Some((_, anchors)), true) => extra
+                .next()
+                .map(|l| l.reshape((b, t, n, ())))
+                .transpose()?
+                .map(|l| (l, anchors.clone())),
             _ => None,
         };
         Ok(Prediction {

@@ -914,9 +914,6 @@ mod tests {
         );
     }
 
-    /// The moments hold values, not the expressions that made them: a moment that
-    /// recorded its operation would keep every earlier step's moments alive (a leak of a
-    /// few parameter-sized tensors per step, which is what training had).
     /// The anchor loss by hand: two anchors, three points (the third not a contact); the
     /// target of each contact is its nearest anchor, and the loss is the mean over the
     /// contacts of `−log softmax(l)` there.
@@ -940,6 +937,9 @@ mod tests {
         assert!((got - want).abs() < 1e-6, "{got} vs {want}");
     }
 
+    /// The moments hold values, not the expressions that made them: a moment that
+    /// recorded its operation would keep every earlier step's moments alive (a leak of a
+    /// few parameter-sized tensors per step, which is what training had).
     #[test]
     fn adam_moments_do_not_record_their_history() {
         let dev = Device::Cpu;

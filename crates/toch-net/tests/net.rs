@@ -11,6 +11,15 @@ fn cpu() -> Device {
     Device::Cpu
 }
 
+/// `tiny` with the residual decoder (it reads the input field at its own points).
+fn tiny_residual() -> NetConfig {
+    NetConfig {
+        name: "tiny-residual".into(),
+        query_field: true,
+        ..NetConfig::tiny()
+    }
+}
+
 /// The model's y prediction on `x`, `q`, flattened.
 fn predicted_y(ck: &Checkpoint, x: &Tensor, q: &Tensor) -> Vec<f32> {
     ck.model
@@ -429,11 +438,7 @@ fn denoised_correspondences_carry_their_confidence() {
 /// without the head cannot be trained that way.
 #[test]
 fn the_confidence_head_is_learned_on_a_frozen_network() {
-    let residual = NetConfig {
-        name: "tiny-residual".into(),
-        query_field: true,
-        ..NetConfig::tiny()
-    };
+    let residual = tiny_residual();
     let confident = NetConfig {
         name: "tiny-confident".into(),
         confidence_head: true,
@@ -599,11 +604,7 @@ fn loading_flushes_subnormal_weights() {
 #[test]
 fn residual_model_corrects_the_input_field() {
     let plain_config = NetConfig::tiny();
-    let config = NetConfig {
-        name: "tiny-residual".into(),
-        query_field: true,
-        ..NetConfig::tiny()
-    };
+    let config = tiny_residual();
     assert_eq!(config.query_dim(), 11);
     assert_eq!(NetConfig::residual().query_dim(), 11);
     assert_eq!(NetConfig::small().query_dim(), 6);
@@ -681,11 +682,7 @@ fn residual_model_corrects_the_input_field() {
 /// are checked for number; and the weights carry the anchors through a save and load.
 #[test]
 fn y_anchors_make_the_decoders_own_y_a_point_among_them() {
-    let residual = NetConfig {
-        name: "tiny-residual".into(),
-        query_field: true,
-        ..NetConfig::tiny()
-    };
+    let residual = tiny_residual();
     let k = 4;
     let anchored = NetConfig {
         name: "tiny-anchored".into(),
