@@ -3,7 +3,7 @@
 //! from the noisy input as refine's final fit is, with the observability weighting off
 //! (refine's default) and on (the fitter's default, 1e5), without hold averaging and the
 //! object's terms (as its table was measured). Validation objects only; the table is
-//! printed (docs/TRAINING.md keeps the figures).
+//! printed (docs/TRAINING-HISTORY.md keeps the figures).
 
 use anyhow::Result;
 use toch::RefineOptions;
@@ -126,7 +126,7 @@ impl Mean {
 /// Runs the ladder on the validation objects' sequences `ks` under `protocols`.
 pub fn run(ks: std::ops::Range<usize>, protocols: &str) -> Result<()> {
     let model = HandModel::builtin(Side::Right)?;
-    // The ladder's table (docs/TRAINING.md) was measured before hold averaging and the
+    // The ladder's table (docs/TRAINING-HISTORY.md) was measured before hold averaging and the
     // object's terms; without both, the command reproduces it (and its fits need no
     // object grid).
     let mut options = RefineOptions {

@@ -96,7 +96,12 @@ pub fn run(args: &Args) -> Result<()> {
             ("refined", &r_out)
         ])
     );
-    crate::refine::print_outcome(&refined, &RefineOptions::default(), &ck);
+    crate::refine::print_outcome(
+        &refined,
+        &RefineOptions::default(),
+        &ck,
+        &crate::refine::checkpoint_words(None, false),
+    );
     let t = &refined.times;
     println!(
         "refine: fields {:.2} s, network {:.2} s, fit {:.2} s, total {:.2} s for {} frames",

@@ -23,7 +23,9 @@ pub struct Args {
     /// Refined sequence to write (.npz, with hand_verts and hand_joints).
     #[arg(long)]
     pub out: PathBuf,
-    /// Checkpoint (.json/.safetensors or their stem); default: the shipped `small` model.
+    /// Checkpoint (.json/.safetensors or their stem); default: the shipped
+    /// `residual-cascade-v2`, embedded (a residual decoder on the fields of refine's
+    /// temporal fit).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// Hand model: `builtin` or a MANO file. A checkpoint trained on another model is
@@ -38,10 +40,11 @@ pub struct Args {
     pub points: usize,
     /// What turns the input's fields into the fields the hand is fitted to: `network`
     /// (the checkpoint), `consensus` (per-point robust temporal consensus, no learning)
-    /// or `none` (fit the fields as computed, a baseline). `network` is the default
-    /// because it is TOCH's method; the shipped checkpoint yields (almost) no
-    /// correspondences, which refine reports, so today the result is the temporal fit
-    /// (`--corr-weight 0`), the most accurate mode measured (docs/TRAINING.md).
+    /// or `none` (fit the fields as computed, a baseline). `network` is the default: the
+    /// shipped checkpoint corrects the fields of refine's temporal fit (`--corr-weight
+    /// 0`, the fitter alone), and on held-out sequences it adds contact and removes
+    /// intersection under i.i.d. noise at level or lower joint error; under drifting
+    /// noise it is level with the temporal fit (docs/BENCHMARKS.md, docs/TRAINING.md).
     #[arg(long, default_value = "network", value_parser = ["network", "consensus", "none"])]
     pub denoiser: String,
     /// Which hand the fields are computed from: `input` (the tracked hand, as TOCH does)
@@ -139,7 +142,8 @@ pub struct TransferArgs {
     /// Output sequence (.npz).
     #[arg(long)]
     pub out: PathBuf,
-    /// Checkpoint; default: the shipped `small` model.
+    /// Checkpoint; default: the shipped `small`, embedded (the paper's decoder: it decodes
+    /// on any object's points, which refine's residual `residual-cascade-v2` cannot).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// Hand model: `builtin` or a MANO file (mapped to the checkpoint's, as in `refine`).
@@ -176,9 +180,17 @@ fn set_contact_flags(options: &mut RefineOptions, threshold: Option<f32>, confid
 }
 
 /// What the fields the hand was fitted to came from, in words.
-fn denoiser_words(options: &RefineOptions, source: FieldSource, transfer: bool) -> String {
+/// `checkpoint` is [`checkpoint_words`]'s, named when the network runs.
+fn denoiser_words(
+    options: &RefineOptions,
+    source: FieldSource,
+    transfer: bool,
+    checkpoint: &str,
+) -> String {
     let what = if transfer {
-        "the network's transfer".to_string()
+        format!("the network's transfer ({checkpoint})")
+    } else if options.denoiser == Denoiser::Network {
+        format!("denoiser `network` ({checkpoint})")
     } else {
         format!("denoiser `{}`", options.denoiser.name())
     };
@@ -243,6 +255,23 @@ fn report_json(
 struct Inputs<'a> {
     files: &'a [(&'a str, &'a Path)],
     pose: serde_json::Value,
+    /// `--checkpoint`, `None` for the command's shipped one.
+    checkpoint: Option<&'a Path>,
+}
+
+/// Which checkpoint a command used, in words: the file, or the shipped one it embeds.
+pub(crate) fn checkpoint_words(path: Option<&Path>, transfer: bool) -> String {
+    match path {
+        Some(p) => p.display().to_string(),
+        None => format!(
+            "the shipped `{}` (embedded)",
+            if transfer {
+                toch::TRANSFER_CHECKPOINT_NAME
+            } else {
+                toch::DEFAULT_CHECKPOINT_NAME
+            }
+        ),
+    }
 }
 
 /// Writes the result with its provenance, then says what happened.
@@ -257,6 +286,8 @@ fn finish(
 ) -> Result<()> {
     let mut rep = report_json(&r, options, ck, transfer, inputs.files);
     rep["input_pose"] = inputs.pose;
+    let checkpoint = checkpoint_words(inputs.checkpoint, transfer);
+    rep["checkpoint"] = serde_json::json!(checkpoint);
     let outcome = Outcome::of(&r.target_field);
     // The field is counted; its memory (~34 kB per frame) is not held while the output is
     // written.
@@ -269,7 +300,12 @@ fn finish(
     crate::common::log(|| format!("fit stage 1: {:?}", r.fit.stage1));
     crate::common::log(|| format!("fit stage 2: {:?}", r.fit.stage2));
     let frames = r.sequence.len();
-    let source = denoiser_words(options, options.resolved_field_source(ck), transfer);
+    let source = denoiser_words(
+        options,
+        options.resolved_field_source(ck),
+        transfer,
+        &checkpoint,
+    );
     warn_if_empty(&source, outcome.counts, frames, options);
     if options.prefit_differs_from_training(ck) {
         eprintln!(
@@ -386,8 +422,18 @@ fn object_terms_words(w: &toch_fit::FitWeights, contact_frames: usize, frames: u
 /// Says what a refine run with `options` and the checkpoint `ck` did (the demo's
 /// summary; `refine` prints the same lines): the warning when the denoiser produced no
 /// correspondences, then [`outcome_lines`].
-pub(crate) fn print_outcome(r: &Refined, options: &RefineOptions, ck: &Checkpoint) {
-    let source = denoiser_words(options, options.resolved_field_source(ck), false);
+pub(crate) fn print_outcome(
+    r: &Refined,
+    options: &RefineOptions,
+    ck: &Checkpoint,
+    checkpoint: &str,
+) {
+    let source = denoiser_words(
+        options,
+        options.resolved_field_source(ck),
+        false,
+        checkpoint,
+    );
     let outcome = Outcome::of(&r.target_field);
     let frames = r.sequence.len();
     warn_if_empty(&source, outcome.counts, frames, options);
@@ -523,6 +569,7 @@ pub fn run(args: &Args) -> Result<()> {
         Inputs {
             files: &[("object", &args.object), ("seq", &args.seq)],
             pose: input_pose,
+            checkpoint: args.checkpoint.as_deref(),
         },
         &args.out,
         args.json,
@@ -541,7 +588,7 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
     let (_, source) = load_object(&args.source_object, ObjectUse::Compute, Some(&seq))?;
     let (_, target) = load_object(&args.target_object, ObjectUse::Compute, None)?;
     let device = Device::Cpu;
-    let ck = toch::load_checkpoint(args.checkpoint.as_deref(), &device)?;
+    let ck = toch::load_transfer_checkpoint(args.checkpoint.as_deref(), &device)?;
     let mut options = RefineOptions::default();
     set_contact_flags(&mut options, threshold, args.confidence);
     let r =
@@ -565,6 +612,7 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
                 ("seq", &args.seq),
             ],
             pose: input_pose,
+            checkpoint: args.checkpoint.as_deref(),
         },
         &args.out,
         false,

@@ -17,7 +17,8 @@ pub struct Args {
     /// Output folder: best.{safetensors,json}, last.*, resume.safetensors, log.json.
     #[arg(long)]
     pub out: PathBuf,
-    /// Model configuration: paper, small, residual, residual-confidence, residual-anchors or tiny.
+    /// Model configuration: paper, small, residual, residual-confidence, residual-anchors,
+    /// residual-temporal or tiny (docs/TRAINING.md).
     #[arg(long, default_value = "small")]
     pub config: String,
     /// Encoder points and query points per training window (default: the
@@ -93,7 +94,8 @@ pub fn run(args: &Args) -> Result<()> {
     }
     let Some(mut config) = NetConfig::by_name(&args.config) else {
         bail!(
-            "--config must be paper, small, residual, residual-confidence, residual-anchors or tiny, not `{}`",
+            "--config must be one of {}, not `{}`",
+            NetConfig::NAMES.join(", "),
             args.config
         );
     };

@@ -24,7 +24,7 @@ pub struct ConsensusConfig {
 
 impl Default for ConsensusConfig {
     fn default() -> Self {
-        // Chosen on the validation object (docs/TRAINING.md, "The consensus baseline").
+        // Chosen on the validation object (docs/TRAINING-HISTORY.md, "The consensus baseline").
         ConsensusConfig {
             radius: 7,
             min_share: 0.5,

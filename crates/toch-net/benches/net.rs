@@ -1,5 +1,5 @@
-//! Speed of the auto-encoder on the CPU: inference per frame at N = 2000 points (`paper`
-//! and `small`), and a training step (forward + backward + Adam) of `small`.
+//! Speed of the auto-encoder on the CPU: inference per frame at N = 2000 points (`paper`,
+//! `small`, and the residual decoders with and without the per-point temporal context), and a training step (forward + backward + Adam) of `small`.
 
 use candle_core::{DType, Device, Tensor};
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -27,10 +27,15 @@ fn random(shape: &[usize]) -> Tensor {
 fn inference(c: &mut Criterion) {
     let mut g = c.benchmark_group("inference_window_30_frames_2000_points");
     g.sample_size(10);
-    for config in [NetConfig::small(), NetConfig::paper()] {
+    for config in [
+        NetConfig::small(),
+        NetConfig::paper(),
+        NetConfig::residual(),
+        NetConfig::residual_temporal(),
+    ] {
         let ck = checkpoint(&config);
         let x = random(&[1, 30, 2000, 11]);
-        let q = random(&[1, 30, 2000, 6]);
+        let q = random(&[1, 30, 2000, config.query_dim()]);
         g.bench_function(&config.name, |b| {
             b.iter(|| ck.model.forward(&x, &q).unwrap())
         });

@@ -198,12 +198,16 @@ impl Checkpoint {
     /// from one without: every other layer is copied, and the head starts at zero (a
     /// confidence of 0.5 everywhere). So does a model with y anchors
     /// ([`NetConfig::y_anchors`]): its anchor head and anchors start at zero, and the
-    /// anchors must then be set ([`Checkpoint::set_y_anchors`]).
+    /// anchors must then be set ([`Checkpoint::set_y_anchors`]). And so does a model with
+    /// a per-point temporal context ([`NetConfig::point_temporal_radius`]): its
+    /// convolutions keep their random start and its projection starts at zero, so the
+    /// warm-started model outputs the source's field and the context can still learn.
     pub fn copy_weights_from(&mut self, src: &Checkpoint) -> Result<()> {
         let (a, b) = (&self.meta.config, &src.meta.config);
         let to_residual = a.query_field && !b.query_field;
         let to_confident = a.confidence_head && !b.confidence_head;
         let to_anchored = a.y_anchors > 0 && b.y_anchors == 0;
+        let to_temporal = a.point_temporal_radius > 0 && b.point_temporal_radius == 0;
         let reachable = NetConfig {
             query_field: b.query_field || to_residual,
             confidence_head: b.confidence_head || to_confident,
@@ -211,6 +215,11 @@ impl Checkpoint {
                 a.y_anchors
             } else {
                 b.y_anchors
+            },
+            point_temporal_radius: if to_temporal {
+                a.point_temporal_radius
+            } else {
+                b.point_temporal_radius
             },
             ..b.architecture()
         } == a.architecture();
@@ -238,7 +247,11 @@ impl Checkpoint {
             (to_residual && (k.starts_with("dec_corr_res.") || k.starts_with("dec_dist_res.")))
                 || (to_confident && k.starts_with("dec_conf."))
                 || (to_anchored && (k.starts_with("dec_anchor.") || k == "y_anchors"))
+                || (to_temporal && k.starts_with("dec_tconv."))
         };
+        // Of its own layers, those that keep their random start: a zero convolution
+        // behind a zero projection would get no gradient.
+        let keeps_start = |k: &str| to_temporal && k.starts_with("dec_tconv.t");
         if to.iter().filter(|(k, _)| !own(k)).count() != from.len() {
             return Err(NetError::Invalid(format!(
                 "the checkpoint has {} tensors, this model {}",
@@ -263,7 +276,7 @@ impl Checkpoint {
                 )));
             }
         }
-        for (ka, va) in &to {
+        for (ka, va) in to.iter().filter(|(k, _)| !keeps_start(k)) {
             let v = if own(ka) {
                 va.as_tensor().zeros_like()?
             } else {

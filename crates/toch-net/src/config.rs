@@ -50,6 +50,12 @@ pub struct NetConfig {
     /// set's contacts, [`crate::y_anchors_from`]). Older checkpoints: 0.
     #[serde(default)]
     pub y_anchors: usize,
+    /// With r > 0, the decoder reads each query point's own history: after its third
+    /// block, a per-point temporal context ([`crate::layers::PointTemporal`], two dilated
+    /// temporal convolutions, ±r(r + 1) frames) over the point's features across the
+    /// window. The rest of the decoder sees one frame at a time. Older checkpoints: 0.
+    #[serde(default)]
+    pub point_temporal_radius: usize,
 }
 
 impl NetConfig {
@@ -83,6 +89,7 @@ impl NetConfig {
             query_field: false,
             confidence_head: false,
             y_anchors: 0,
+            point_temporal_radius: 0,
         }
     }
 
@@ -135,6 +142,18 @@ impl NetConfig {
         }
     }
 
+    /// `residual` with a per-point temporal context in the decoder
+    /// ([`NetConfig::point_temporal_radius`] 3: ±12 frames of each point's own features);
+    /// warm-starts from a `residual` checkpoint as the identity (the context's projection
+    /// starts at zero).
+    pub fn residual_temporal() -> NetConfig {
+        NetConfig {
+            name: "residual-temporal".into(),
+            point_temporal_radius: 3,
+            ..NetConfig::residual()
+        }
+    }
+
     /// Per-point channels of a query: position and normal (6), plus the input field's
     /// `c, y, d` (5) with [`NetConfig::query_field`].
     pub fn query_dim(&self) -> usize {
@@ -157,7 +176,18 @@ impl NetConfig {
         }
     }
 
-    /// A named configuration.
+    /// The names [`NetConfig::by_name`] knows.
+    pub const NAMES: [&'static str; 7] = [
+        "paper",
+        "small",
+        "residual",
+        "residual-confidence",
+        "residual-anchors",
+        "residual-temporal",
+        "tiny",
+    ];
+
+    /// A named configuration (one of [`NetConfig::NAMES`]).
     pub fn by_name(name: &str) -> Option<NetConfig> {
         match name {
             "paper" => Some(NetConfig::paper()),
@@ -166,6 +196,7 @@ impl NetConfig {
             "residual" => Some(NetConfig::residual()),
             "residual-confidence" => Some(NetConfig::residual_confidence()),
             "residual-anchors" => Some(NetConfig::residual_anchors()),
+            "residual-temporal" => Some(NetConfig::residual_temporal()),
             _ => None,
         }
     }

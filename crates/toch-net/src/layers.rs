@@ -246,6 +246,73 @@ impl PointNetBlock {
     }
 }
 
+/// Per-point temporal context: two dilated temporal convolutions over each point's
+/// features across the window's frames, added back through a projection,
+/// `h + P·ReLU(K₂ ⋆ ReLU(K₁ ⋆ h))`. `K₁` has kernel `2r + 1` at dilation 1, `K₂` the same
+/// at dilation `r`, so each point sees `±r(r + 1)` frames of its own history (±12 at
+/// r = 3). Frames outside the window read as zeros. Object points are fixed in the object
+/// frame, so a point's features over time are a time series; this layer lets the decoder
+/// read it (the rest of the decoder sees one frame at a time, plus the global latent).
+///
+/// Each convolution is one [`PointLinear`] over the `2r + 1` shifted copies concatenated
+/// along channels (the taps' order: offsets `−r … r` times the dilation).
+#[derive(Debug, Clone)]
+pub struct PointTemporal {
+    taps: [PointLinear; 2],
+    proj: PointLinear,
+    radius: usize,
+}
+
+impl PointTemporal {
+    /// On `channels` features, radius `r ≥ 1`; parameters `t0`, `t1`, `proj` under `vb`.
+    pub fn new(channels: usize, radius: usize, vb: VarBuilder) -> Result<PointTemporal> {
+        if radius == 0 {
+            return Err(candle_core::Error::Msg(
+                "a temporal context needs a radius of at least 1".into(),
+            ));
+        }
+        let k = 2 * radius + 1;
+        Ok(PointTemporal {
+            taps: [
+                PointLinear::new(k * channels, channels, vb.pp("t0"))?,
+                PointLinear::new(k * channels, channels, vb.pp("t1"))?,
+            ],
+            proj: PointLinear::new(channels, channels, vb.pp("proj"))?,
+            radius,
+        })
+    }
+
+    /// `(B, T, N, C)` → `(B, T, N, C)`.
+    pub fn forward(&self, h: &Tensor) -> Result<Tensor> {
+        let r = self.radius;
+        let a = self.taps[0].forward_relu(&shifted_taps(h, r, 1)?)?;
+        let b = self.taps[1].forward_relu(&shifted_taps(&a, r, r)?)?;
+        h + self.proj.forward(&b)?
+    }
+}
+
+/// `[x(t − r·s), …, x(t), …, x(t + r·s)]` along channels, zeros outside `0..T`:
+/// `(B, T, N, C)` → `(B, T, N, (2r + 1)·C)`.
+fn shifted_taps(x: &Tensor, r: usize, s: usize) -> Result<Tensor> {
+    let t = x.dim(1)?;
+    let mut taps = Vec::with_capacity(2 * r + 1);
+    for i in 0..=2 * r {
+        let o = (i as isize - r as isize) * s as isize;
+        let m = o.unsigned_abs();
+        taps.push(if m >= t {
+            x.zeros_like()?
+        } else if o > 0 {
+            // Frame t reads t + o: drop the first o frames, pad at the end.
+            x.narrow(1, m, t - m)?.pad_with_zeros(1, 0, m)?
+        } else if o < 0 {
+            x.narrow(1, 0, t - m)?.pad_with_zeros(1, m, 0)?
+        } else {
+            x.clone()
+        });
+    }
+    Tensor::cat(&taps, 3)
+}
+
 /// One direction of a GRU with PyTorch's equations and gate order (r, z, n):
 /// `r = σ(W_ir x + b_ir + W_hr h + b_hr)`, `z = σ(W_iz x + b_iz + W_hz h + b_hz)`,
 /// `n = tanh(W_in x + b_in + r ⊙ (W_hn h + b_hn))`, `h' = (1 − z) ⊙ n + z ⊙ h`, h₀ = 0.

@@ -5,7 +5,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::NetConfig;
-use crate::layers::{BiGru, PointLinear, PointNetBlock};
+use crate::layers::{BiGru, PointLinear, PointNetBlock, PointTemporal};
 
 /// What the decoder predicts for each query point of each frame.
 #[derive(Debug, Clone)]
@@ -47,6 +47,8 @@ pub struct TemporalPointAE {
     dec_conf: Option<PointLinear>,
     /// With [`NetConfig::y_anchors`]: the anchor logits' head and the anchors `(K, 3)`.
     dec_anchor: Option<(PointLinear, Tensor)>,
+    /// With [`NetConfig::point_temporal_radius`]: each query point's temporal context.
+    dec_temporal: Option<PointTemporal>,
 }
 
 impl TemporalPointAE {
@@ -103,6 +105,10 @@ impl TemporalPointAE {
                 ))
             } else {
                 None
+            },
+            dec_temporal: match config.point_temporal_radius {
+                0 => None,
+                r => Some(PointTemporal::new(2 * b2, r, vb.pp("dec_tconv"))?),
             },
         })
     }
@@ -162,13 +168,32 @@ impl TemporalPointAE {
         let hd = r.dim(2)?;
         let r = r.reshape((b * t, hd))?;
         let q = query.reshape((b * t, n, self.config.query_dim()))?;
-        let out = in_passes(b * t, frames_per_pass, |start, len| {
-            self.decode_frames(
-                &r.narrow(0, start, len)?,
-                &q.narrow(0, start, len)?,
-                with_logits,
-            )
-        })?;
+        let out = match &self.dec_temporal {
+            None => in_passes(b * t, frames_per_pass, |start, len| {
+                let (r, q) = (r.narrow(0, start, len)?, q.narrow(0, start, len)?);
+                self.decode_heads(&self.decode_features(&r, &q)?, &q, with_logits)
+            })?,
+            Some(temporal) => {
+                // The temporal context needs every frame of a point at once: the blocks
+                // in passes, the context on the whole window, the heads in passes.
+                let h = in_passes(b * t, frames_per_pass, |start, len| {
+                    let f =
+                        self.decode_features(&r.narrow(0, start, len)?, &q.narrow(0, start, len)?)?;
+                    Ok(vec![f])
+                })?;
+                let c = h[0].dim(2)?;
+                let h = temporal
+                    .forward(&h[0].reshape((b, t, n, c))?)?
+                    .reshape((b * t, n, c))?;
+                in_passes(b * t, frames_per_pass, |start, len| {
+                    self.decode_heads(
+                        &h.narrow(0, start, len)?,
+                        &q.narrow(0, start, len)?,
+                        with_logits,
+                    )
+                })?
+            }
+        };
         let mut extra = out[3..].iter();
         let conf_logit = match &self.dec_conf {
             Some(_) => extra.next().map(|q| q.reshape((b, t, n))).transpose()?,
@@ -191,20 +216,26 @@ impl TemporalPointAE {
         })
     }
 
-    /// The per-point part of the decoder on F frames: the GRU state `(F, 2Hd)` and the
-    /// queries `(F, N, Q)` → the contact logit `(F, N, 1)`, y `(F, N, 3)`, d `(F, N, 1)`
-    /// and, with the confidence head, its logit `(F, N, 1)`, then with the anchors and
-    /// `with_logits` their logits `(F, N, K)`.
-    fn decode_frames(&self, r: &Tensor, q: &Tensor, with_logits: bool) -> Result<Vec<Tensor>> {
+    /// The decoder's first three blocks on F frames: the GRU state `(F, 2Hd)` and the
+    /// queries `(F, N, Q)` → per-point features `(F, N, 2·b2)`.
+    fn decode_features(&self, r: &Tensor, q: &Tensor) -> Result<Tensor> {
         // [GRU state broadcast to every point | query position and normal (| field)]
         let mut h = self.dec[0].forward_parts(Some(r), &[q])?;
         for block in &self.dec[1..] {
             h = block.forward(&h)?;
         }
-        let c_logit = self.dec_mask.forward(&h)?; // (F, N, 1)
+        Ok(h)
+    }
+
+    /// The decoder's heads on F frames' features `(F, N, 2·b2)` and queries `(F, N, Q)`
+    /// → the contact logit `(F, N, 1)`, y `(F, N, 3)`, d `(F, N, 1)` and, with the
+    /// confidence head, its logit `(F, N, 1)`, then with the anchors and `with_logits`
+    /// their logits `(F, N, K)`.
+    fn decode_heads(&self, h: &Tensor, q: &Tensor, with_logits: bool) -> Result<Vec<Tensor>> {
+        let c_logit = self.dec_mask.forward(h)?; // (F, N, 1)
         // The y and d heads see the contact probability: [h | σ(c)].
         let p = candle_nn::ops::sigmoid(&c_logit)?;
-        let h = self.dec_block3.forward_parts(None, &[&h, &p])?;
+        let h = self.dec_block3.forward_parts(None, &[h, &p])?;
         let mut anchor_logit = None;
         let mut y = match &self.dec_anchor {
             Some((head, anchors)) => {

@@ -675,6 +675,89 @@ fn residual_model_corrects_the_input_field() {
     assert!(e.contains("cannot decode on another object"), "{e}");
 }
 
+/// The per-point temporal context: a residual model with it starts from one without as
+/// the identity (its projection at zero, its convolutions at their random start, so that
+/// they get a gradient); and it reads exactly its ±r(r + 1) frames of each point's own
+/// history: a query changed in one frame changes that point's outputs in the frames
+/// within reach and no others.
+#[test]
+fn a_temporal_context_starts_as_the_identity_and_reads_its_reach() {
+    let residual = tiny_residual();
+    let r = 2;
+    let temporal = NetConfig {
+        name: "tiny-temporal".into(),
+        point_temporal_radius: r,
+        ..residual.clone()
+    };
+    assert_eq!(NetConfig::residual_temporal().point_temporal_radius, 3);
+    assert!(
+        NetConfig::NAMES
+            .iter()
+            .all(|n| NetConfig::by_name(n).is_some())
+    );
+    let src = Checkpoint::init(&residual, common::meta(&residual), 1, &cpu()).unwrap();
+    let mut ck = Checkpoint::init(&temporal, common::meta(&temporal), 2, &cpu()).unwrap();
+    // On the third block's 2·16 channels: two convolutions of 5 taps, one projection.
+    let c = 2 * temporal.decoder_widths[2];
+    assert_eq!(
+        ck.num_parameters(),
+        src.num_parameters() + 2 * ((2 * r + 1) * c * c + c) + c * c + c
+    );
+    ck.copy_weights_from(&src).unwrap();
+    let mut back = Checkpoint::init(&residual, common::meta(&residual), 3, &cpu()).unwrap();
+    let e = back.copy_weights_from(&ck).unwrap_err().to_string();
+    assert!(e.contains("layers differ"), "{e}");
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    for (name, var) in ck.named_vars().unwrap() {
+        let v = flat(var.as_tensor());
+        let zero = v.iter().all(|x| *x == 0.0);
+        if name.starts_with("dec_tconv.proj") {
+            assert!(zero, "{name} starts at zero");
+        } else if name.starts_with("dec_tconv.t") && name.ends_with("weight") {
+            assert!(!zero, "{name} keeps its random start");
+        }
+    }
+    let (t, n) = (30, 40);
+    let x = Tensor::rand(0f32, 1f32, (1, t, n, 11), &cpu()).unwrap();
+    let q = Tensor::rand(0f32, 1f32, (1, t, n, 11), &cpu()).unwrap();
+    let (a, b) = (
+        src.model.forward(&x, &q).unwrap(),
+        ck.model.forward(&x, &q).unwrap(),
+    );
+    assert_eq!(flat(&a.c_logit), flat(&b.c_logit));
+    assert_eq!(flat(&a.y), flat(&b.y));
+    assert_eq!(flat(&a.d_dm), flat(&b.d_dm));
+
+    // A model of its own (every weight random): change point 7's query in frame 12.
+    let own = Checkpoint::init(&temporal, common::meta(&temporal), 4, &cpu()).unwrap();
+    let (t0, p0) = (12, 7);
+    let bump = Tensor::zeros((1, t, n, 11), candle_core::DType::F32, &cpu())
+        .unwrap()
+        .slice_assign(
+            &[0..1, t0..t0 + 1, p0..p0 + 1, 0..11],
+            &Tensor::ones((1, 1, 1, 11), candle_core::DType::F32, &cpu()).unwrap(),
+        )
+        .unwrap();
+    let before = flat(&own.model.forward(&x, &q).unwrap().c_logit);
+    let after = flat(
+        &own.model
+            .forward(&x, &(&q + bump).unwrap())
+            .unwrap()
+            .c_logit,
+    );
+    let reach = r * (r + 1);
+    for f in 0..t {
+        let changed = before[f * n + p0] != after[f * n + p0];
+        assert_eq!(
+            changed,
+            f.abs_diff(t0) <= reach,
+            "frame {f}: {} → {}",
+            before[f * n + p0],
+            after[f * n + p0]
+        );
+    }
+}
+
 /// The y anchors: a residual model with them starts from one without (the anchor head at
 /// zero, so until the anchors are set every output but y is the source's); wherever the
 /// input has no correspondence y is then a convex combination of the anchors (their mean
@@ -817,16 +900,18 @@ fn y_anchors_make_the_decoders_own_y_a_point_among_them() {
 /// one with the confidence head, and with it and y anchors.
 #[test]
 fn inference_in_passes_is_the_forward_to_the_bit() {
-    for (query_field, confidence_head, y_anchors) in [
-        (false, false, 0),
-        (true, false, 0),
-        (true, true, 0),
-        (true, true, 6),
+    for (query_field, confidence_head, y_anchors, point_temporal_radius) in [
+        (false, false, 0, 0),
+        (true, false, 0, 0),
+        (true, true, 0, 0),
+        (true, true, 6, 0),
+        (true, false, 0, 2),
     ] {
         let mut config = NetConfig::tiny();
         config.query_field = query_field;
         config.confidence_head = confidence_head;
         config.y_anchors = y_anchors;
+        config.point_temporal_radius = point_temporal_radius;
         let ck = Checkpoint::init(&config, common::meta(&config), 3, &cpu()).unwrap();
         // 2 windows × 30 frames × 1,000 points: 16 frames per pass, 4 passes.
         let n = 1000;

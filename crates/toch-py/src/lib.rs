@@ -725,23 +725,30 @@ fn refined_info(
 }
 
 /// What `refine` and `transfer` check and load before the network runs: the sequence's
-/// values, the hand model of its side, and the checkpoint (`None`: the shipped one).
+/// values, the hand model of its side, and the checkpoint (`None`: the command's shipped
+/// one, refine's or transfer's).
 fn network_inputs(
     seq: &RsSequence,
     hand_model: Option<&HandModel>,
     checkpoint: Option<&std::path::Path>,
+    for_transfer: bool,
     device: &Device,
 ) -> PyResult<(RsHandModel, toch_net::Checkpoint)> {
     seq.check_physical().map_err(field_err)?;
     let model = model_for(hand_model, seq.side)?;
-    let ck = toch::load_checkpoint(checkpoint, device).map_err(pipeline_err)?;
+    let ck = if for_transfer {
+        toch::load_transfer_checkpoint(checkpoint, device)
+    } else {
+        toch::load_checkpoint(checkpoint, device)
+    }
+    .map_err(pipeline_err)?;
     Ok((model, ck))
 }
 
 /// Refines a noisy `sequence` on `object` (TOCH: fields → denoiser → fit). Returns the
 /// refined `Sequence` and a dict of what happened (`correspondences`, `times_s`,
 /// `template_map_through`, …). `checkpoint` is a path (stem, `.json` or
-/// `.safetensors`), default the shipped one; `denoiser` is `network`, `consensus` or
+/// `.safetensors`), default refine's shipped one (`residual-cascade-v2`); `denoiser` is `network`, `consensus` or
 /// `none`; `corr_weight=0` gives the temporal fit; `hold=False` turns hold averaging
 /// off (the hand averaged in the object's frame while the object moves; refine's
 /// `--hold`); `penetration_weight` and `contact_weight` set the fit's object terms
@@ -768,7 +775,7 @@ fn refine<'py>(
 ) -> PyResult<(Sequence, Bound<'py, PyAny>)> {
     let seq = &sequence.inner;
     let device = Device::Cpu;
-    let (model, ck) = network_inputs(seq, hand_model, checkpoint.as_deref(), &device)?;
+    let (model, ck) = network_inputs(seq, hand_model, checkpoint.as_deref(), false, &device)?;
     let mut options = toch::RefineOptions {
         num_points: points,
         denoiser: toch::Denoiser::parse(denoiser, toch_field::ConsensusConfig::default())
@@ -809,7 +816,9 @@ fn refine<'py>(
 
 /// Grasp transfer (paper §4.5): the fields of `sequence` on `source` are decoded on
 /// `target`'s points and the hand is fitted there (the target placed where the source
-/// was). Returns the new `Sequence` and a dict as `refine`'s. The GIL is released.
+/// was), by default with the shipped `small` checkpoint (refine's cannot decode on another
+/// object's points). Returns the new `Sequence` and a dict as `refine`'s. The GIL is
+/// released.
 #[pyfunction]
 #[pyo3(signature = (sequence, source, target, checkpoint = None, hand_model = None, points = 2000))]
 fn transfer<'py>(
@@ -823,7 +832,7 @@ fn transfer<'py>(
 ) -> PyResult<(Sequence, Bound<'py, PyAny>)> {
     let seq = &sequence.inner;
     let device = Device::Cpu;
-    let (model, ck) = network_inputs(seq, hand_model, checkpoint.as_deref(), &device)?;
+    let (model, ck) = network_inputs(seq, hand_model, checkpoint.as_deref(), true, &device)?;
     let options = toch::RefineOptions {
         num_points: points,
         ..toch::RefineOptions::default()

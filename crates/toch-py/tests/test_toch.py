@@ -177,7 +177,7 @@ def test_refine_equals_the_cli_bit_for_bit(data):
     refined, info = toch.refine(toch.Sequence.load(data["noisy"]), toch.Mesh.load(CAN), points=500)
     assert info["frames"] == len(refined)
     assert set(info["times_s"]) >= {"field_s", "network_s", "fit_s", "total_s"}
-    # The shipped checkpoint's training fields are refine's (it reads the input's).
+    # The shipped checkpoint's training fields are refine's own temporal fit's.
     assert info["checkpoint_prefit_differs"] is False
     assert info["correspondences"]["fitted_field_mean_confidence"] is None
     mine = refined.to_arrays()

@@ -279,24 +279,62 @@ pub struct Refined {
     pub times: StageTimes,
 }
 
-/// The checkpoint shipped in `fixtures/checkpoints/` (the `small` configuration trained
-/// on the synthetic dataset with the built-in hand), embedded in the binary.
+/// Refine's shipped checkpoint, embedded in the binary: `residual-cascade-v2`
+/// (`fixtures/checkpoints/`), a residual decoder trained on the fields of refine's own
+/// temporal fit of synthetic sequences with the built-in hand (docs/TRAINING.md). It
+/// corrects the field at its own points, so it cannot decode on another object's:
+/// [`transfer_checkpoint`] is the one grasp transfer uses.
 pub fn default_checkpoint(device: &Device) -> Result<Checkpoint> {
-    const JSON: &str = include_str!("../../../fixtures/checkpoints/small.json");
-    const WEIGHTS: &[u8] = include_bytes!("../../../fixtures/checkpoints/small.safetensors");
-    Ok(Checkpoint::from_bytes(
-        JSON,
-        WEIGHTS,
-        "<embedded small checkpoint>",
+    // The name is DEFAULT_CHECKPOINT_NAME's.
+    embedded(
+        include_str!("../../../fixtures/checkpoints/residual-cascade-v2.json"),
+        include_bytes!("../../../fixtures/checkpoints/residual-cascade-v2.safetensors"),
+        "<embedded residual-cascade-v2 checkpoint>",
         device,
-    )?)
+    )
 }
 
-/// The checkpoint at `path` (without extension), or the shipped one when `None`.
+/// Grasp transfer's shipped checkpoint, embedded in the binary: `small`
+/// (`fixtures/checkpoints/`), the paper's decoder, which rebuilds a field from the
+/// per-frame latent on any object's points.
+pub fn transfer_checkpoint(device: &Device) -> Result<Checkpoint> {
+    // The name is TRANSFER_CHECKPOINT_NAME's.
+    embedded(
+        include_str!("../../../fixtures/checkpoints/small.json"),
+        include_bytes!("../../../fixtures/checkpoints/small.safetensors"),
+        "<embedded small checkpoint>",
+        device,
+    )
+}
+
+/// The name of [`default_checkpoint`] (its files' stem in `fixtures/checkpoints/`).
+pub const DEFAULT_CHECKPOINT_NAME: &str = "residual-cascade-v2";
+
+/// The name of [`transfer_checkpoint`] (its files' stem in `fixtures/checkpoints/`).
+pub const TRANSFER_CHECKPOINT_NAME: &str = "small";
+
+fn embedded(json: &str, weights: &[u8], label: &str, device: &Device) -> Result<Checkpoint> {
+    Ok(Checkpoint::from_bytes(json, weights, label, device)?)
+}
+
+/// The checkpoint at `path` (without extension), or refine's shipped one
+/// ([`default_checkpoint`]) when `None`.
 pub fn load_checkpoint(path: Option<&std::path::Path>, device: &Device) -> Result<Checkpoint> {
     match path {
         Some(p) => Ok(Checkpoint::load(p, device)?),
         None => default_checkpoint(device),
+    }
+}
+
+/// The checkpoint at `path` (without extension), or grasp transfer's shipped one
+/// ([`transfer_checkpoint`]) when `None`.
+pub fn load_transfer_checkpoint(
+    path: Option<&std::path::Path>,
+    device: &Device,
+) -> Result<Checkpoint> {
+    match path {
+        Some(p) => Ok(Checkpoint::load(p, device)?),
+        None => transfer_checkpoint(device),
     }
 }
 

@@ -174,9 +174,9 @@ fn synth_perturb_build_refine_eval_export() {
     let refined = Sequence::read(d("refined.npz")).unwrap();
     assert_eq!(refined.len(), seq.len());
     assert!(refined.hand_verts.is_some() && refined.hand_joints.is_some());
-    // What refine says about its denoiser: the shipped checkpoint yields no
-    // correspondences at the calibrated threshold, and refine warns that the fit was the
-    // temporal model alone; the consensus denoiser reports its count.
+    // What refine says about its denoiser: which checkpoint it ran, how many
+    // correspondences it produced, and a warning when there were none (the fit was then
+    // the temporal model alone); the consensus denoiser reports its count.
     let denoise = |denoiser: &str, out: &str| {
         let o = toch(&[
             "refine",
@@ -198,6 +198,10 @@ fn synth_perturb_build_refine_eval_export() {
     };
     let (report, stderr) = denoise("network", "refined_net.npz");
     assert_eq!(report["denoiser"], "network");
+    assert_eq!(
+        report["checkpoint"],
+        "the shipped `residual-cascade-v2` (embedded)"
+    );
     let produced = report["correspondences"]["fitted_field"].as_u64().unwrap();
     assert_eq!(
         produced == 0,

@@ -69,7 +69,7 @@ fn refine_runs_on_both_sides_and_keeps_the_sequence_shape() {
 fn transfer_decodes_on_the_target_object() {
     let (can, brick) = (mesh("005_tomato_soup_can"), mesh("061_foam_brick"));
     let device = Device::Cpu;
-    let ck = toch::default_checkpoint(&device).unwrap();
+    let ck = toch::transfer_checkpoint(&device).unwrap();
     let model = HandModel::builtin(Side::Right).unwrap();
     let (gt, _) = noisy_sequence(&can, Side::Right);
     let r = transfer(&gt, &can, &brick, &model, &ck, &options(), &device).unwrap();
@@ -188,7 +188,12 @@ fn the_dataset_prefit_is_the_hand_refine_computes_its_fields_from() {
     ck.meta.training["prefit"] = settings.clone();
     assert!(!network.prefit_differs_from_training(&ck));
     assert!(no_contact.prefit_differs_from_training(&ck));
-    // The shipped checkpoint reads the input's fields: nothing to compare.
+    // Refine's shipped checkpoint was trained on the fields of refine's own default
+    // prefit; transfer's reads the input's, with nothing to compare.
     let shipped = toch::default_checkpoint(&device).unwrap();
+    assert_eq!(shipped.meta.input_hand, "temporal-fit");
     assert!(!network.prefit_differs_from_training(&shipped));
+    assert!(no_contact.prefit_differs_from_training(&shipped));
+    let transfer = toch::transfer_checkpoint(&device).unwrap();
+    assert!(!network.prefit_differs_from_training(&transfer));
 }
