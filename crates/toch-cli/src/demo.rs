@@ -100,7 +100,7 @@ pub fn run(args: &Args) -> Result<()> {
         &refined,
         &RefineOptions::default(),
         &ck,
-        &crate::refine::checkpoint_words(None, false),
+        &toch::checkpoint_name(None, false),
     );
     let t = &refined.times;
     println!(

@@ -180,7 +180,7 @@ fn set_contact_flags(options: &mut RefineOptions, threshold: Option<f32>, confid
 }
 
 /// What the fields the hand was fitted to came from, in words.
-/// `checkpoint` is [`checkpoint_words`]'s, named when the network runs.
+/// `checkpoint` is [`toch::checkpoint_name`]'s, named when the network runs.
 fn denoiser_words(
     options: &RefineOptions,
     source: FieldSource,
@@ -259,21 +259,6 @@ struct Inputs<'a> {
     checkpoint: Option<&'a Path>,
 }
 
-/// Which checkpoint a command used, in words: the file, or the shipped one it embeds.
-pub(crate) fn checkpoint_words(path: Option<&Path>, transfer: bool) -> String {
-    match path {
-        Some(p) => p.display().to_string(),
-        None => format!(
-            "the shipped `{}` (embedded)",
-            if transfer {
-                toch::TRANSFER_CHECKPOINT_NAME
-            } else {
-                toch::DEFAULT_CHECKPOINT_NAME
-            }
-        ),
-    }
-}
-
 /// Writes the result with its provenance, then says what happened.
 fn finish(
     mut r: Refined,
@@ -286,8 +271,13 @@ fn finish(
 ) -> Result<()> {
     let mut rep = report_json(&r, options, ck, transfer, inputs.files);
     rep["input_pose"] = inputs.pose;
-    let checkpoint = checkpoint_words(inputs.checkpoint, transfer);
-    rep["checkpoint"] = serde_json::json!(checkpoint);
+    let checkpoint = toch::checkpoint_name(inputs.checkpoint, transfer);
+    // Named only where the network ran.
+    rep["checkpoint"] = if transfer || options.denoiser == Denoiser::Network {
+        serde_json::json!(checkpoint)
+    } else {
+        serde_json::Value::Null
+    };
     let outcome = Outcome::of(&r.target_field);
     // The field is counted; its memory (~34 kB per frame) is not held while the output is
     // written.

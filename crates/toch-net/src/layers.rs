@@ -293,7 +293,7 @@ impl PointTemporal {
 
 /// `[x(t − r·s), …, x(t), …, x(t + r·s)]` along channels, zeros outside `0..T`:
 /// `(B, T, N, C)` → `(B, T, N, (2r + 1)·C)`.
-fn shifted_taps(x: &Tensor, r: usize, s: usize) -> Result<Tensor> {
+pub(crate) fn shifted_taps(x: &Tensor, r: usize, s: usize) -> Result<Tensor> {
     let t = x.dim(1)?;
     let mut taps = Vec::with_capacity(2 * r + 1);
     for i in 0..=2 * r {
@@ -393,5 +393,42 @@ impl BiGru {
             &[self.fwd.forward(x, false)?, self.bwd.forward(x, true)?],
             2,
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{Device, Tensor};
+
+    /// The taps of a ramp over frames: tap i of frame t reads frame t + (i − r)·s, and
+    /// zero outside the window, including a shift longer than the window.
+    #[test]
+    fn shifted_taps_read_the_frames_they_name() {
+        let t = 5;
+        // (B, T, N, C) = (1, 5, 1, 1), x(t) = t + 1.
+        let x = Tensor::arange(1f32, (t + 1) as f32, &Device::Cpu)
+            .unwrap()
+            .reshape((1, t, 1, 1))
+            .unwrap();
+        for (r, s) in [(1, 1), (2, 2), (1, 7)] {
+            let taps = super::shifted_taps(&x, r, s).unwrap();
+            assert_eq!(taps.dims(), &[1, t, 1, 2 * r + 1]);
+            let v = taps.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            for f in 0..t {
+                for i in 0..=2 * r {
+                    let src = f as isize + (i as isize - r as isize) * s as isize;
+                    let want = if (0..t as isize).contains(&src) {
+                        (src + 1) as f32
+                    } else {
+                        0.0
+                    };
+                    assert_eq!(
+                        v[f * (2 * r + 1) + i],
+                        want,
+                        "r {r}, s {s}, frame {f}, tap {i}"
+                    );
+                }
+            }
+        }
     }
 }

@@ -2,7 +2,8 @@
 //!
 //! What this crate is for:
 //! - the model, [`TemporalPointAE`], built like candle's models: a [`NetConfig`]
-//!   (`paper`, `small`, `tiny`), `new(vb)` building the layers, `forward` reading like the
+//!   (`paper`, `small`, the residual decoders, `tiny`: [`NetConfig::NAMES`]), `new(vb)`
+//!   building the layers, `forward` reading like the
 //!   paper (PointNet per frame, bidirectional GRUs across frames);
 //! - training on `toch-data`'s shards with the official loss, optimiser and schedule
 //!   ([`train`]), fresh noise each epoch and rotation/time-reversal augmentation

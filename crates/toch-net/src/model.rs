@@ -182,9 +182,24 @@ impl TemporalPointAE {
                     Ok(vec![f])
                 })?;
                 let c = h[0].dim(2)?;
-                let h = temporal
-                    .forward(&h[0].reshape((b, t, n, c))?)?
-                    .reshape((b * t, n, c))?;
+                let h = h[0].reshape((b, t, n, c))?;
+                // The context is per point: on as many points at a time as the passes'
+                // budget allows over the whole window (its 2r + 1 shifted copies are
+                // the live activations).
+                let per_pass = (frames_per_pass.saturating_mul(n) / (b * t).max(1)).clamp(1, n);
+                let mut parts = Vec::with_capacity(n.div_ceil(per_pass));
+                for start in (0..n).step_by(per_pass) {
+                    parts.push(temporal.forward(&h.narrow(
+                        2,
+                        start,
+                        per_pass.min(n - start),
+                    )?)?);
+                }
+                let h = match parts.len() {
+                    1 => parts.remove(0),
+                    _ => Tensor::cat(&parts, 2)?,
+                }
+                .reshape((b * t, n, c))?;
                 in_passes(b * t, frames_per_pass, |start, len| {
                     self.decode_heads(
                         &h.narrow(0, start, len)?,

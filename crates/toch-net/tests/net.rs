@@ -708,13 +708,23 @@ fn a_temporal_context_starts_as_the_identity_and_reads_its_reach() {
     let e = back.copy_weights_from(&ck).unwrap_err().to_string();
     assert!(e.contains("layers differ"), "{e}");
     let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    // The same seed's fresh model: what the convolutions started as.
+    let fresh = Checkpoint::init(&temporal, common::meta(&temporal), 2, &cpu()).unwrap();
+    let fresh: std::collections::HashMap<String, Vec<f32>> = fresh
+        .named_vars()
+        .unwrap()
+        .into_iter()
+        .map(|(k, v)| (k, flat(v.as_tensor())))
+        .collect();
     for (name, var) in ck.named_vars().unwrap() {
         let v = flat(var.as_tensor());
-        let zero = v.iter().all(|x| *x == 0.0);
         if name.starts_with("dec_tconv.proj") {
-            assert!(zero, "{name} starts at zero");
-        } else if name.starts_with("dec_tconv.t") && name.ends_with("weight") {
-            assert!(!zero, "{name} keeps its random start");
+            assert!(v.iter().all(|x| *x == 0.0), "{name} starts at zero");
+        } else if name.starts_with("dec_tconv.t") {
+            assert_eq!(v, fresh[&name], "{name} keeps its random start");
+            if name.ends_with("weight") {
+                assert!(v.iter().any(|x| *x != 0.0), "{name}");
+            }
         }
     }
     let (t, n) = (30, 40);

@@ -700,10 +700,16 @@ fn refined_info(
     r: &toch::Refined,
     options: &toch::RefineOptions,
     ck: &toch_net::Checkpoint,
+    checkpoint: Option<&std::path::Path>,
+    transfer: bool,
 ) -> serde_json::Value {
     let counts = r.target_field.correspondence_counts();
+    // Named only where the network ran, as in `refine --json`.
+    let checkpoint = (transfer || options.denoiser == toch::Denoiser::Network)
+        .then(|| toch::checkpoint_name(checkpoint, transfer));
     serde_json::json!({
-        "denoiser": options.denoiser.name(),
+        "denoiser": if transfer { "transfer" } else { options.denoiser.name() },
+        "checkpoint": checkpoint,
         "field_source": options.resolved_field_source(ck).name(),
         "checkpoint_prefit_differs": options.prefit_differs_from_training(ck),
         "template_map_through": r.mapped_through,
@@ -810,7 +816,7 @@ fn refine<'py>(
     let r = py
         .detach(|| toch::refine(seq, &object.inner, &model, &ck, &options, &device))
         .map_err(pipeline_err)?;
-    let info = refined_info(&r, &options, &ck);
+    let info = refined_info(&r, &options, &ck, checkpoint.as_deref(), false);
     Ok((Sequence { inner: r.sequence }, json_to_py(py, &info)?))
 }
 
@@ -850,7 +856,7 @@ fn transfer<'py>(
             )
         })
         .map_err(pipeline_err)?;
-    let info = refined_info(&r, &options, &ck);
+    let info = refined_info(&r, &options, &ck, checkpoint.as_deref(), true);
     Ok((Sequence { inner: r.sequence }, json_to_py(py, &info)?))
 }
 

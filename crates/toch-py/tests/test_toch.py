@@ -177,8 +177,11 @@ def test_refine_equals_the_cli_bit_for_bit(data):
     refined, info = toch.refine(toch.Sequence.load(data["noisy"]), toch.Mesh.load(CAN), points=500)
     assert info["frames"] == len(refined)
     assert set(info["times_s"]) >= {"field_s", "network_s", "fit_s", "total_s"}
-    # The shipped checkpoint's training fields are refine's own temporal fit's.
+    # The shipped checkpoint's training fields are refine's own temporal fit's, and it
+    # produces correspondences.
+    assert info["checkpoint"] == "the shipped `residual-cascade-v2` (embedded)"
     assert info["checkpoint_prefit_differs"] is False
+    assert info["correspondences"]["fitted_field"] > 0
     assert info["correspondences"]["fitted_field_mean_confidence"] is None
     mine = refined.to_arrays()
     theirs = toch.Sequence.load(out).to_arrays()
@@ -284,6 +287,9 @@ def test_fit_equals_the_cli_and_transfer_runs(data):
     brick = toch.Mesh.load(ROOT / "fixtures" / "objects" / "061_foam_brick.ply")
     moved, info = toch.transfer(gt, can, brick, points=500)
     assert len(moved) == len(gt) and info["frames"] == len(gt)
+    # Transfer's shipped checkpoint, not refine's (which cannot decode on the brick).
+    assert info["checkpoint"] == "the shipped `small` (embedded)"
+    assert info["denoiser"] == "transfer"
 
 
 def test_export_glb_equals_the_cli(data):

@@ -279,42 +279,69 @@ pub struct Refined {
     pub times: StageTimes,
 }
 
+// The stems of the shipped checkpoints in `fixtures/checkpoints/`: one literal each, for
+// the names below and the files embedded.
+macro_rules! default_stem {
+    () => {
+        "residual-cascade-v2"
+    };
+}
+macro_rules! transfer_stem {
+    () => {
+        "small"
+    };
+}
+macro_rules! embedded_checkpoint {
+    ($stem:expr, $device:expr) => {
+        Ok(Checkpoint::from_bytes(
+            include_str!(concat!("../../../fixtures/checkpoints/", $stem, ".json")),
+            include_bytes!(concat!(
+                "../../../fixtures/checkpoints/",
+                $stem,
+                ".safetensors"
+            )),
+            concat!("<embedded ", $stem, " checkpoint>"),
+            $device,
+        )?)
+    };
+}
+
+/// The name of [`default_checkpoint`] (its files' stem in `fixtures/checkpoints/`).
+pub const DEFAULT_CHECKPOINT_NAME: &str = default_stem!();
+
+/// The name of [`transfer_checkpoint`] (its files' stem in `fixtures/checkpoints/`).
+pub const TRANSFER_CHECKPOINT_NAME: &str = transfer_stem!();
+
 /// Refine's shipped checkpoint, embedded in the binary: `residual-cascade-v2`
 /// (`fixtures/checkpoints/`), a residual decoder trained on the fields of refine's own
 /// temporal fit of synthetic sequences with the built-in hand (docs/TRAINING.md). It
 /// corrects the field at its own points, so it cannot decode on another object's:
 /// [`transfer_checkpoint`] is the one grasp transfer uses.
 pub fn default_checkpoint(device: &Device) -> Result<Checkpoint> {
-    // The name is DEFAULT_CHECKPOINT_NAME's.
-    embedded(
-        include_str!("../../../fixtures/checkpoints/residual-cascade-v2.json"),
-        include_bytes!("../../../fixtures/checkpoints/residual-cascade-v2.safetensors"),
-        "<embedded residual-cascade-v2 checkpoint>",
-        device,
-    )
+    embedded_checkpoint!(default_stem!(), device)
 }
 
 /// Grasp transfer's shipped checkpoint, embedded in the binary: `small`
 /// (`fixtures/checkpoints/`), the paper's decoder, which rebuilds a field from the
 /// per-frame latent on any object's points.
 pub fn transfer_checkpoint(device: &Device) -> Result<Checkpoint> {
-    // The name is TRANSFER_CHECKPOINT_NAME's.
-    embedded(
-        include_str!("../../../fixtures/checkpoints/small.json"),
-        include_bytes!("../../../fixtures/checkpoints/small.safetensors"),
-        "<embedded small checkpoint>",
-        device,
-    )
+    embedded_checkpoint!(transfer_stem!(), device)
 }
 
-/// The name of [`default_checkpoint`] (its files' stem in `fixtures/checkpoints/`).
-pub const DEFAULT_CHECKPOINT_NAME: &str = "residual-cascade-v2";
-
-/// The name of [`transfer_checkpoint`] (its files' stem in `fixtures/checkpoints/`).
-pub const TRANSFER_CHECKPOINT_NAME: &str = "small";
-
-fn embedded(json: &str, weights: &[u8], label: &str, device: &Device) -> Result<Checkpoint> {
-    Ok(Checkpoint::from_bytes(json, weights, label, device)?)
+/// Which checkpoint a run used, for reports: the file's path, or the shipped one the
+/// command embeds (`transfer` picks grasp transfer's).
+pub fn checkpoint_name(path: Option<&std::path::Path>, transfer: bool) -> String {
+    match path {
+        Some(p) => p.display().to_string(),
+        None => format!(
+            "the shipped `{}` (embedded)",
+            if transfer {
+                TRANSFER_CHECKPOINT_NAME
+            } else {
+                DEFAULT_CHECKPOINT_NAME
+            }
+        ),
+    }
 }
 
 /// The checkpoint at `path` (without extension), or refine's shipped one

@@ -203,11 +203,8 @@ fn synth_perturb_build_refine_eval_export() {
         "the shipped `residual-cascade-v2` (embedded)"
     );
     let produced = report["correspondences"]["fitted_field"].as_u64().unwrap();
-    assert_eq!(
-        produced == 0,
-        stderr.contains("produced no correspondences"),
-        "{stderr}"
-    );
+    assert!(produced > 0, "{report}");
+    assert!(!stderr.contains("produced no correspondences"), "{stderr}");
     // The output records how it was made: the same report, fitting weights included
     // (refine's default leaves the observability weighting off).
     let z = toch_formats::Npz::read(d("refined_net.npz")).unwrap();
@@ -291,6 +288,60 @@ fn synth_perturb_build_refine_eval_export() {
     assert_eq!(report["denoiser"], "consensus");
     assert!(report["correspondences"]["fitted_field"].as_u64().unwrap() > 0);
     assert!(!stderr.contains("produced no correspondences"), "{stderr}");
+    // The consensus denoiser runs no network: no checkpoint is named.
+    assert!(report["checkpoint"].is_null(), "{report}");
+    // A checkpoint that yields no correspondence at the calibrated threshold (`small` on
+    // this input): refine warns that the fit was the temporal model alone.
+    let small = root()
+        .join("fixtures/checkpoints/small")
+        .display()
+        .to_string();
+    let (noisy, out) = (d("noisy.npz"), d("refined_small.npz"));
+    let o = toch(&[
+        "refine",
+        "--object",
+        &can,
+        "--seq",
+        &noisy,
+        "--out",
+        &out,
+        "--points",
+        "500",
+        "--checkpoint",
+        &small,
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(report["checkpoint"], small.as_str());
+    assert_eq!(report["correspondences"]["fitted_field"], 0, "{report}");
+    assert!(stderr.contains("produced no correspondences"), "{stderr}");
+    // Transfer's default is its own shipped checkpoint, which decodes on another object.
+    let brick = root()
+        .join("fixtures/objects/061_foam_brick.ply")
+        .display()
+        .to_string();
+    let said = toch_ok(&[
+        "transfer",
+        "--source-object",
+        &can,
+        "--target-object",
+        &brick,
+        "--seq",
+        &gt,
+        "--out",
+        &d("transferred.npz"),
+    ]);
+    assert!(
+        said.contains("the network's transfer (the shipped `small` (embedded))"),
+        "{said}"
+    );
+    let z = toch_formats::Npz::read(d("transferred.npz")).unwrap();
+    let recorded: serde_json::Value =
+        serde_json::from_str(&z.get("toch_provenance").unwrap().to_text().unwrap()).unwrap();
+    assert_eq!(recorded["checkpoint"], "the shipped `small` (embedded)");
+    assert_eq!(recorded["command"], "transfer");
     let table = toch_ok(&[
         "eval",
         "--object",
