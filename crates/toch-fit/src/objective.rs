@@ -22,7 +22,7 @@ use crate::error::FitError;
 /// nothing that holds a frame without correspondences except the priors, whose optimum
 /// there is the flat hand: a solver that converges (ours does; the official Adam did not)
 /// then pulls such frames toward it. Measured on synthetic validation/training
-/// sequences (gelatin box, can, banana; protocols T, R, B) with the shipped checkpoint:
+/// sequences (gelatin box, can, banana; protocols T, R, B) with the `small` checkpoint:
 /// mean MPJPE 26.9 mm with the official weights, 5.6 mm with these; fitting the noisy
 /// fields without the network, 13.1 → 11.0 mm (docs/BENCHMARKS.md).
 ///

@@ -121,7 +121,7 @@ pub fn transfer(
     let cfg = &ck.meta.config;
     if cfg.query_field && (target.points != source.points || target.normals != source.normals) {
         return Err(NetError::Invalid(format!(
-            "the checkpoint's `{}` model corrects the field at its own points and cannot decode on another object's (grasp transfer): use a checkpoint without a residual decoder, such as the shipped `small`",
+            "the checkpoint's `{}` model corrects the field at its own points and cannot decode on another object's (grasp transfer): use a checkpoint without a residual decoder, such as `small`, transfer's shipped one",
             cfg.name
         )));
     }

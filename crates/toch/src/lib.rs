@@ -1,8 +1,9 @@
 //! The whole TOCH job: give it a noisy hand-object sequence from any tracker and the
 //! object mesh, get back a refined sequence.
 //!
-//! [`refine`]: sample object points → TOCH fields of the noisy input (`toch-field`) →
-//! denoise them with the auto-encoder (`toch-net`; the shipped checkpoint by default,
+//! [`refine`]: sample object points → TOCH fields of the noisy input, or of its temporal
+//! fit when the checkpoint was trained on those (`toch-field`) → denoise them with the
+//! auto-encoder (`toch-net`; the shipped cascade checkpoint by default,
 //! [`default_checkpoint`]) → fit the hand model to the denoised fields, initialised from
 //! the input (`toch-fit`) → refined parameters, vertices and joints. Left hands run through
 //! the right-hand frame by mirroring and come back mirrored. [`transfer`] decodes the
