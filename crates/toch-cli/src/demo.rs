@@ -67,17 +67,10 @@ pub fn run(args: &Args) -> Result<()> {
     );
     let device = Device::Cpu;
     let ck = toch::default_checkpoint(&device)?;
+    let options = RefineOptions::default();
     let toch::Comparison {
         smoothed, refined, ..
-    } = toch::compare_with_baselines(
-        &noisy,
-        &mesh,
-        &model,
-        &ck,
-        &RefineOptions::default(),
-        &device,
-        false,
-    )?;
+    } = toch::compare_with_baselines(&noisy, &mesh, &model, &ck, &options, &device, false)?;
     eprintln!("4/4 evaluating…");
     let ecfg = EvalConfig::default();
     let eobj = EvalObject::new(&mesh, &ecfg)?;
@@ -98,9 +91,9 @@ pub fn run(args: &Args) -> Result<()> {
     );
     crate::refine::print_outcome(
         &refined,
-        &RefineOptions::default(),
+        &options,
         &ck,
-        &toch::checkpoint_name(None, false),
+        toch::checkpoint_name(None, &options, false).as_deref(),
     );
     let t = &refined.times;
     println!(

@@ -180,19 +180,18 @@ fn set_contact_flags(options: &mut RefineOptions, threshold: Option<f32>, confid
 }
 
 /// What the fields the hand was fitted to came from, in words.
-/// `checkpoint` is [`toch::checkpoint_name`]'s, named when the network runs.
+/// `checkpoint` is [`toch::checkpoint_name`]'s: named where the network ran.
 fn denoiser_words(
     options: &RefineOptions,
     source: FieldSource,
     transfer: bool,
-    checkpoint: &str,
+    checkpoint: Option<&str>,
 ) -> String {
-    let what = if transfer {
-        format!("the network's transfer ({checkpoint})")
-    } else if options.denoiser == Denoiser::Network {
-        format!("denoiser `network` ({checkpoint})")
-    } else {
-        format!("denoiser `{}`", options.denoiser.name())
+    let what = match (transfer, checkpoint) {
+        (true, Some(c)) => format!("the network's transfer ({c})"),
+        (true, None) => "the network's transfer".to_string(),
+        (false, Some(c)) => format!("denoiser `{}` ({c})", options.denoiser.name()),
+        (false, None) => format!("denoiser `{}`", options.denoiser.name()),
     };
     match source {
         FieldSource::Input => what,
@@ -271,13 +270,8 @@ fn finish(
 ) -> Result<()> {
     let mut rep = report_json(&r, options, ck, transfer, inputs.files);
     rep["input_pose"] = inputs.pose;
-    let checkpoint = toch::checkpoint_name(inputs.checkpoint, transfer);
-    // Named only where the network ran.
-    rep["checkpoint"] = if transfer || options.denoiser == Denoiser::Network {
-        serde_json::json!(checkpoint)
-    } else {
-        serde_json::Value::Null
-    };
+    let checkpoint = toch::checkpoint_name(inputs.checkpoint, options, transfer);
+    rep["checkpoint"] = serde_json::json!(checkpoint);
     let outcome = Outcome::of(&r.target_field);
     // The field is counted; its memory (~34 kB per frame) is not held while the output is
     // written.
@@ -294,7 +288,7 @@ fn finish(
         options,
         options.resolved_field_source(ck),
         transfer,
-        &checkpoint,
+        checkpoint.as_deref(),
     );
     warn_if_empty(&source, outcome.counts, frames, options);
     if options.prefit_differs_from_training(ck) {
@@ -416,7 +410,7 @@ pub(crate) fn print_outcome(
     r: &Refined,
     options: &RefineOptions,
     ck: &Checkpoint,
-    checkpoint: &str,
+    checkpoint: Option<&str>,
 ) {
     let source = denoiser_words(
         options,

@@ -705,8 +705,7 @@ fn refined_info(
 ) -> serde_json::Value {
     let counts = r.target_field.correspondence_counts();
     // Named only where the network ran, as in `refine --json`.
-    let checkpoint = (transfer || options.denoiser == toch::Denoiser::Network)
-        .then(|| toch::checkpoint_name(checkpoint, transfer));
+    let checkpoint = toch::checkpoint_name(checkpoint, options, transfer);
     serde_json::json!({
         "denoiser": if transfer { "transfer" } else { options.denoiser.name() },
         "checkpoint": checkpoint,

@@ -330,9 +330,17 @@ pub fn transfer_checkpoint(device: &Device) -> Result<Checkpoint> {
 }
 
 /// Which checkpoint a run used, for reports: the file's path, or the shipped one the
-/// command embeds (`transfer` picks grasp transfer's).
-pub fn checkpoint_name(path: Option<&std::path::Path>, transfer: bool) -> String {
-    match path {
+/// command embeds (`transfer` picks grasp transfer's); `None` when no network ran (refine
+/// with a denoiser other than [`Denoiser::Network`]).
+pub fn checkpoint_name(
+    path: Option<&std::path::Path>,
+    options: &RefineOptions,
+    transfer: bool,
+) -> Option<String> {
+    if !transfer && options.denoiser != Denoiser::Network {
+        return None;
+    }
+    Some(match path {
         Some(p) => p.display().to_string(),
         None => format!(
             "the shipped `{}` (embedded)",
@@ -342,7 +350,7 @@ pub fn checkpoint_name(path: Option<&std::path::Path>, transfer: bool) -> String
                 DEFAULT_CHECKPOINT_NAME
             }
         ),
-    }
+    })
 }
 
 /// The checkpoint at `path` (without extension), or refine's shipped one

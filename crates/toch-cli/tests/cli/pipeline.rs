@@ -174,28 +174,22 @@ fn synth_perturb_build_refine_eval_export() {
     let refined = Sequence::read(d("refined.npz")).unwrap();
     assert_eq!(refined.len(), seq.len());
     assert!(refined.hand_verts.is_some() && refined.hand_joints.is_some());
-    // What refine says about its denoiser: which checkpoint it ran, how many
-    // correspondences it produced, and a warning when there were none (the fit was then
-    // the temporal model alone); the consensus denoiser reports its count.
-    let denoise = |denoiser: &str, out: &str| {
-        let o = toch(&[
-            "refine",
-            "--object",
-            &can,
-            "--seq",
-            &d("noisy.npz"),
-            "--out",
-            &d(out),
-            "--points",
-            "500",
-            "--denoiser",
-            denoiser,
-            "--json",
-        ]);
+    // refine --json on the noisy sequence with `extra` flags: the report and stderr.
+    let refine_json = |extra: &[&str], out: &str| {
+        let (noisy, out) = (d("noisy.npz"), d(out));
+        let mut args = vec![
+            "refine", "--object", &can, "--seq", &noisy, "--out", &out, "--points", "500", "--json",
+        ];
+        args.extend_from_slice(extra);
+        let o = toch(&args);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
         (report, String::from_utf8_lossy(&o.stderr).into_owned())
     };
+    // What refine says about its denoiser: which checkpoint it ran, how many
+    // correspondences it produced, and a warning when there were none (the fit was then
+    // the temporal model alone); the consensus denoiser reports its count.
+    let denoise = |denoiser: &str, out: &str| refine_json(&["--denoiser", denoiser], out);
     let (report, stderr) = denoise("network", "refined_net.npz");
     assert_eq!(report["denoiser"], "network");
     assert_eq!(
@@ -224,30 +218,13 @@ fn synth_perturb_build_refine_eval_export() {
         .join("fixtures/checkpoints/residual-cascade")
         .display()
         .to_string();
-    let cascade = |extra: &[&str], out: &str| {
-        let (noisy, out) = (d("noisy.npz"), d(out));
-        let mut args = vec![
-            "refine",
-            "--object",
-            &can,
-            "--seq",
-            &noisy,
-            "--out",
-            &out,
-            "--points",
-            "500",
-            "--checkpoint",
-            &residual,
-            "--json",
-        ];
+    let with_checkpoint = |checkpoint: &str, extra: &[&str], out: &str| {
+        let mut args = vec!["--checkpoint", checkpoint];
         args.extend_from_slice(extra);
-        let o = toch(&args);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-        (report, String::from_utf8_lossy(&o.stderr).into_owned())
+        refine_json(&args, out)
     };
-    let (full, _) = cascade(&[], "refined_full.npz");
-    let (weighted, _) = cascade(&["--confidence"], "refined_weighted.npz");
+    let (full, _) = with_checkpoint(&residual, &[], "refined_full.npz");
+    let (weighted, _) = with_checkpoint(&residual, &["--confidence"], "refined_weighted.npz");
     let counts = |r: &serde_json::Value| r["correspondences"]["fitted_field"].as_u64().unwrap();
     assert!(counts(&full) > 0);
     assert_eq!(counts(&full), counts(&weighted));
@@ -296,24 +273,7 @@ fn synth_perturb_build_refine_eval_export() {
         .join("fixtures/checkpoints/small")
         .display()
         .to_string();
-    let (noisy, out) = (d("noisy.npz"), d("refined_small.npz"));
-    let o = toch(&[
-        "refine",
-        "--object",
-        &can,
-        "--seq",
-        &noisy,
-        "--out",
-        &out,
-        "--points",
-        "500",
-        "--checkpoint",
-        &small,
-        "--json",
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    let stderr = String::from_utf8_lossy(&o.stderr);
+    let (report, stderr) = with_checkpoint(&small, &[], "refined_small.npz");
     assert_eq!(report["checkpoint"], small.as_str());
     assert_eq!(report["correspondences"]["fitted_field"], 0, "{report}");
     assert!(stderr.contains("produced no correspondences"), "{stderr}");
