@@ -181,17 +181,20 @@ pub fn fit_window(
     init: &[HandParams],
     config: &FitConfig,
 ) -> Result<(Vec<HandParams>, FitReport)> {
-    fit_window_impl(model, template, corrs, init, config, None, Vec::new())
+    fit_window_impl(model, template, corrs, init, None, config, None, Vec::new())
 }
 
 /// [`fit_window`] with the object's signed distance for the penetration and contact
 /// terms (see [`Objective::with_object`]), the contact term applying in the frames
-/// flagged in `contact_frames`.
+/// flagged in `contact_frames`. With [`Init::Input`], `start` (when given) replaces `init`
+/// as the starting point; `init` stays the anchor of the data terms and of the gate.
+#[allow(clippy::too_many_arguments)] // private: the public entry points name each
 fn fit_window_impl(
     model: &HandModel,
     template: &CanonicalTemplate,
     corrs: &[Vec<Correspondence>],
     init: &[HandParams],
+    start: Option<&[HandParams]>,
     config: &FitConfig,
     object: Option<(&SdfGrid, bool)>,
     contact_frames: Vec<bool>,
@@ -215,10 +218,11 @@ fn fit_window_impl(
     }
     config.weights.validate()?;
     check_correspondences(corrs, template.faces.len())?;
-    if init.len() != corrs.len() {
+    if init.len() != corrs.len() || start.is_some_and(|s| s.len() != corrs.len()) {
         return Err(FitError::Mismatch(format!(
-            "{} initial frames for {} field frames",
+            "{} initial frames (start: {:?}) for {} field frames",
             init.len(),
+            start.map(<[HandParams]>::len),
             corrs.len()
         )));
     }
@@ -248,7 +252,7 @@ fn fit_window_impl(
     }
     let mut x = vec![0.0; objective.len()];
     match config.init {
-        Init::Input => x = input_vector(model, init, config.pose, s, fl)?,
+        Init::Input => x = input_vector(model, start.unwrap_or(init), config.pose, s, fl)?,
         Init::Random { seed } => {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             for v in x.iter_mut() {
@@ -393,6 +397,34 @@ pub fn fit_sequence_with_object(
     config: &FitConfig,
     object: Option<&SdfGrid>,
 ) -> Result<(Sequence, FitReport)> {
+    fit_sequence_from(model, field, init, None, config, object)
+}
+
+/// [`fit_sequence_with_object`] started from `start` instead of `init` (with
+/// [`Init::Input`]): `init` stays what the data terms pull toward, what the gate measures
+/// against and where the object is. Refine starts its final fit from its temporal fit,
+/// which is already at the optimum of every term but the correspondences, so the solver
+/// has less way to go. `start` must have `init`'s frames, side and object poses.
+pub fn fit_sequence_from(
+    model: &HandModel,
+    field: &TochField,
+    init: &Sequence,
+    start: Option<&Sequence>,
+    config: &FitConfig,
+    object: Option<&SdfGrid>,
+) -> Result<(Sequence, FitReport)> {
+    if let Some(st) = start {
+        st.validate(Some(model))?;
+        if st.len() != init.len()
+            || st.side != init.side
+            || st.obj_transl != init.obj_transl
+            || st.obj_global_orient != init.obj_global_orient
+        {
+            return Err(FitError::Mismatch(
+                "the starting sequence must have the input's frames, side and object poses".into(),
+            ));
+        }
+    }
     init.validate(Some(model))?;
     if init.len() != field.num_frames() {
         return Err(FitError::Mismatch(format!(
@@ -436,15 +468,19 @@ pub fn fit_sequence_with_object(
         let (r, t) = (init.object_rotation(f), init.obj_transl[f]);
         if left { (m * r * m, m * t) } else { (r, t) }
     };
-    let j0_init = fit_model.root_joint(&init.hand_betas)?;
-    let start: Vec<HandParams> = (0..init.len())
-        .map(|f| {
-            let p = init.hand_params(f);
-            let q = if left { mirror_params(&p) } else { p };
-            let (r, t) = frame_pose(f);
-            q.to_frame(r, t, j0_init)
-        })
-        .collect();
+    let in_frame = |seq: &Sequence| -> Result<Vec<HandParams>> {
+        let j0 = fit_model.root_joint(&seq.hand_betas)?;
+        Ok((0..seq.len())
+            .map(|f| {
+                let p = seq.hand_params(f);
+                let q = if left { mirror_params(&p) } else { p };
+                let (r, t) = frame_pose(f);
+                q.to_frame(r, t, j0)
+            })
+            .collect())
+    };
+    let anchor = in_frame(init)?;
+    let start = start.map(in_frame).transpose()?;
     // The contact term's frames: where the object is carried.
     let mut contact_frames = vec![false; init.len()];
     if config.weights.contact > 0.0 {
@@ -456,7 +492,8 @@ pub fn fit_sequence_with_object(
         &fit_model,
         &template,
         &corrs,
-        &start,
+        &anchor,
+        start.as_deref(),
         config,
         object.map(|g| (g, left)),
         contact_frames,

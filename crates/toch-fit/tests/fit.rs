@@ -1047,3 +1047,52 @@ fn contact_gradient_and_effect() {
     );
     assert!(b.abs() < 0.25 * a, "gap {b} m with the term, {a} m without");
 }
+
+/// A fit started elsewhere (`fit_sequence_from`) minimises the same objective, anchored to
+/// the input: started from the input's own fit it stays at that optimum in a fraction of
+/// the evaluations, while a fit anchored to another sequence is a different problem.
+/// A start whose object poses differ from the input's is refused.
+#[test]
+fn a_fit_started_elsewhere_keeps_the_input_as_its_anchor() {
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let (apple, gt) = ground_truth(&model, 6);
+    let field = field_of(&apple, &gt, &model, 2000);
+    let noisy = perturbed(&gt, 11);
+    // Observability weighting is computed at the start, so it would change the objective
+    // with the start (refine keeps it off).
+    let cfg = FitConfig {
+        weights: FitWeights {
+            observability: 0.0,
+            ..FitWeights::default()
+        },
+        ..FitConfig::default()
+    };
+    assert!(cfg.weights.uses_input(), "the test needs the data terms");
+    let (cold, cold_report) = fit_sequence(&model, &field, &noisy, &cfg).unwrap();
+    let (warm, warm_report) =
+        toch_fit::fit_sequence_from(&model, &field, &noisy, Some(&cold), &cfg, None).unwrap();
+    let evaluations = |r: &toch_fit::FitReport| r.stage1.evaluations + r.stage2.evaluations;
+    eprintln!("cold {cold_report:?}\nwarm {warm_report:?}");
+    assert!(
+        (warm_report.stage2.cost - cold_report.stage2.cost).abs() <= 1e-4 * cold_report.stage2.cost,
+        "{} vs {} (a start that became the anchor would lower it)",
+        warm_report.stage2.cost,
+        cold_report.stage2.cost
+    );
+    assert!(evaluations(&warm_report) * 2 < evaluations(&cold_report));
+    assert!(mpvpe_m(&model, &cold, &warm) < 1e-4);
+    // Anchored to the ground truth instead, the optimum moves.
+    let (_, gt_report) = fit_sequence(&model, &field, &gt, &cfg).unwrap();
+    assert!(
+        (gt_report.stage2.cost - cold_report.stage2.cost).abs() > 1e-3 * cold_report.stage2.cost,
+        "{} vs {}",
+        gt_report.stage2.cost,
+        cold_report.stage2.cost
+    );
+    let mut moved = cold.clone();
+    moved.obj_transl[0].x += 0.01;
+    let e = toch_fit::fit_sequence_from(&model, &field, &noisy, Some(&moved), &cfg, None)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("object poses"), "{e}");
+}

@@ -104,7 +104,8 @@ impl CheckpointMeta {
 impl Checkpoint {
     /// A freshly initialised model, deterministic in `seed` (PyTorch's default init:
     /// U(±1/√fan_in) for linear layers, U(±1/√H) for GRUs, from one ChaCha8 stream over
-    /// the variables in name order).
+    /// the variables in name order), except a residual model's correction heads
+    /// ([`NetConfig::query_field`]), which start at zero.
     pub fn init(
         config: &NetConfig,
         meta: CheckpointMeta,
@@ -143,6 +144,14 @@ impl Checkpoint {
             };
             let n: usize = dims.iter().product();
             let values: Vec<f32> = (0..n).map(|_| rng.random_range(-bound..=bound)).collect();
+            // A residual model's correction heads start at zero (after their draws, so
+            // the other layers' values do not depend on it): wherever the input has a
+            // correspondence, training starts from the identity on its y and d.
+            let values = if name.starts_with("dec_corr_res.") || name.starts_with("dec_dist_res.") {
+                vec![0.0; n]
+            } else {
+                values
+            };
             var.set(&candle_core::Tensor::from_vec(values, dims, device)?)?;
         }
         drop(data);

@@ -598,9 +598,10 @@ fn loading_flushes_subnormal_weights() {
     }
 }
 
-/// The residual decoder: its query carries the input field; warm-started from a plain
-/// model of the same widths it outputs the plain model's contacts with the input's own y
-/// and d (its y and d heads start at zero); it decodes only on the input's own points.
+/// The residual decoder: its query carries the input field; freshly initialised, and
+/// warm-started from a plain model of the same widths, it outputs the input's own y and d
+/// where the input has a correspondence (its correction heads start at zero), and the
+/// warm start the plain model's contacts; it decodes only on the input's own points.
 #[test]
 fn residual_model_corrects_the_input_field() {
     let plain_config = NetConfig::tiny();
@@ -630,14 +631,25 @@ fn residual_model_corrects_the_input_field() {
     let y_in = Tensor::rand(-1f32, 1f32, (1, 30, 40, 3), &cpu()).unwrap();
     let d_in = Tensor::rand(-0.01f32, 0.05f32, (1, 30, 40, 1), &cpu()).unwrap();
     let q = Tensor::cat(&[&pos, &c, &y_in, &d_in], 3).unwrap();
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    // Freshly initialised (no warm start), its correction heads are zero too: where the
+    // input has a correspondence it returns the input's y and d from the first step.
+    let fresh = Checkpoint::init(&config, common::meta(&config), 4, &cpu()).unwrap();
+    let pf = fresh.model.forward(&x, &q).unwrap();
+    let (cf, yf, df) = (flat(&c), flat(&y_in), flat(&d_in));
+    let (y, d) = (flat(&pf.y), flat(&pf.d_dm));
+    for k in (0..cf.len()).filter(|&k| cf[k] == 1.0) {
+        for (a, b) in y[3 * k..3 * k + 3].iter().zip(&yf[3 * k..3 * k + 3]) {
+            assert!((a - b).abs() < 1e-5, "fresh {k}: {a} {b}");
+        }
+        assert!((d[k] - 10.0 * df[k]).abs() < 1e-5, "fresh {k}");
+    }
     let p = ck.model.forward(&x, &q).unwrap();
     let p0 = plain.model.forward(&x, &pos).unwrap();
-    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     for (a, b) in flat(&p.c_logit).iter().zip(flat(&p0.c_logit)) {
         assert!((a - b).abs() < 1e-5, "{a} {b}");
     }
     // Where c_in = 1 the input's y and d (d in decimetres), elsewhere the plain model's.
-    let (cf, yf, df) = (flat(&c), flat(&y_in), flat(&d_in));
     let (y, y0, d, d0) = (flat(&p.y), flat(&p0.y), flat(&p.d_dm), flat(&p0.d_dm));
     for k in 0..cf.len() {
         let (want_y, want_d) = if cf[k] == 1.0 {

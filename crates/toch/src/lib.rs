@@ -659,14 +659,23 @@ fn pipeline(
     let network_s = t1.elapsed().as_secs_f64();
     progress(Stage::Fitting);
     let t2 = Instant::now();
-    // The final fit starts from, and is anchored to, the input (not the temporal fit):
-    // the data terms then weigh the tracker's evidence once, as without a prefit.
+    // The final fit is anchored to the input (not the temporal fit): the data terms then
+    // weigh the tracker's evidence once, as without a prefit. It starts from the temporal
+    // fit, when there is one: that is already at the optimum of every term but the
+    // correspondences, and reaches the same optimum as a start from the input in about a
+    // third of the solver's evaluations (docs/BENCHMARKS.md).
     let grid = match target {
         Some(t) => grid_of(t)?,
         None => source_grid,
     };
-    let (sequence, fit) =
-        fit_sequence_with_object(model, &target_field, seq, &options.fit, grid.as_ref())?;
+    let (sequence, fit) = toch_fit::fit_sequence_from(
+        model,
+        &target_field,
+        seq,
+        prefit.as_ref(),
+        &options.fit,
+        grid.as_ref(),
+    )?;
     Ok(Refined {
         sequence,
         input_correspondences,
