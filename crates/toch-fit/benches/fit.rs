@@ -6,7 +6,8 @@
 //! official objective and the same analytic gradients, then the default (L-BFGS with the
 //! weak data terms to the input and the observability weighting) and the same without
 //! the weighting; each one's final objective, correspondence RMSE, MPVPE
-//! and iteration counts are printed once. Then hold averaging of a 300-frame sequence
+//! and iteration counts are printed once. Then the default with refine's object terms
+//! (penetration and contact against the apple's grid). Then hold averaging of a 300-frame sequence
 //! whose object moves throughout (every frame averaged, the worst case).
 
 mod common;
@@ -86,6 +87,34 @@ fn bench(c: &mut Criterion) {
             report.stage2.stopped,
         );
     }
+    // Refine's object terms (penetration 100 in every frame; contact 3 while the object
+    // is carried, which this apple never is): each evaluation also poses the vertices
+    // that may reach the apple's grid (`toch_mano::VertexReach`).
+    let grid = toch_fit::penetration_grid(&apple).unwrap();
+    let with_object = FitConfig {
+        weights: FitWeights {
+            penetration: 100.0,
+            contact: 3.0,
+            ..FitWeights::default()
+        },
+        ..FitConfig::default()
+    };
+    g.bench_function("lbfgs_default_with_object_terms", |b| {
+        b.iter(|| {
+            one.install(|| {
+                black_box(
+                    toch_fit::fit_sequence_with_object(
+                        &model,
+                        &field,
+                        &noisy,
+                        &with_object,
+                        Some(&grid),
+                    )
+                    .unwrap(),
+                )
+            })
+        })
+    });
     g.finish();
 }
 

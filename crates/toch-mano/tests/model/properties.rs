@@ -328,3 +328,54 @@ fn bad_parameters_are_errors() {
     p.articulation = Articulation::Pca(vec![0.0; 99]);
     assert!(model.forward(&p).is_err());
 }
+
+/// The reach bound (`VertexReach::may_enter`): every vertex a full forward pass puts in a
+/// box is among those it keeps, over random poses, shapes and boxes (pose blend shapes
+/// included, on the toy model); on the built-in hand it keeps under a quarter of the
+/// vertices for boxes of 2–40 mm around one of them, and none for a box a metre away.
+#[test]
+fn vertex_reach_keeps_every_vertex_that_enters_a_box() {
+    use toch_mano::Side;
+    for model in [HandModel::builtin(Side::Right).unwrap(), toy_model(3)] {
+        let reach = model.vertex_reach();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let n = model.num_vertices();
+        let (mut kept_total, mut inside_total) = (0, 0);
+        for trial in 0..40 {
+            let p = random_params(&model, &mut rng, 0.8, trial % 2 == 1);
+            let full = model.forward(&p).unwrap().vertices;
+            let joints_only = model.forward_state_subset(&p, &[]).unwrap();
+            let centre = full[rng.random_range(0..n)];
+            let half = DVec3::splat(rng.random_range(0.001..0.02));
+            let (lo, hi) = (centre - half, centre + half);
+            let kept = reach.may_enter(&model, &p, &joints_only, lo, hi);
+            assert!(kept.windows(2).all(|w| w[0] < w[1]), "ascending");
+            for (i, v) in full.iter().enumerate() {
+                if v.cmpge(lo).all() && v.cmple(hi).all() {
+                    inside_total += 1;
+                    assert!(
+                        kept.binary_search(&(i as u32)).is_ok(),
+                        "trial {trial}: vertex {i} dropped"
+                    );
+                }
+            }
+            kept_total += kept.len();
+            let far = p.transl + DVec3::splat(1.0);
+            assert!(
+                reach
+                    .may_enter(&model, &p, &joints_only, far, far + 0.1)
+                    .is_empty()
+            );
+        }
+        assert!(inside_total >= 40, "{inside_total}");
+        eprintln!(
+            "{}: kept {kept_total} of {}, inside {inside_total}",
+            model.name(),
+            40 * n
+        );
+        // The toy model's random pose blend shapes are large; the built-in hand has none.
+        if model.name().starts_with("builtin") {
+            assert!(kept_total < 40 * n / 4, "{kept_total} of {}", 40 * n);
+        }
+    }
+}
