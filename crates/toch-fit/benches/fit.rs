@@ -88,8 +88,7 @@ fn bench(c: &mut Criterion) {
         );
     }
     // Refine's object terms (penetration 100 in every frame; contact 3 while the object
-    // is carried, which this apple never is): each evaluation also poses the vertices
-    // that may reach the apple's grid (`toch_mano::VertexReach`).
+    // is carried, which this apple never is): each evaluation then poses every vertex.
     let grid = toch_fit::penetration_grid(&apple).unwrap();
     let with_object = FitConfig {
         weights: FitWeights {

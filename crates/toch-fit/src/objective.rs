@@ -312,7 +312,7 @@ pub struct Objective<'a> {
     /// The input parameters the data terms pull toward (same layout as `x`).
     pub(crate) anchor: Option<Vec<f64>>,
     /// Per frame, the vertices its correspondences are made of (sorted): the only ones a
-    /// forward pass needs to pose, with those that may reach the object when it is set.
+    /// forward pass needs to pose.
     pub(crate) observed: Vec<Vec<u32>>,
     /// Per frame, each correspondence's posed vertices and weights (see
     /// [`Objective::vertex_weights`]), flattened once.
@@ -320,9 +320,6 @@ pub struct Objective<'a> {
     /// The object's signed distance in the fitting frame, and whether that frame is the
     /// x-mirror of the grid's (left hands are fitted mirrored).
     object: Option<(&'a SdfGrid, bool)>,
-    /// With the object: which vertices may reach its grid (the others cannot touch or
-    /// penetrate it, so they are not posed).
-    reach: Option<toch_mano::VertexReach>,
     /// Per frame, whether the contact term applies there (empty: nowhere).
     contact_frames: Vec<bool>,
     /// Observability gains (see [`FitWeights::observability`]), `None` when off.
@@ -466,7 +463,6 @@ impl<'a> Objective<'a> {
             observed: Vec::new(),
             stencils: Vec::new(),
             object: None,
-            reach: None,
             contact_frames: Vec::new(),
             gains: None,
         };
@@ -510,8 +506,11 @@ impl<'a> Objective<'a> {
             kept.push(kept_frame);
             stencils.push(kept_st);
         }
-        let n = self.model.num_vertices();
-        self.observed = stencils.iter().map(|st| st.vertices(n)).collect();
+        // With the object every vertex stays posed (see `with_object`).
+        if self.object.is_none() {
+            let n = self.model.num_vertices();
+            self.observed = stencils.iter().map(|st| st.vertices(n)).collect();
+        }
         self.stencils = stencils;
         self.correspondences = Cow::Owned(kept);
         dropped
@@ -519,13 +518,12 @@ impl<'a> Objective<'a> {
 
     /// Adds the object for the penetration and contact terms: its signed distance
     /// `grid`, sampled in the frame the correspondences' targets are in, or in that
-    /// frame's x-mirror when `mirrored`. Each evaluation then also poses, in the frames
-    /// where these terms act, every vertex that may be in the grid
-    /// ([`toch_mano::VertexReach`]): any of them may penetrate or touch, and the others
-    /// add nothing to either term, so the cost and gradient are those of posing all.
+    /// frame's x-mirror when `mirrored`. Every vertex is then posed in each evaluation
+    /// (any may penetrate or touch).
     pub fn with_object(mut self, grid: &'a SdfGrid, mirrored: bool) -> Self {
         self.object = Some((grid, mirrored));
-        self.reach = Some(self.model.vertex_reach());
+        let all: Vec<u32> = (0..self.model.num_vertices() as u32).collect();
+        self.observed.iter_mut().for_each(|o| *o = all.clone());
         self
     }
 
@@ -728,38 +726,11 @@ impl<'a> Objective<'a> {
         }
     }
 
-    /// The pass a frame's cost needs: joints, the vertices its correspondences use and,
-    /// where the object's terms act, those that may be in the object's grid.
+    /// The pass a frame's cost needs: joints, and the vertices its correspondences use.
     fn frame_state(&self, x: &[f64], t: usize) -> toch_mano::LbsState {
-        let params = self.params(x, t);
-        let pass = |subset: &[u32]| {
-            self.model
-                .forward_state_subset(&params, subset)
-                .expect("parameters have the model's sizes and observed vertices exist")
-        };
-        let acts = self.weights.penetration > 0.0
-            || (self.weights.contact > 0.0 && self.contact_frames.get(t).copied().unwrap_or(false));
-        let (Some((grid, mirrored)), Some(reach), true) = (self.object, &self.reach, acts) else {
-            return pass(&self.observed[t]);
-        };
-        // The grid's box in the fitting frame, widened by 1 mm against rounding (its
-        // samples are taken in f32).
-        let (lo, hi) = grid.bounds();
-        let (lo, hi) = (lo.as_dvec3() - 1e-3, hi.as_dvec3() + 1e-3);
-        let (lo, hi) = if mirrored {
-            (DVec3::new(-hi.x, lo.y, lo.z), DVec3::new(-lo.x, hi.y, hi.z))
-        } else {
-            (lo, hi)
-        };
-        let near = reach.may_enter(self.model, &params, &pass(&[]), lo, hi);
-        let mut posed = vec![false; self.model.num_vertices()];
-        for &v in self.observed[t].iter().chain(&near) {
-            posed[v as usize] = true;
-        }
-        let subset: Vec<u32> = (0..posed.len() as u32)
-            .filter(|&v| posed[v as usize])
-            .collect();
-        pass(&subset)
+        self.model
+            .forward_state_subset(&self.params(x, t), &self.observed[t])
+            .expect("parameters have the model's sizes and observed vertices exist")
     }
 
     /// Each correspondence's distance from its target (metres) at `x`, frame by frame.
@@ -1200,91 +1171,6 @@ impl<'a> Objective<'a> {
             } else {
                 0.0
             },
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use rand::{Rng, SeedableRng};
-
-    /// Posing only the vertices that may reach the object's grid gives the cost and the
-    /// gradient of posing every vertex, to the bit, mirrored or not, while it poses fewer.
-    #[test]
-    fn vertices_that_cannot_reach_the_object_change_nothing() {
-        let model = HandModel::builtin(toch_mano::Side::Right).unwrap();
-        let faces = model.parts().faces.clone();
-        let t = 6;
-        let corrs: Vec<Vec<Correspondence>> = vec![Vec::new(); t];
-        let rest = model.forward(&HandParams::rest(&model)).unwrap();
-        let tip = rest.vertices[model.parts().fingertips[1] as usize].as_vec3();
-        let weights = FitWeights {
-            penetration: 100.0,
-            contact: 3.0,
-            ..FitWeights::default()
-        };
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
-        for mirrored in [false, true] {
-            // A 3 cm ball at the index fingertip (in the sampled frame): part of the hand
-            // is in its grid, part is not.
-            let centre = if mirrored {
-                tip * Vec3::new(-1.0, 1.0, 1.0)
-            } else {
-                tip
-            };
-            let ball =
-                toch_geom::shapes::icosphere(0.03, 3).transformed(glam::Mat3::IDENTITY, centre);
-            let grid = SdfGrid::new(&ball, 0.002, 0.01).unwrap();
-            let culled = Objective::new(&model, &faces, &corrs, weights, PoseParam::AxisAngle)
-                .with_object(&grid, mirrored)
-                .with_contact_frames(vec![true; t]);
-            let mut all = Objective::new(&model, &faces, &corrs, weights, PoseParam::AxisAngle)
-                .with_object(&grid, mirrored)
-                .with_contact_frames(vec![true; t]);
-            all.reach = None;
-            all.observed = vec![(0..model.num_vertices() as u32).collect(); t];
-            let mut x: Vec<f64> = (0..culled.len())
-                .map(|_| rng.random_range(-0.3..0.3))
-                .collect();
-            let (s, fl) = (model.num_betas(), culled.frame_len());
-            for f in 0..t {
-                // Translations of ±1 cm about the ball.
-                for k in 3..6 {
-                    x[s + f * fl + k] *= 0.03;
-                }
-            }
-            let (a, b) = (culled.evaluate(&x), all.evaluate(&x));
-            assert!(a.cost > 0.0, "the hand reaches the ball");
-            assert_eq!(
-                a.cost.to_bits(),
-                b.cost.to_bits(),
-                "{} vs {}",
-                a.cost,
-                b.cost
-            );
-            assert!(
-                a.gradient
-                    .iter()
-                    .zip(&b.gradient)
-                    .all(|(p, q)| p.to_bits() == q.to_bits())
-            );
-            let posed: usize = (0..t)
-                .map(|f| {
-                    culled
-                        .frame_state(&x, f)
-                        .output
-                        .vertices
-                        .iter()
-                        .filter(|v| v.is_finite())
-                        .count()
-                })
-                .sum();
-            assert!(
-                posed < t * model.num_vertices() / 2,
-                "{posed} posed of {}",
-                t * model.num_vertices()
-            );
         }
     }
 }

@@ -120,17 +120,6 @@ impl SdfGrid {
         self.dims
     }
 
-    /// The box the nodes span, (lowest corner, highest corner), metres: [`SdfGrid::sample`]
-    /// is `None` outside it.
-    pub fn bounds(&self) -> (Vec3, Vec3) {
-        let last = Vec3::new(
-            (self.dims[0] - 1) as f32,
-            (self.dims[1] - 1) as f32,
-            (self.dims[2] - 1) as f32,
-        );
-        (self.origin, self.origin + last * self.pitch)
-    }
-
     /// The interpolated signed distance at `p` and its gradient (the gradient of the
     /// trilinear interpolant, ≈ the outward normal near the surface). `None` outside the
     /// grid (there the point is outside the solid, at least the margin away) or for a
@@ -200,12 +189,6 @@ mod tests {
         }
         assert!(grid.sample(Vec3::new(0.2, 0.0, 0.0)).is_none());
         assert!(grid.sample(Vec3::NAN).is_none());
-        // The bounds cover the ball and the margin; sampling stops at them.
-        let (lo, hi) = grid.bounds();
-        assert!(lo.cmple(Vec3::splat(-0.049)).all() && hi.cmpge(Vec3::splat(0.049)).all());
-        assert!(grid.sample(hi).is_some() && grid.sample(lo).is_some());
-        assert!(grid.sample(hi + Vec3::new(1e-4, 0.0, 0.0)).is_none());
-        assert!(grid.sample(lo - Vec3::new(0.0, 0.0, 1e-4)).is_none());
     }
 
     #[test]
