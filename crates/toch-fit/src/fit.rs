@@ -404,7 +404,9 @@ pub fn fit_sequence_with_object(
 /// [`Init::Input`]): `init` stays what the data terms pull toward, what the gate measures
 /// against and where the object is. Refine starts its final fit from its temporal fit,
 /// which is already at the optimum of every term but the correspondences, so the solver
-/// has less way to go. `start` must have `init`'s frames, side and object poses.
+/// has less way to go. `start` must have `init`'s frames, side and object poses. The
+/// objective does not depend on the start, except for the observability weighting
+/// ([`FitWeights::observability`]), whose gains are computed where the fit starts.
 pub fn fit_sequence_from(
     model: &HandModel,
     field: &TochField,
