@@ -101,6 +101,13 @@ impl CheckpointMeta {
     }
 }
 
+/// Whether the variable `name` belongs to a residual model's correction heads (the y and
+/// d corrections of [`NetConfig::query_field`]), which start at zero both in a fresh model
+/// and in one warm-started from a plain model.
+fn is_correction_head(name: &str) -> bool {
+    name.starts_with("dec_corr_res.") || name.starts_with("dec_dist_res.")
+}
+
 impl Checkpoint {
     /// A freshly initialised model, deterministic in `seed` (PyTorch's default init:
     /// U(±1/√fan_in) for linear layers, U(±1/√H) for GRUs, from one ChaCha8 stream over
@@ -147,7 +154,7 @@ impl Checkpoint {
             // A residual model's correction heads start at zero (after their draws, so
             // the other layers' values do not depend on it): wherever the input has a
             // correspondence, training starts from the identity on its y and d.
-            let values = if name.starts_with("dec_corr_res.") || name.starts_with("dec_dist_res.") {
+            let values = if is_correction_head(name) {
                 vec![0.0; n]
             } else {
                 values
@@ -253,7 +260,7 @@ impl Checkpoint {
         // model's weights fill its first columns. Its correction heads are its own.
         let widened = |k: &str| to_residual && k == "dec0.w0.weight";
         let own = |k: &str| {
-            (to_residual && (k.starts_with("dec_corr_res.") || k.starts_with("dec_dist_res.")))
+            (to_residual && is_correction_head(k))
                 || (to_confident && k.starts_with("dec_conf."))
                 || (to_anchored && (k.starts_with("dec_anchor.") || k == "y_anchors"))
                 || (to_temporal && k.starts_with("dec_tconv."))

@@ -4,8 +4,9 @@
 //! [`refine`]: sample object points → TOCH fields of the noisy input, or of its temporal
 //! fit when the checkpoint was trained on those (`toch-field`) → denoise them with the
 //! auto-encoder (`toch-net`; the shipped cascade checkpoint by default,
-//! [`default_checkpoint`]) → fit the hand model to the denoised fields, initialised from
-//! the input (`toch-fit`) → refined parameters, vertices and joints. Left hands run through
+//! [`default_checkpoint`]) → fit the hand model to the denoised fields, anchored to the
+//! input and started from the temporal fit when there is one (`toch-fit`) → refined
+//! parameters, vertices and joints. Left hands run through
 //! the right-hand frame by mirroring and come back mirrored. [`transfer`] decodes the
 //! source object's fields on another object (paper §4.5). [`smooth_parameters`] is the
 //! simple temporal-smoothing baseline the benchmark compares against.
@@ -356,10 +357,7 @@ pub fn checkpoint_name(
 /// The checkpoint at `path` (without extension), or refine's shipped one
 /// ([`default_checkpoint`]) when `None`.
 pub fn load_checkpoint(path: Option<&std::path::Path>, device: &Device) -> Result<Checkpoint> {
-    match path {
-        Some(p) => Ok(Checkpoint::load(p, device)?),
-        None => default_checkpoint(device),
-    }
+    load_or_shipped(path, device, default_checkpoint)
 }
 
 /// The checkpoint at `path` (without extension), or grasp transfer's shipped one
@@ -368,9 +366,18 @@ pub fn load_transfer_checkpoint(
     path: Option<&std::path::Path>,
     device: &Device,
 ) -> Result<Checkpoint> {
+    load_or_shipped(path, device, transfer_checkpoint)
+}
+
+/// The checkpoint at `path`, or `shipped`'s when `None`.
+fn load_or_shipped(
+    path: Option<&std::path::Path>,
+    device: &Device,
+    shipped: fn(&Device) -> Result<Checkpoint>,
+) -> Result<Checkpoint> {
     match path {
         Some(p) => Ok(Checkpoint::load(p, device)?),
-        None => transfer_checkpoint(device),
+        None => shipped(device),
     }
 }
 
