@@ -102,10 +102,17 @@ impl CheckpointMeta {
 }
 
 /// Whether the variable `name` belongs to a residual model's correction heads (the y and
-/// d corrections of [`NetConfig::query_field`]), which start at zero both in a fresh model
-/// and in one warm-started from a plain model.
+/// d corrections of [`NetConfig::query_field`] and of [`NetConfig::neighbours`]), which
+/// start at zero both in a fresh model and in one warm-started from a model without them.
 fn is_correction_head(name: &str) -> bool {
-    name.starts_with("dec_corr_res.") || name.starts_with("dec_dist_res.")
+    [
+        "dec_corr_res.",
+        "dec_dist_res.",
+        "dec_corr_nb.",
+        "dec_dist_nb.",
+    ]
+    .iter()
+    .any(|p| name.starts_with(p))
 }
 
 impl Checkpoint {
@@ -224,6 +231,7 @@ impl Checkpoint {
         let to_confident = a.confidence_head && !b.confidence_head;
         let to_anchored = a.y_anchors > 0 && b.y_anchors == 0;
         let to_temporal = a.point_temporal_radius > 0 && b.point_temporal_radius == 0;
+        let to_neighbours = a.neighbours > 0 && b.neighbours == 0;
         let reachable = NetConfig {
             query_field: b.query_field || to_residual,
             confidence_head: b.confidence_head || to_confident,
@@ -236,6 +244,11 @@ impl Checkpoint {
                 a.point_temporal_radius
             } else {
                 b.point_temporal_radius
+            },
+            neighbours: if to_neighbours {
+                a.neighbours
+            } else {
+                b.neighbours
             },
             ..b.architecture()
         } == a.architecture();
@@ -256,11 +269,14 @@ impl Checkpoint {
         let from: std::collections::HashMap<String, candle_core::Var> =
             src.named_vars()?.into_iter().collect();
         let to = self.named_vars()?;
-        // The first decoder layer of a residual model reads more channels: the plain
-        // model's weights fill its first columns. Its correction heads are its own.
-        let widened = |k: &str| to_residual && k == "dec0.w0.weight";
+        // The first decoder layer of a residual model reads more channels, and one with
+        // neighbours more still: the source's weights fill its first columns. Its
+        // correction heads are its own.
+        let widened = |k: &str| (to_residual || to_neighbours) && k == "dec0.w0.weight";
         let own = |k: &str| {
             (to_residual && is_correction_head(k))
+                || (to_neighbours
+                    && (k.starts_with("dec_corr_nb.") || k.starts_with("dec_dist_nb.")))
                 || (to_confident && k.starts_with("dec_conf."))
                 || (to_anchored && (k.starts_with("dec_anchor.") || k == "y_anchors"))
                 || (to_temporal && k.starts_with("dec_tconv."))

@@ -56,6 +56,14 @@ pub struct NetConfig {
     /// window. The rest of the decoder sees one frame at a time. Older checkpoints: 0.
     #[serde(default)]
     pub point_temporal_radius: usize,
+    /// With k > 0 (and [`NetConfig::query_field`]), each query also carries the input
+    /// field of its k nearest object points ([`crate::neighbour_field`]): the fraction of
+    /// them with a correspondence, and their mean y and d. Where the input has no
+    /// correspondence at the point but some neighbours have one, two more heads predict a
+    /// correction of the neighbours' mean y and d, instead of the decoder regenerating
+    /// them from its per-frame latent. Older checkpoints: 0.
+    #[serde(default)]
+    pub neighbours: usize,
 }
 
 impl NetConfig {
@@ -90,6 +98,7 @@ impl NetConfig {
             confidence_head: false,
             y_anchors: 0,
             point_temporal_radius: 0,
+            neighbours: 0,
         }
     }
 
@@ -154,10 +163,25 @@ impl NetConfig {
         }
     }
 
+    /// `residual` whose queries also carry their 16 nearest points' input field
+    /// ([`NetConfig::neighbours`]); warm-starts from a `residual` checkpoint.
+    pub fn residual_neighbours() -> NetConfig {
+        NetConfig {
+            name: "residual-neighbours".into(),
+            neighbours: 16,
+            ..NetConfig::residual()
+        }
+    }
+
     /// Per-point channels of a query: position and normal (6), plus the input field's
-    /// `c, y, d` (5) with [`NetConfig::query_field`].
+    /// `c, y, d` (5) with [`NetConfig::query_field`], plus the neighbours' fraction with a
+    /// correspondence, mean y and mean d (5) with [`NetConfig::neighbours`].
     pub fn query_dim(&self) -> usize {
-        if self.query_field { 11 } else { 6 }
+        match (self.query_field, self.neighbours > 0) {
+            (false, _) => 6,
+            (true, false) => 11,
+            (true, true) => 16,
+        }
     }
 
     /// For tests: trains in seconds.
@@ -177,13 +201,14 @@ impl NetConfig {
     }
 
     /// The names [`NetConfig::by_name`] knows.
-    pub const NAMES: [&'static str; 7] = [
+    pub const NAMES: [&'static str; 8] = [
         "paper",
         "small",
         "residual",
         "residual-confidence",
         "residual-anchors",
         "residual-temporal",
+        "residual-neighbours",
         "tiny",
     ];
 
@@ -197,6 +222,7 @@ impl NetConfig {
             "residual-confidence" => Some(NetConfig::residual_confidence()),
             "residual-anchors" => Some(NetConfig::residual_anchors()),
             "residual-temporal" => Some(NetConfig::residual_temporal()),
+            "residual-neighbours" => Some(NetConfig::residual_neighbours()),
             _ => None,
         }
     }

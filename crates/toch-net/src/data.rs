@@ -10,6 +10,7 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::{Arc, Mutex};
 
 use glam::{Mat3, Vec3};
 use rand::{Rng, SeedableRng};
@@ -20,6 +21,7 @@ use toch_field::{FieldShard, Manifest, ObjectPoints, SparseField};
 
 use crate::config::NetConfig;
 use crate::error::{NetError, Result};
+use crate::neighbours::{NeighbourTable, neighbour_field};
 
 /// Object points normalised for the network: centred on their mean, divided by their
 /// bounding radius.
@@ -56,6 +58,9 @@ pub struct FieldDataset {
     objects: HashMap<(String, bool), NormalisedPoints>,
     shards: Vec<FieldShard>,
     windows: Vec<(usize, usize)>,
+    /// Neighbour tables by object, mirroring and k, built when a batch first needs one
+    /// ([`NetConfig::neighbours`]).
+    neighbours: Mutex<HashMap<(String, bool, usize), Arc<NeighbourTable>>>,
 }
 
 /// A batch ready for the model, as flat row-major arrays.
@@ -156,7 +161,22 @@ impl FieldDataset {
             objects,
             shards,
             windows,
+            neighbours: Mutex::new(HashMap::new()),
         })
+    }
+
+    fn neighbour_table(&self, object: &str, mirrored: bool, k: usize) -> Arc<NeighbourTable> {
+        let key = (object.to_string(), mirrored, k);
+        let mut tables = self.neighbours.lock().unwrap_or_else(|e| e.into_inner());
+        tables
+            .entry(key)
+            .or_insert_with(|| {
+                Arc::new(NeighbourTable::new(
+                    &self.objects[&(object.to_string(), mirrored)].points,
+                    k,
+                ))
+            })
+            .clone()
     }
 
     /// Number of windows.
@@ -235,6 +255,9 @@ impl FieldDataset {
                 (sampling.epoch + mix(sampling.seed, 1, id as u64) as usize) % shard.noisy.len();
             let noisy = &shard.noisy[variant];
             let clean = &shard.clean;
+            let table = (config.query_field && config.neighbours > 0)
+                .then(|| self.neighbour_table(&shard.object, shard.mirrored, config.neighbours));
+            let mut dense = DenseFrame::new(if table.is_some() { n } else { 0 });
             // slot[i] = position of point i in the encoder (≥ 0) or query (< 0) subset.
             let mut slot = vec![i32::MIN; n];
             for (k, &p) in perm[..ne].iter().enumerate() {
@@ -266,7 +289,19 @@ impl FieldDataset {
                     out.query[o + 3..o + 6].copy_from_slice(&nn.to_array());
                 }
                 if config.query_field {
-                    fill_query_field(noisy, frame, &slot, base_q, &mut out.query);
+                    fill_query_field(noisy, frame, &slot, base_q, qd, &mut out.query);
+                }
+                if let Some(table) = &table {
+                    dense.set(noisy, frame);
+                    for (k, &p) in perm[ne..ne + nq].iter().enumerate() {
+                        let o = (base_q + k) * qd + 11;
+                        out.query[o..o + 5].copy_from_slice(&neighbour_field(
+                            table.of(p as usize),
+                            &dense.c,
+                            &dense.y,
+                            &dense.d,
+                        ));
+                    }
                 }
                 fill_input(
                     noisy,
@@ -294,19 +329,48 @@ fn fill_input(field: &SparseField, frame: usize, slot: &[i32], input: &mut [f32]
     }
 }
 
-/// The noisy field at the query points: channels 6.. of each query, `c, y, d`.
+/// One frame of a sparse field at every point.
+struct DenseFrame {
+    c: Vec<bool>,
+    y: Vec<Vec3>,
+    d: Vec<f32>,
+}
+
+impl DenseFrame {
+    fn new(n: usize) -> DenseFrame {
+        DenseFrame {
+            c: vec![false; n],
+            y: vec![Vec3::ZERO; n],
+            d: vec![0.0; n],
+        }
+    }
+
+    fn set(&mut self, field: &SparseField, frame: usize) {
+        self.c.fill(false);
+        let (idx, d, y) = field.frame(frame);
+        for ((&i, &dv), yv) in idx.iter().zip(d).zip(y) {
+            let i = i as usize;
+            self.c[i] = true;
+            self.y[i] = *yv;
+            self.d[i] = dv;
+        }
+    }
+}
+
+/// The noisy field at the query points (`qd` channels each): channels 6..11, `c, y, d`.
 fn fill_query_field(
     field: &SparseField,
     frame: usize,
     slot: &[i32],
     base_q: usize,
+    qd: usize,
     query: &mut [f32],
 ) {
     let (idx, d, y) = field.frame(frame);
     for ((&i, &dv), yv) in idx.iter().zip(d).zip(y) {
         let s = slot[i as usize];
         if s < 0 && s != i32::MIN {
-            let o = (base_q + (-(s + 1)) as usize) * 11;
+            let o = (base_q + (-(s + 1)) as usize) * qd;
             query[o + 6] = 1.0;
             query[o + 7..o + 10].copy_from_slice(&yv.to_array());
             query[o + 10] = dv;

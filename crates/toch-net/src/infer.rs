@@ -14,6 +14,7 @@ use toch_field::{ObjectPoints, TochField};
 use crate::checkpoint::Checkpoint;
 use crate::data::NormalisedPoints;
 use crate::error::{NetError, Result};
+use crate::neighbours::{NeighbourTable, neighbour_field};
 
 /// How overlapping windows are combined.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -163,6 +164,9 @@ pub fn transfer(
         .zip(&dst.normals)
         .flat_map(|(p, n)| [p.x, p.y, p.z, n.x, n.y, n.z])
         .collect();
+    // With neighbours, each frame's queries also carry their neighbours' field.
+    let table = (cfg.query_field && cfg.neighbours > 0)
+        .then(|| NeighbourTable::new(&dst.points, cfg.neighbours));
     let batch = opts.batch.max(1);
     for (ci, chunk) in starts.chunks(batch).enumerate() {
         let b = chunk.len();
@@ -192,6 +196,14 @@ pub fn transfer(
                             frame_query[o + 6] = 1.0;
                             frame_query[o + 7..o + 10].copy_from_slice(&source.y[f][i].to_array());
                             frame_query[o + 10] = source.d[f][i];
+                        }
+                        if let Some(table) = &table {
+                            frame_query[o + 11..o + 16].copy_from_slice(&neighbour_field(
+                                table.of(i),
+                                &source.c[f],
+                                &source.y[f],
+                                &source.d[f],
+                            ));
                         }
                     }
                 }

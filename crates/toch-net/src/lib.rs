@@ -25,6 +25,7 @@ mod fused;
 pub mod infer;
 pub mod layers;
 mod model;
+pub mod neighbours;
 pub mod train;
 
 pub use checkpoint::{CHECKPOINT_FORMAT, Checkpoint, CheckpointMeta};
@@ -34,4 +35,5 @@ pub use infer::{
     InferOptions, Stitch, check_compatible, check_space, contact_confidence, denoise, transfer,
 };
 pub use model::{INFER_POINTS_PER_PASS, Prediction, TemporalPointAE};
+pub use neighbours::{NeighbourTable, neighbour_field};
 pub use train::y_anchors_from;

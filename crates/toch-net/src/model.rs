@@ -43,6 +43,8 @@ pub struct TemporalPointAE {
     dec_dist: PointLinear,
     /// With [`NetConfig::query_field`]: the corrections of the input's y and d.
     dec_res: Option<(PointLinear, PointLinear)>,
+    /// With [`NetConfig::neighbours`]: the corrections of the neighbours' mean y and d.
+    dec_nb: Option<(PointLinear, PointLinear)>,
     /// With [`NetConfig::confidence_head`]: the confidence head.
     dec_conf: Option<PointLinear>,
     /// With [`NetConfig::y_anchors`]: the anchor logits' head and the anchors `(K, 3)`.
@@ -85,6 +87,14 @@ impl TemporalPointAE {
                 Some((
                     PointLinear::new(2 * config.head_width, 3, vb.pp("dec_corr_res"))?,
                     PointLinear::new(2 * config.head_width, 1, vb.pp("dec_dist_res"))?,
+                ))
+            } else {
+                None
+            },
+            dec_nb: if config.query_field && config.neighbours > 0 {
+                Some((
+                    PointLinear::new(2 * config.head_width, 3, vb.pp("dec_corr_nb"))?,
+                    PointLinear::new(2 * config.head_width, 1, vb.pp("dec_dist_nb"))?,
                 ))
             } else {
                 None
@@ -148,7 +158,8 @@ impl TemporalPointAE {
 
     /// Decodes latents `(B, T, latent)` on query points `(B, T, N, Q)`: position and
     /// normal, then with [`NetConfig::query_field`] the input field there, `c, y, d`
-    /// (metres) (`Q` = [`NetConfig::query_dim`]).
+    /// (metres), then with [`NetConfig::neighbours`] the neighbours' field there
+    /// ([`crate::neighbour_field`]) (`Q` = [`NetConfig::query_dim`]).
     pub fn decode(&self, z: &Tensor, query: &Tensor) -> Result<Prediction> {
         self.decode_in_passes(z, query, usize::MAX, true)
     }
@@ -264,6 +275,16 @@ impl TemporalPointAE {
             None => self.dec_corr.forward(&h)?,
         };
         let mut d_dm = self.dec_dist.forward(&h)?;
+        if let Some((corr_nb, dist_nb)) = &self.dec_nb {
+            // Where some neighbours have a correspondence, a correction of their mean y
+            // and d; where none has, the decoder's own y and d.
+            let near = q.narrow(2, 11, 1)?.gt(0f32)?.to_dtype(h.dtype())?;
+            let far = (1.0 - &near)?;
+            let y_nb = (q.narrow(2, 12, 3)? + corr_nb.forward(&h)?)?;
+            let d_nb = ((q.narrow(2, 15, 1)? * 10.0)? + dist_nb.forward(&h)?)?;
+            y = (y.broadcast_mul(&far)? + y_nb.broadcast_mul(&near)?)?;
+            d_dm = (d_dm.broadcast_mul(&far)? + d_nb.broadcast_mul(&near)?)?;
+        }
         if let Some((corr_res, dist_res)) = &self.dec_res {
             // Where the input has a correspondence, a correction of its y and d (d in
             // decimetres); elsewhere the decoder's own y and d, as without the field.

@@ -780,6 +780,134 @@ fn a_temporal_context_starts_as_the_identity_and_reads_its_reach() {
     }
 }
 
+/// The neighbours' field ([`NetConfig::neighbours`]): a model with it starts from a
+/// residual one (its first decoder layer widened by zero columns, its neighbour heads at
+/// zero). Where the input has a correspondence, or no neighbour has one, every output is
+/// then the residual model's; where only neighbours have one, y and d are their mean.
+/// Inference builds the neighbours' field from the whole field at the object's points.
+#[test]
+fn a_neighbour_decoder_starts_from_the_neighbours_mean() {
+    let residual = tiny_residual();
+    let config = NetConfig {
+        name: "tiny-neighbours".into(),
+        neighbours: 4,
+        ..residual.clone()
+    };
+    assert_eq!(config.query_dim(), 16);
+    assert_eq!(NetConfig::residual_neighbours().query_dim(), 16);
+    let src = Checkpoint::init(&residual, common::meta(&residual), 1, &cpu()).unwrap();
+    let mut ck = Checkpoint::init(&config, common::meta(&config), 2, &cpu()).unwrap();
+    // Five more inputs to the first decoder layer (width 16), two more heads on the last
+    // block's 16 channels: 80 + 51 + 17 parameters.
+    assert_eq!(ck.num_parameters(), src.num_parameters() + 5 * 16 + 51 + 17);
+    ck.copy_weights_from(&src).unwrap();
+    let mut back = Checkpoint::init(&residual, common::meta(&residual), 3, &cpu()).unwrap();
+    let e = back.copy_weights_from(&ck).unwrap_err().to_string();
+    assert!(e.contains("layers differ"), "{e}");
+
+    let (t, n) = (30, 40);
+    let rand = |lo: f32, hi: f32, c: usize| Tensor::rand(lo, hi, (1, t, n, c), &cpu()).unwrap();
+    let x = rand(0.0, 1.0, 11);
+    let pos = rand(0.0, 1.0, 6);
+    // The input's c alternates 1/0; the neighbours' fraction is 0 or 0.5 in pairs.
+    let c: Vec<f32> = (0..t * n).map(|k| (k % 2) as f32).collect();
+    let a: Vec<f32> = (0..t * n).map(|k| ((k / 2) % 2) as f32 * 0.5).collect();
+    let c = Tensor::from_vec(c, (1, t, n, 1), &cpu()).unwrap();
+    let a = Tensor::from_vec(a, (1, t, n, 1), &cpu()).unwrap();
+    let (y_in, d_in) = (rand(-1.0, 1.0, 3), rand(-0.01, 0.05, 1));
+    let (y_nb, d_nb) = (rand(-1.0, 1.0, 3), rand(-0.01, 0.05, 1));
+    let q11 = Tensor::cat(&[&pos, &c, &y_in, &d_in], 3).unwrap();
+    let q16 = Tensor::cat(&[&q11, &a, &y_nb, &d_nb], 3).unwrap();
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let p = ck.model.forward(&x, &q16).unwrap();
+    let p0 = src.model.forward(&x, &q11).unwrap();
+    for (u, v) in flat(&p.c_logit).iter().zip(flat(&p0.c_logit)) {
+        assert!((u - v).abs() < 1e-5, "{u} {v}");
+    }
+    let (cf, af, ynb, dnb) = (flat(&c), flat(&a), flat(&y_nb), flat(&d_nb));
+    let (y, y0, d, d0) = (flat(&p.y), flat(&p0.y), flat(&p.d_dm), flat(&p0.d_dm));
+    let mut from_neighbours = 0;
+    for k in 0..cf.len() {
+        let (want_y, want_d) = if cf[k] == 0.0 && af[k] > 0.0 {
+            from_neighbours += 1;
+            (&ynb[3 * k..3 * k + 3], 10.0 * dnb[k])
+        } else {
+            (&y0[3 * k..3 * k + 3], d0[k])
+        };
+        for (u, v) in y[3 * k..3 * k + 3].iter().zip(want_y) {
+            assert!((u - v).abs() < 1e-5, "{k}: {u} {v}");
+        }
+        assert!((d[k] - want_d).abs() < 1e-5, "{k}: {} {want_d}", d[k]);
+    }
+    assert_eq!(from_neighbours, t * n / 4);
+
+    // Inference, at threshold 0: a point without a correspondence whose neighbours have
+    // some gets their mean y and d.
+    let pts = common::points(60);
+    let f = common::field(&pts, 40, 0.3, 0.002);
+    let opts = InferOptions {
+        threshold: 0.0,
+        ..InferOptions::default()
+    };
+    let out = denoise(&ck, &f, &opts, &cpu()).unwrap();
+    let table = toch_net::NeighbourTable::new(&pts.points, 4);
+    let mut checked = 0;
+    for t in 0..40 {
+        for i in 0..60 {
+            let [share, yx, yy, yz, dm] =
+                toch_net::neighbour_field(table.of(i), &f.c[t], &f.y[t], &f.d[t]);
+            if f.c[t][i] {
+                assert!((out.y[t][i] - f.y[t][i]).length() < 1e-5);
+            } else if share > 0.0 {
+                checked += 1;
+                assert!((out.y[t][i] - glam::Vec3::new(yx, yy, yz)).length() < 1e-5);
+                assert!((out.d[t][i] - dm).abs() < 1e-6, "{t} {i}");
+            }
+        }
+    }
+    assert!(checked > 100, "{checked}");
+}
+
+/// A batch for a model with neighbours carries the residual model's query channels
+/// unchanged, then the neighbours' field: a fraction in steps of 1/k, and zeros where no
+/// neighbour has a correspondence.
+#[test]
+fn batches_carry_the_neighbours_field_after_the_residual_channels() {
+    let dir = tempfile::tempdir().unwrap();
+    common::dataset(dir.path(), 300, 1, 45);
+    let data = FieldDataset::open(dir.path(), "train").unwrap();
+    let residual = tiny_residual();
+    let k = 8;
+    let config = NetConfig {
+        neighbours: k,
+        ..residual.clone()
+    };
+    let ids: Vec<usize> = (0..data.num_windows()).collect();
+    let sampling = Sampling {
+        augment: true,
+        epoch: 2,
+        seed: 5,
+    };
+    let a = data.batch(&ids, &residual, sampling).unwrap();
+    let b = data.batch(&ids, &config, sampling).unwrap();
+    assert_eq!((a.query_dim, b.query_dim), (11, 16));
+    assert_eq!((&a.c, &a.y, &a.d, &a.input), (&b.c, &b.y, &b.d, &b.input));
+    let (mut near, mut far) = (0, 0);
+    for (qa, qb) in a.query.chunks(11).zip(b.query.chunks(16)) {
+        assert_eq!(qa, &qb[..11]);
+        let share = qb[11];
+        let steps = share * k as f32;
+        assert!((0.0..=1.0).contains(&share) && (steps - steps.round()).abs() < 1e-5);
+        if share == 0.0 {
+            far += 1;
+            assert!(qb[12..].iter().all(|v| *v == 0.0), "{qb:?}");
+        } else {
+            near += 1;
+        }
+    }
+    assert!(near > 0 && far > 0, "{near} {far}");
+}
+
 /// The y anchors: a residual model with them starts from one without (the anchor head at
 /// zero, so until the anchors are set every output but y is the source's); wherever the
 /// input has no correspondence y is then a convex combination of the anchors (their mean
@@ -922,14 +1050,16 @@ fn y_anchors_make_the_decoders_own_y_a_point_among_them() {
 /// one with the confidence head, and with it and y anchors.
 #[test]
 fn inference_in_passes_is_the_forward_to_the_bit() {
-    for (query_field, confidence_head, y_anchors, point_temporal_radius) in [
-        (false, false, 0, 0),
-        (true, false, 0, 0),
-        (true, true, 0, 0),
-        (true, true, 6, 0),
-        (true, false, 0, 2),
+    for (query_field, confidence_head, y_anchors, point_temporal_radius, neighbours) in [
+        (false, false, 0, 0, 0),
+        (true, false, 0, 0, 0),
+        (true, true, 0, 0, 0),
+        (true, true, 6, 0, 0),
+        (true, false, 0, 2, 0),
+        (true, false, 0, 0, 4),
     ] {
         let mut config = NetConfig::tiny();
+        config.neighbours = neighbours;
         config.query_field = query_field;
         config.confidence_head = confidence_head;
         config.y_anchors = y_anchors;
