@@ -360,6 +360,11 @@ impl HandModel {
             None => vec![DVec3::ZERO; v],
             Some(_) => vec![DVec3::NAN; v],
         };
+        // Each joint's rigid translation with the rest pose removed, once per joint
+        // rather than once per skinning weight (the same arithmetic, so the same bits).
+        let offset: Vec<DVec3> = (0..nj)
+            .map(|k| g_pos[k] - g_rot[k] * rest_joints[k])
+            .collect();
         for &i in posed {
             let i = i as usize;
             let mut m = DMat3::ZERO;
@@ -367,7 +372,7 @@ impl HandModel {
             for &(k, w) in &self.skin[i] {
                 let k = k as usize;
                 m += g_rot[k] * w;
-                t += (g_pos[k] - g_rot[k] * rest_joints[k]) * w;
+                t += offset[k] * w;
             }
             vertices[i] = m * v_posed[i] + t + params.transl;
         }

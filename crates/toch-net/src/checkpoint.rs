@@ -102,7 +102,7 @@ impl CheckpointMeta {
 }
 
 /// Whether the variable `name` belongs to a residual model's correction heads (the y and
-/// d corrections of [`NetConfig::query_field`] and of [`NetConfig::neighbours`]), which
+/// d corrections of [`NetConfig::query_field`] and of [`NetConfig::neighbour_heads`]), which
 /// start at zero both in a fresh model and in one warm-started from a model without them.
 fn is_correction_head(name: &str) -> bool {
     [
@@ -249,6 +249,11 @@ impl Checkpoint {
                 a.neighbours
             } else {
                 b.neighbours
+            },
+            neighbour_heads: if to_neighbours {
+                a.neighbour_heads
+            } else {
+                b.neighbour_heads
             },
             ..b.architecture()
         } == a.architecture();

@@ -58,12 +58,16 @@ pub struct NetConfig {
     pub point_temporal_radius: usize,
     /// With k > 0 (and [`NetConfig::query_field`]), each query also carries the input
     /// field of its k nearest object points ([`crate::neighbour_field`]): the fraction of
-    /// them with a correspondence, and their mean y and d. Where the input has no
-    /// correspondence at the point but some neighbours have one, two more heads predict a
-    /// correction of the neighbours' mean y and d, instead of the decoder regenerating
-    /// them from its per-frame latent. Older checkpoints: 0.
+    /// them with a correspondence, and their mean y and d, as five more inputs of the
+    /// decoder's first block. Older checkpoints: 0.
     #[serde(default)]
     pub neighbours: usize,
+    /// With [`NetConfig::neighbours`]: where the input has no correspondence at a point but
+    /// some neighbours have one, two more heads predict a correction of the neighbours'
+    /// mean y and d, instead of the decoder regenerating them from its per-frame latent.
+    /// Older checkpoints: false.
+    #[serde(default)]
+    pub neighbour_heads: bool,
 }
 
 impl NetConfig {
@@ -99,6 +103,7 @@ impl NetConfig {
             y_anchors: 0,
             point_temporal_radius: 0,
             neighbours: 0,
+            neighbour_heads: false,
         }
     }
 
@@ -164,12 +169,26 @@ impl NetConfig {
     }
 
     /// `residual` whose queries also carry their 16 nearest points' input field
-    /// ([`NetConfig::neighbours`]); warm-starts from a `residual` checkpoint.
+    /// ([`NetConfig::neighbours`]), and which corrects the neighbours' mean y and d where
+    /// only they have a correspondence ([`NetConfig::neighbour_heads`]); warm-starts from
+    /// a `residual` checkpoint.
     pub fn residual_neighbours() -> NetConfig {
         NetConfig {
             name: "residual-neighbours".into(),
             neighbours: 16,
+            neighbour_heads: true,
             ..NetConfig::residual()
+        }
+    }
+
+    /// `residual-neighbours` without its heads: the neighbours' field is only an input
+    /// of the decoder, so a warm start from a `residual` checkpoint is that model exactly
+    /// (the new inputs' weights start at zero).
+    pub fn residual_neighbours_input() -> NetConfig {
+        NetConfig {
+            name: "residual-neighbours-input".into(),
+            neighbour_heads: false,
+            ..NetConfig::residual_neighbours()
         }
     }
 
@@ -201,7 +220,7 @@ impl NetConfig {
     }
 
     /// The names [`NetConfig::by_name`] knows.
-    pub const NAMES: [&'static str; 8] = [
+    pub const NAMES: [&'static str; 9] = [
         "paper",
         "small",
         "residual",
@@ -209,6 +228,7 @@ impl NetConfig {
         "residual-anchors",
         "residual-temporal",
         "residual-neighbours",
+        "residual-neighbours-input",
         "tiny",
     ];
 
@@ -223,6 +243,7 @@ impl NetConfig {
             "residual-anchors" => Some(NetConfig::residual_anchors()),
             "residual-temporal" => Some(NetConfig::residual_temporal()),
             "residual-neighbours" => Some(NetConfig::residual_neighbours()),
+            "residual-neighbours-input" => Some(NetConfig::residual_neighbours_input()),
             _ => None,
         }
     }

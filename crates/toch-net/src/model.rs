@@ -43,7 +43,7 @@ pub struct TemporalPointAE {
     dec_dist: PointLinear,
     /// With [`NetConfig::query_field`]: the corrections of the input's y and d.
     dec_res: Option<(PointLinear, PointLinear)>,
-    /// With [`NetConfig::neighbours`]: the corrections of the neighbours' mean y and d.
+    /// With [`NetConfig::neighbour_heads`]: the corrections of the neighbours' mean y and d.
     dec_nb: Option<(PointLinear, PointLinear)>,
     /// With [`NetConfig::confidence_head`]: the confidence head.
     dec_conf: Option<PointLinear>,
@@ -91,7 +91,7 @@ impl TemporalPointAE {
             } else {
                 None
             },
-            dec_nb: if config.query_field && config.neighbours > 0 {
+            dec_nb: if config.query_field && config.neighbours > 0 && config.neighbour_heads {
                 Some((
                     PointLinear::new(2 * config.head_width, 3, vb.pp("dec_corr_nb"))?,
                     PointLinear::new(2 * config.head_width, 1, vb.pp("dec_dist_nb"))?,

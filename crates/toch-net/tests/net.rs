@@ -791,6 +791,7 @@ fn a_neighbour_decoder_starts_from_the_neighbours_mean() {
     let config = NetConfig {
         name: "tiny-neighbours".into(),
         neighbours: 4,
+        neighbour_heads: true,
         ..residual.clone()
     };
     assert_eq!(config.query_dim(), 16);
@@ -866,6 +867,26 @@ fn a_neighbour_decoder_starts_from_the_neighbours_mean() {
         }
     }
     assert!(checked > 100, "{checked}");
+
+    // Without its heads the neighbours' field is only an input: warm-started from the
+    // residual model, the model is that model, whatever the neighbours say.
+    let input_only = NetConfig {
+        neighbour_heads: false,
+        ..config.clone()
+    };
+    let mut ck = Checkpoint::init(&input_only, common::meta(&input_only), 5, &cpu()).unwrap();
+    assert_eq!(ck.num_parameters(), src.num_parameters() + 5 * 16);
+    ck.copy_weights_from(&src).unwrap();
+    let p = ck.model.forward(&x, &q16).unwrap();
+    for (u, v) in [
+        (&p.c_logit, &p0.c_logit),
+        (&p.y, &p0.y),
+        (&p.d_dm, &p0.d_dm),
+    ] {
+        for (u, v) in flat(u).iter().zip(flat(v)) {
+            assert!((u - v).abs() < 1e-5, "{u} {v}");
+        }
+    }
 }
 
 /// A batch for a model with neighbours carries the residual model's query channels
@@ -1060,6 +1081,7 @@ fn inference_in_passes_is_the_forward_to_the_bit() {
     ] {
         let mut config = NetConfig::tiny();
         config.neighbours = neighbours;
+        config.neighbour_heads = neighbours > 0;
         config.query_field = query_field;
         config.confidence_head = confidence_head;
         config.y_anchors = y_anchors;
