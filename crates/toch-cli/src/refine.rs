@@ -235,9 +235,6 @@ fn report_json(
                 "fitted_field_mean_confidence": r.target_field.mean_confidence(),
             },
             "fit": {
-                // The final fit starts from the hand the fields were computed from (the
-                // input, or its temporal fit); it is anchored to the input either way.
-                "start": field_source.name(),
                 "weights": crate::common::weights_json(&options.fit.weights),
                 "gate_mm": options.fit.gate_m.map(|m| m * 1000.0),
                 "max_distance_mm": options.fit.max_distance_m.map(|m| m * 1000.0),

@@ -18,7 +18,8 @@ pub struct Args {
     #[arg(long)]
     pub out: PathBuf,
     /// Model configuration: paper, small, residual, residual-confidence, residual-anchors,
-    /// residual-temporal or tiny (docs/TRAINING.md).
+    /// residual-temporal, residual-neighbours, residual-neighbours-input or tiny
+    /// (docs/TRAINING.md).
     #[arg(long, default_value = "small")]
     pub config: String,
     /// Encoder points and query points per training window (default: the

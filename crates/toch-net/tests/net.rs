@@ -32,6 +32,15 @@ fn predicted_y(ck: &Checkpoint, x: &Tensor, q: &Tensor) -> Vec<f32> {
         .unwrap()
 }
 
+/// Asserts that point k's predicted y (`y`, 3 per point) and d (`d`, decimetres) are
+/// `want_y` and `want_d` within 1e-5.
+fn assert_point_is(y: &[f32], d: &[f32], k: usize, want_y: &[f32], want_d: f32) {
+    for (u, v) in y[3 * k..3 * k + 3].iter().zip(want_y) {
+        assert!((u - v).abs() < 1e-5, "{k}: {u} {v}");
+    }
+    assert!((d[k] - want_d).abs() < 1e-5, "{k}: {} {want_d}", d[k]);
+}
+
 #[test]
 fn parameter_counts_and_output_shapes() {
     let paper = Checkpoint::init(
@@ -657,10 +666,7 @@ fn residual_model_corrects_the_input_field() {
         } else {
             (&y0[3 * k..3 * k + 3], d0[k])
         };
-        for (a, b) in y[3 * k..3 * k + 3].iter().zip(want_y) {
-            assert!((a - b).abs() < 1e-5, "{k}: {a} {b}");
-        }
-        assert!((d[k] - want_d).abs() < 1e-5, "{k}: {} {want_d}", d[k]);
+        assert_point_is(&y, &d, k, want_y, want_d);
     }
 
     // Inference: at threshold 0 every point is a correspondence; where the input has one,
@@ -835,10 +841,7 @@ fn a_neighbour_decoder_starts_from_the_neighbours_mean() {
         } else {
             (&y0[3 * k..3 * k + 3], d0[k])
         };
-        for (u, v) in y[3 * k..3 * k + 3].iter().zip(want_y) {
-            assert!((u - v).abs() < 1e-5, "{k}: {u} {v}");
-        }
-        assert!((d[k] - want_d).abs() < 1e-5, "{k}: {} {want_d}", d[k]);
+        assert_point_is(&y, &d, k, want_y, want_d);
     }
     assert_eq!(from_neighbours, t * n / 4);
 

@@ -5,7 +5,7 @@
 //! fit when the checkpoint was trained on those (`toch-field`) → denoise them with the
 //! auto-encoder (`toch-net`; the shipped cascade checkpoint by default,
 //! [`default_checkpoint`]) → fit the hand model to the denoised fields, anchored to the
-//! input and started from the temporal fit when there is one (`toch-fit`) → refined
+//! input and started from it (`toch-fit`) → refined
 //! parameters, vertices and joints. Left hands run through
 //! the right-hand frame by mirroring and come back mirrored. [`transfer`] decodes the
 //! source object's fields on another object (paper §4.5). [`smooth_parameters`] is the
@@ -622,8 +622,8 @@ fn pipeline(
     };
     // The input's own field is not copied when it is the source (a field is ~34 kB per
     // frame at 2,000 points).
-    let prefit_field = match &prefit {
-        Some(p) => Some(fc.compute(&hands(p, model)?)?),
+    let prefit_field = match prefit {
+        Some(p) => Some(fc.compute(&hands(&p, model)?)?),
         None => None,
     };
     let source_field = prefit_field.as_ref().unwrap_or(&input_field);
@@ -667,22 +667,17 @@ fn pipeline(
     progress(Stage::Fitting);
     let t2 = Instant::now();
     // The final fit is anchored to the input (not the temporal fit): the data terms then
-    // weigh the tracker's evidence once, as without a prefit. It starts from the temporal
-    // fit, when there is one: that is already at the optimum of every term but the
-    // correspondences, and reaches the same optimum as a start from the input in about a
-    // third of the solver's evaluations (docs/BENCHMARKS.md).
+    // weigh the tracker's evidence once, as without a prefit. It starts from the input
+    // too. A start from the temporal fit (`toch_fit::fit_sequence_from`) reaches the same
+    // optimum in a third of the evaluations on most sequences, but the objective is not
+    // convex: under drifting noise it settled in a worse basin on one held-out
+    // validation sequence in six, +0.7 mm mean MPJPE (docs/BENCHMARKS.md).
     let grid = match target {
         Some(t) => grid_of(t)?,
         None => source_grid,
     };
-    let (sequence, fit) = toch_fit::fit_sequence_from(
-        model,
-        &target_field,
-        seq,
-        prefit.as_ref(),
-        &options.fit,
-        grid.as_ref(),
-    )?;
+    let (sequence, fit) =
+        toch_fit::fit_sequence_with_object(model, &target_field, seq, &options.fit, grid.as_ref())?;
     Ok(Refined {
         sequence,
         input_correspondences,

@@ -198,8 +198,6 @@ fn synth_perturb_build_refine_eval_export() {
     );
     let produced = report["correspondences"]["fitted_field"].as_u64().unwrap();
     assert!(produced > 0, "{report}");
-    // The cascade's final fit starts from the temporal fit its fields came from.
-    assert_eq!(report["fit"]["start"], "temporal-fit", "{report}");
     assert!(!stderr.contains("produced no correspondences"), "{stderr}");
     // The output records how it was made: the same report, fitting weights included
     // (refine's default leaves the observability weighting off).
@@ -267,10 +265,8 @@ fn synth_perturb_build_refine_eval_export() {
     assert_eq!(report["denoiser"], "consensus");
     assert!(report["correspondences"]["fitted_field"].as_u64().unwrap() > 0);
     assert!(!stderr.contains("produced no correspondences"), "{stderr}");
-    // The consensus denoiser runs no network: no checkpoint is named, and its fields
-    // (and the fit's start) are the input's.
+    // The consensus denoiser runs no network: no checkpoint is named.
     assert!(report["checkpoint"].is_null(), "{report}");
-    assert_eq!(report["fit"]["start"], "input", "{report}");
     // A checkpoint that yields no correspondence at the calibrated threshold (`small` on
     // this input): refine warns that the fit was the temporal model alone.
     let small = root()
