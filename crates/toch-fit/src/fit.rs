@@ -402,9 +402,11 @@ pub fn fit_sequence_with_object(
 
 /// [`fit_sequence_with_object`] started from `start` instead of `init` (with
 /// [`Init::Input`]): `init` stays what the data terms pull toward, what the gate measures
-/// against and where the object is. Refine starts its final fit from its temporal fit,
-/// which is already at the optimum of every term but the correspondences, so the solver
-/// has less way to go. `start` must have `init`'s frames, side and object poses. The
+/// against and where the object is. A start from a temporal fit of `init` (the optimum
+/// of every term but the correspondences) leaves the solver less way to go, but the
+/// objective is not convex, and such a start can settle in a worse basin than `init`
+/// (refine therefore starts from the input; docs/BENCHMARKS.md). `start` must have
+/// `init`'s frames, side and object poses. The
 /// objective does not depend on the start, except for the observability weighting
 /// ([`FitWeights::observability`]), whose gains are computed where the fit starts.
 pub fn fit_sequence_from(
