@@ -105,21 +105,25 @@ impl CheckpointMeta {
 /// d corrections of [`NetConfig::query_field`] and of [`NetConfig::neighbour_heads`]), which
 /// start at zero both in a fresh model and in one warm-started from a model without them.
 fn is_correction_head(name: &str) -> bool {
-    [
-        "dec_corr_res.",
-        "dec_dist_res.",
-        "dec_corr_nb.",
-        "dec_dist_nb.",
-    ]
-    .iter()
-    .any(|p| name.starts_with(p))
+    is_residual_head(name) || is_neighbour_head(name)
+}
+
+/// The corrections of the input's y and d ([`NetConfig::query_field`]).
+fn is_residual_head(name: &str) -> bool {
+    name.starts_with("dec_corr_res.") || name.starts_with("dec_dist_res.")
+}
+
+/// The corrections of the neighbours' mean y and d ([`NetConfig::neighbour_heads`]).
+fn is_neighbour_head(name: &str) -> bool {
+    name.starts_with("dec_corr_nb.") || name.starts_with("dec_dist_nb.")
 }
 
 impl Checkpoint {
     /// A freshly initialised model, deterministic in `seed` (PyTorch's default init:
     /// U(±1/√fan_in) for linear layers, U(±1/√H) for GRUs, from one ChaCha8 stream over
-    /// the variables in name order), except a residual model's correction heads
-    /// ([`NetConfig::query_field`]), which start at zero.
+    /// the variables in name order), except a residual model's correction heads (of the
+    /// input's y and d, [`NetConfig::query_field`], and of the neighbours' mean,
+    /// [`NetConfig::neighbour_heads`]), which start at zero.
     pub fn init(
         config: &NetConfig,
         meta: CheckpointMeta,
@@ -279,9 +283,8 @@ impl Checkpoint {
         // correction heads are its own.
         let widened = |k: &str| (to_residual || to_neighbours) && k == "dec0.w0.weight";
         let own = |k: &str| {
-            (to_residual && is_correction_head(k))
-                || (to_neighbours
-                    && (k.starts_with("dec_corr_nb.") || k.starts_with("dec_dist_nb.")))
+            (to_residual && is_residual_head(k))
+                || (to_neighbours && is_neighbour_head(k))
                 || (to_confident && k.starts_with("dec_conf."))
                 || (to_anchored && (k.starts_with("dec_anchor.") || k == "y_anchors"))
                 || (to_temporal && k.starts_with("dec_tconv."))

@@ -196,11 +196,17 @@ impl NetConfig {
     /// `c, y, d` (5) with [`NetConfig::query_field`], plus the neighbours' fraction with a
     /// correspondence, mean y and mean d (5) with [`NetConfig::neighbours`].
     pub fn query_dim(&self) -> usize {
-        match (self.query_field, self.neighbours > 0) {
+        match (self.query_field, self.reads_neighbours()) {
             (false, _) => 6,
             (true, false) => 11,
             (true, true) => 16,
         }
+    }
+
+    /// Whether the queries carry the neighbours' field: [`NetConfig::neighbours`] > 0 on a
+    /// residual decoder ([`NetConfig::query_field`]); without one it is ignored.
+    pub fn reads_neighbours(&self) -> bool {
+        self.query_field && self.neighbours > 0
     }
 
     /// For tests: trains in seconds.

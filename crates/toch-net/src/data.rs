@@ -255,7 +255,8 @@ impl FieldDataset {
                 (sampling.epoch + mix(sampling.seed, 1, id as u64) as usize) % shard.noisy.len();
             let noisy = &shard.noisy[variant];
             let clean = &shard.clean;
-            let table = (config.query_field && config.neighbours > 0)
+            let table = config
+                .reads_neighbours()
                 .then(|| self.neighbour_table(&shard.object, shard.mirrored, config.neighbours));
             let mut dense = DenseFrame::new(if table.is_some() { n } else { 0 });
             // slot[i] = position of point i in the encoder (≥ 0) or query (< 0) subset.

@@ -165,7 +165,8 @@ pub fn transfer(
         .flat_map(|(p, n)| [p.x, p.y, p.z, n.x, n.y, n.z])
         .collect();
     // With neighbours, each frame's queries also carry their neighbours' field.
-    let table = (cfg.query_field && cfg.neighbours > 0)
+    let table = cfg
+        .reads_neighbours()
         .then(|| NeighbourTable::new(&dst.points, cfg.neighbours));
     let batch = opts.batch.max(1);
     for (ci, chunk) in starts.chunks(batch).enumerate() {

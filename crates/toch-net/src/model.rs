@@ -91,7 +91,7 @@ impl TemporalPointAE {
             } else {
                 None
             },
-            dec_nb: if config.query_field && config.neighbours > 0 && config.neighbour_heads {
+            dec_nb: if config.reads_neighbours() && config.neighbour_heads {
                 Some((
                     PointLinear::new(2 * config.head_width, 3, vb.pp("dec_corr_nb"))?,
                     PointLinear::new(2 * config.head_width, 1, vb.pp("dec_dist_nb"))?,

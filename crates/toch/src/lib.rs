@@ -677,7 +677,7 @@ fn pipeline(
         None => source_grid,
     };
     let (sequence, fit) =
-        toch_fit::fit_sequence_with_object(model, &target_field, seq, &options.fit, grid.as_ref())?;
+        fit_sequence_with_object(model, &target_field, seq, &options.fit, grid.as_ref())?;
     Ok(Refined {
         sequence,
         input_correspondences,
