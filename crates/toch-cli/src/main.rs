@@ -24,6 +24,28 @@ mod train;
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// How long mimalloc keeps freed memory before it returns it to the system, milliseconds.
+/// Its default, 10 ms, is shorter than one evaluation of the fitter, so the buffers that
+/// each evaluation frees and allocates again (the LBS states, the network's activations)
+/// went back to the system and were faulted in again every time: 2.5 M page faults and
+/// 13–26 s of system time in a 4,000-frame refine, against 0.2 M and 4 s at one second
+/// (docs/BENCHMARKS.md). `MIMALLOC_PURGE_DELAY` in the environment still wins.
+const ALLOCATOR_PURGE_DELAY_MS: std::ffi::c_long = 1000;
+
+/// `mi_option_purge_delay` in mimalloc's `mimalloc.h` (v2 and v3 alike).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+fn tune_allocator() {
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: sets a plain integer option; mimalloc reads it when it schedules a
+        // purge, and accepts changes at any time.
+        #[allow(unsafe_code)]
+        unsafe {
+            libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, ALLOCATOR_PURGE_DELAY_MS);
+        }
+    }
+}
+
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
@@ -76,6 +98,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    tune_allocator();
     let cli = Cli::parse();
     common::set_verbose(cli.verbose);
     common::set_force(cli.force);

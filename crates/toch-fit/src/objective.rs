@@ -726,19 +726,34 @@ impl<'a> Objective<'a> {
         }
     }
 
-    /// The pass a frame's cost needs: joints, and the vertices its correspondences use.
-    fn frame_state(&self, x: &[f64], t: usize) -> toch_mano::LbsState {
+    /// The rest shape every frame at `x` shares (one β per sequence), computed once per
+    /// evaluation rather than once per frame.
+    fn rest_shape(&self, x: &[f64]) -> toch_mano::ShapedHand {
         self.model
-            .forward_state_subset(&self.params(x, t), &self.observed[t])
+            .shaped(&x[..self.model.num_betas()])
+            .expect("the parameters hold the model's S betas")
+    }
+
+    /// The pass a frame's cost needs: joints, and the vertices its correspondences use
+    /// (from `shaped`, the [`Objective::rest_shape`] at `x`).
+    fn frame_state(
+        &self,
+        shaped: &toch_mano::ShapedHand,
+        x: &[f64],
+        t: usize,
+    ) -> toch_mano::LbsState {
+        self.model
+            .forward_state_shaped(shaped, &self.params(x, t), &self.observed[t])
             .expect("parameters have the model's sizes and observed vertices exist")
     }
 
     /// Each correspondence's distance from its target (metres) at `x`, frame by frame.
     pub fn correspondence_distances(&self, x: &[f64]) -> Vec<Vec<f64>> {
+        let shaped = self.rest_shape(x);
         (0..self.frames())
             .into_par_iter()
             .map(|t| {
-                let verts = self.frame_state(x, t).output.vertices;
+                let verts = self.frame_state(&shaped, x, t).output.vertices;
                 self.correspondences[t]
                     .iter()
                     .zip(self.stencils[t].iter())
@@ -781,12 +796,13 @@ impl<'a> Objective<'a> {
                 }
             }
         }
+        let shaped = self.rest_shape(x);
         let per_frame: Vec<(Vec<f64>, Vec<f64>)> = (0..nt)
             .into_par_iter()
             .map(|t| {
                 let mut frame = vec![0.0; fl * fl];
                 let mut shape = vec![0.0; s * s];
-                let state = self.frame_state(x, t);
+                let state = self.frame_state(&shaped, x, t);
                 let corrs = &self.correspondences[t];
                 // The observability needs every point: a finger seen by two of them may
                 // fall between the preconditioner's strided samples.
@@ -981,6 +997,7 @@ impl<'a> Objective<'a> {
         let nv = self.model.num_vertices();
         let n_corr: usize = self.correspondences.iter().map(Vec::len).sum();
         let sc = self.scales();
+        let shaped = self.rest_shape(x);
         // The frames go in blocks, so that only a block's LBS states (~55 kB a frame) are
         // alive at once, not the sequence's; each block also poses the two frames on
         // either side that its joint accelerations reach. Sums run in the same order as
@@ -995,7 +1012,7 @@ impl<'a> Objective<'a> {
             let lo = a.saturating_sub(2);
             let states: Vec<toch_mano::LbsState> = (lo..(b + 2).min(nt))
                 .into_par_iter()
-                .map(|t| self.frame_state(x, t))
+                .map(|t| self.frame_state(&shaped, x, t))
                 .collect();
             let state = |t: usize| &states[t - lo];
             // Acceleration of the joints centred at c, times its gradient factor.

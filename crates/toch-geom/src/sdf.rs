@@ -87,11 +87,10 @@ impl SdfGrid {
         })
     }
 
-    /// The signed distance at node (i, j, k) (in range), computing its brick if needed.
-    fn node(&self, i: usize, j: usize, k: usize) -> f32 {
-        let (bi, bj, bk) = (i / BRICK, j / BRICK, k / BRICK);
+    /// The nodes of brick (bi, bj, bk) (in range), x fastest, computing them if needed.
+    fn brick(&self, bi: usize, bj: usize, bk: usize) -> &[f32] {
         let b = (bk * self.bricks_dims[1] + bj) * self.bricks_dims[0] + bi;
-        let brick = self.bricks[b].get_or_init(|| {
+        self.bricks[b].get_or_init(|| {
             let mut v = vec![0.0f32; BRICK * BRICK * BRICK];
             for dk in 0..BRICK {
                 for dj in 0..BRICK {
@@ -106,8 +105,30 @@ impl SdfGrid {
                 }
             }
             v.into_boxed_slice()
-        });
+        })
+    }
+
+    /// The signed distance at node (i, j, k) (in range), computing its brick if needed.
+    fn node(&self, i: usize, j: usize, k: usize) -> f32 {
+        let brick = self.brick(i / BRICK, j / BRICK, k / BRICK);
         brick[((k % BRICK) * BRICK + j % BRICK) * BRICK + i % BRICK]
+    }
+
+    /// The eight nodes of the cell whose lower corner is (i, j, k), in the order
+    /// c000, c100, c010, c110, c001, c101, c011, c111. A cell inside one brick (most of
+    /// them) reads that brick once instead of looking up each node's.
+    fn cell(&self, i: usize, j: usize, k: usize) -> [f32; 8] {
+        // Corner n is (n & 1, n >> 1 & 1, n >> 2) from the lower one.
+        fn corners(at: impl Fn(usize, usize, usize) -> f32) -> [f32; 8] {
+            std::array::from_fn(|n| at(n & 1, n >> 1 & 1, n >> 2))
+        }
+        let (di, dj, dk) = (i % BRICK, j % BRICK, k % BRICK);
+        if di + 1 < BRICK && dj + 1 < BRICK && dk + 1 < BRICK {
+            let brick = self.brick(i / BRICK, j / BRICK, k / BRICK);
+            corners(|a, b, c| brick[((dk + c) * BRICK + dj + b) * BRICK + di + a])
+        } else {
+            corners(|a, b, c| self.node(i + a, j + b, k + c))
+        }
     }
 
     /// Node spacing, metres.
@@ -142,9 +163,7 @@ impl SdfGrid {
         let c = u.floor().min(max - 1.0).max(Vec3::ZERO);
         let f = u - c;
         let (i, j, k) = (c.x as usize, c.y as usize, c.z as usize);
-        let at = |di: usize, dj: usize, dk: usize| self.node(i + di, j + dj, k + dk);
-        let (c000, c100, c010, c110) = (at(0, 0, 0), at(1, 0, 0), at(0, 1, 0), at(1, 1, 0));
-        let (c001, c101, c011, c111) = (at(0, 0, 1), at(1, 0, 1), at(0, 1, 1), at(1, 1, 1));
+        let [c000, c100, c010, c110, c001, c101, c011, c111] = self.cell(i, j, k);
         let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
         // Along x, then y, then z.
         let (x00, x10) = (lerp(c000, c100, f.x), lerp(c010, c110, f.x));
@@ -250,6 +269,28 @@ mod tests {
             assert_eq!(forward.node(i, j, k), bvh.signed_distance(p));
         }
         assert!(format!("{forward:?}").contains("bricks_computed"));
+    }
+
+    #[test]
+    fn a_cell_reads_the_nodes_of_its_corners_inside_and_across_bricks() {
+        let ball = shapes::icosphere(0.03, 2);
+        let grid = SdfGrid::new(&ball, 0.004, 0.004).unwrap();
+        let [nx, ny, nz] = grid.dims();
+        assert!(nx > 2 * BRICK, "the grid must span several bricks");
+        let mut across = 0;
+        for k in 0..nz - 1 {
+            for j in 0..ny - 1 {
+                for i in 0..nx - 1 {
+                    let mut expected = [0.0; 8];
+                    for (n, e) in expected.iter_mut().enumerate() {
+                        *e = grid.node(i + (n & 1), j + (n >> 1 & 1), k + (n >> 2));
+                    }
+                    assert_eq!(grid.cell(i, j, k), expected, "cell ({i}, {j}, {k})");
+                    across += usize::from((i % BRICK == BRICK - 1) || (j % BRICK == BRICK - 1));
+                }
+            }
+        }
+        assert!(across > 0);
     }
 
     #[test]

@@ -113,6 +113,25 @@ pub struct LbsState {
     pub(crate) pca_len: Option<usize>,
 }
 
+/// The rest shape of a hand model for one set of shape coefficients
+/// ([`HandModel::shaped`]): the shaped template vertices and the rest joints, metres.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShapedHand {
+    /// The shape coefficients, zero-padded to the model's S.
+    betas: Vec<f64>,
+    /// Template vertices after the shape blend shapes.
+    v_shaped: Vec<DVec3>,
+    /// Rest joints (from the regressed shape blend shapes).
+    rest_joints: Vec<DVec3>,
+}
+
+impl ShapedHand {
+    /// The shape coefficients (S values).
+    pub fn betas(&self) -> &[f64] {
+        &self.betas
+    }
+}
+
 /// Dot product with four independent accumulators: the compiler can then use SIMD lanes
 /// (a single running sum forces strict sequential order). The order is fixed, so results
 /// are deterministic.
@@ -230,23 +249,120 @@ impl HandModel {
     /// from the shape-blended joint regressor (`J·shapedirs`), equal to regressing the
     /// shaped vertices up to rounding. Indices past the vertex count are an error.
     pub fn forward_state_subset(&self, params: &HandParams, subset: &[u32]) -> Result<LbsState> {
-        if let Some(bad) = subset.iter().find(|&&i| i as usize >= self.num_vertices()) {
-            return Err(ManoError::InvalidParams(format!(
+        self.check_subset(subset)?;
+        self.forward_state_impl(params, Some(subset))
+    }
+
+    /// The rest shape of this model with `betas` (fewer than S are zero-padded): the
+    /// part of a forward pass that every frame with these betas shares. A fitter whose
+    /// frames share one shape computes it once per evaluation and poses each frame with
+    /// [`HandModel::forward_state_shaped`]; the result is [`forward_state_subset`]'s to
+    /// the bit.
+    ///
+    /// [`forward_state_subset`]: HandModel::forward_state_subset
+    pub fn shaped(&self, betas: &[f64]) -> Result<ShapedHand> {
+        let mut p = HandParams::rest(self);
+        p.betas = betas.to_vec();
+        self.check(&p)?;
+        let betas = self.padded_betas(&p);
+        let mut v_shaped = self.p.v_template.clone();
+        self.add_shape_blend(&betas, &mut v_shaped, 0..self.num_vertices() as u32);
+        let rest_joints = self.regressed_rest_joints(&betas);
+        Ok(ShapedHand {
+            betas,
+            v_shaped,
+            rest_joints,
+        })
+    }
+
+    /// [`HandModel::forward_state_subset`] from the rest shape `shaped` computed by
+    /// [`HandModel::shaped`]; `params.betas` must be its betas (an error otherwise).
+    pub fn forward_state_shaped(
+        &self,
+        shaped: &ShapedHand,
+        params: &HandParams,
+        subset: &[u32],
+    ) -> Result<LbsState> {
+        self.check(params)?;
+        self.check_subset(subset)?;
+        if self.padded_betas(params) != shaped.betas {
+            return Err(ManoError::InvalidParams(
+                "the frame's betas are not those of its rest shape".into(),
+            ));
+        }
+        if shaped.v_shaped.len() != self.num_vertices()
+            || shaped.rest_joints.len() != self.num_joints()
+        {
+            return Err(ManoError::InvalidParams(
+                "the rest shape is of another model".into(),
+            ));
+        }
+        let mut v_shaped = vec![DVec3::NAN; self.num_vertices()];
+        for &i in subset {
+            v_shaped[i as usize] = shaped.v_shaped[i as usize];
+        }
+        self.pose_shaped(params, subset, v_shaped, shaped.rest_joints.clone())
+    }
+
+    /// The betas of `params`, zero-padded to S.
+    fn padded_betas(&self, params: &HandParams) -> Vec<f64> {
+        (0..self.num_betas())
+            .map(|k| params.betas.get(k).copied().unwrap_or(0.0))
+            .collect()
+    }
+
+    /// Adds the shape blend shapes of `betas` (S values) to the vertices `posed`.
+    fn add_shape_blend(
+        &self,
+        betas: &[f64],
+        v_shaped: &mut [DVec3],
+        posed: impl IntoIterator<Item = u32>,
+    ) {
+        let s = self.num_betas();
+        if betas.iter().any(|b| *b != 0.0) {
+            for i in posed {
+                let i = i as usize;
+                let vs = &mut v_shaped[i];
+                for c in 0..3 {
+                    let row = &self.p.shapedirs[(i * 3 + c) * s..(i * 3 + c + 1) * s];
+                    vs[c] += dot(row, betas);
+                }
+            }
+        }
+    }
+
+    /// The rest joints through the regressor applied to the shape blend shapes once, at
+    /// load (`J·shapedirs`; equal to regressing the shaped vertices up to rounding).
+    fn regressed_rest_joints(&self, betas: &[f64]) -> Vec<DVec3> {
+        let s = self.num_betas();
+        self.joints_template
+            .iter()
+            .enumerate()
+            .map(|(j, t)| {
+                let d = &self.shapedirs_joints[j * 3 * s..(j + 1) * 3 * s];
+                *t + DVec3::new(
+                    dot(&d[..s], betas),
+                    dot(&d[s..2 * s], betas),
+                    dot(&d[2 * s..], betas),
+                )
+            })
+            .collect()
+    }
+
+    fn check_subset(&self, subset: &[u32]) -> Result<()> {
+        match subset.iter().find(|&&i| i as usize >= self.num_vertices()) {
+            Some(bad) => Err(ManoError::InvalidParams(format!(
                 "vertex {bad} requested, the model has {}",
                 self.num_vertices()
-            )));
+            ))),
+            None => Ok(()),
         }
-        self.forward_state_impl(params, Some(subset))
     }
 
     fn forward_state_impl(&self, params: &HandParams, subset: Option<&[u32]>) -> Result<LbsState> {
         self.check(params)?;
-        let nj = self.num_joints();
-        let s = self.num_betas();
         let v = self.num_vertices();
-        let betas: Vec<f64> = (0..s)
-            .map(|k| params.betas.get(k).copied().unwrap_or(0.0))
-            .collect();
+        let betas = self.padded_betas(params);
 
         // The vertices this pass poses (all of them unless a subset is asked for).
         let all: Vec<u32>;
@@ -269,16 +385,7 @@ impl HandModel {
                 vs
             }
         };
-        if betas.iter().any(|b| *b != 0.0) {
-            for &i in posed {
-                let i = i as usize;
-                let vs = &mut v_shaped[i];
-                for c in 0..3 {
-                    let row = &self.p.shapedirs[(i * 3 + c) * s..(i * 3 + c + 1) * s];
-                    vs[c] += dot(row, &betas);
-                }
-            }
-        }
+        self.add_shape_blend(&betas, &mut v_shaped, posed.iter().copied());
 
         // 2. Joints regressed from the shaped rest vertices (for a subset, through the
         // regressor applied to the shape blend shapes once, at load).
@@ -288,20 +395,22 @@ impl HandModel {
                 .iter()
                 .map(|row| row.iter().map(|(k, w)| v_shaped[*k as usize] * *w).sum())
                 .collect(),
-            Some(_) => self
-                .joints_template
-                .iter()
-                .enumerate()
-                .map(|(j, t)| {
-                    let d = &self.shapedirs_joints[j * 3 * s..(j + 1) * 3 * s];
-                    *t + DVec3::new(
-                        dot(&d[..s], &betas),
-                        dot(&d[s..2 * s], &betas),
-                        dot(&d[2 * s..], &betas),
-                    )
-                })
-                .collect(),
+            Some(_) => self.regressed_rest_joints(&betas),
         };
+        self.pose_shaped(params, posed, v_shaped, rest_joints)
+    }
+
+    /// Steps 3–8 of the forward pass on the shaped rest vertices (NaN outside `posed`)
+    /// and joints.
+    fn pose_shaped(
+        &self,
+        params: &HandParams,
+        posed: &[u32],
+        v_shaped: Vec<DVec3>,
+        rest_joints: Vec<DVec3>,
+    ) -> Result<LbsState> {
+        let nj = self.num_joints();
+        let v = self.num_vertices();
 
         // 3. Rotations.
         let articulated = self.articulated_pose(params)?;
@@ -356,10 +465,8 @@ impl HandModel {
         }
 
         // 7–8. Linear blend skinning with the rest pose removed; translation last.
-        let mut vertices = match subset {
-            None => vec![DVec3::ZERO; v],
-            Some(_) => vec![DVec3::NAN; v],
-        };
+        // Every vertex is written when all are posed; a subset leaves the rest NaN.
+        let mut vertices = vec![DVec3::NAN; v];
         // Each joint's rigid translation with the rest pose removed, once per joint
         // rather than once per skinning weight (the same arithmetic, so the same bits).
         let offset: Vec<DVec3> = (0..nj)

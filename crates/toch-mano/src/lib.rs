@@ -35,6 +35,6 @@ pub fn glam_dvec3(v: &[f64]) -> glam::DVec3 {
     glam::DVec3::new(g(0), g(1), g(2))
 }
 pub use jacobian::{ParamGradient, PointJacobian};
-pub use lbs::{Articulation, HandOutput, HandParams, LbsState, PoseMean};
+pub use lbs::{Articulation, HandOutput, HandParams, LbsState, PoseMean, ShapedHand};
 pub use load::{LoadOptions, MANO_FINGERTIPS, MANO_WRIST_RING, mano_allow_list};
 pub use model::{HandModel, HandModelParts, Side};

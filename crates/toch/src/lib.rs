@@ -604,7 +604,6 @@ fn pipeline(
     } else {
         None
     };
-    let input_field = fc.compute(&hands(seq, model)?)?;
     // The object's terms (penetration, contact) need the object the hand is fitted to:
     // the source for the temporal fit, the target (when there is one) for the final fit.
     let grid_of = |mesh: &Mesh| object_grid(mesh, options);
@@ -620,21 +619,25 @@ fn pipeline(
             source_grid.as_ref(),
         )?),
     };
-    // The input's own field is not copied when it is the source (a field is ~34 kB per
-    // frame at 2,000 points).
-    let prefit_field = match prefit {
-        Some(p) => Some(fc.compute(&hands(&p, model)?)?),
-        None => None,
+    // Only one sequence-long field lives before the network (a field is ~34 kB per frame
+    // at 2,000 points): of the input's, a prefit needs only its counts.
+    let input_field = fc.compute(&hands(seq, model)?)?;
+    let input_correspondences = input_field.correspondence_counts();
+    let source_field = match prefit {
+        Some(p) => {
+            drop(input_field);
+            fc.compute(&hands(&p, model)?)?
+        }
+        None => input_field,
     };
-    let source_field = prefit_field.as_ref().unwrap_or(&input_field);
     let field_s = start.elapsed().as_secs_f64();
     progress(Stage::Denoising);
     let t1 = Instant::now();
     let mapped_source = match &bridge {
-        Some(b) => Some(b.to_checkpoint(source_field)?),
+        Some(b) => Some(b.to_checkpoint(&source_field)?),
         None => None,
     };
-    let network_input = mapped_source.as_ref().unwrap_or(source_field);
+    let network_input = mapped_source.as_ref().unwrap_or(&source_field);
     let mut target_field = match (target, options.denoiser) {
         (Some(t), _) => {
             let tgt = ObjectPoints::sample(t, options.num_points, options.seed)?;
@@ -649,8 +652,8 @@ fn pipeline(
         (None, Denoiser::Network) => {
             toch_net::denoise(checkpoint, network_input, &options.infer, device)?
         }
-        (None, Denoiser::Consensus(cfg)) => temporal_consensus(source_field, &cfg)?,
-        (None, Denoiser::None) => source_field.clone(),
+        (None, Denoiser::Consensus(cfg)) => temporal_consensus(&source_field, &cfg)?,
+        (None, Denoiser::None) => source_field,
     };
     drop(mapped_source);
     // A bridge exists only when the network ran.
@@ -660,9 +663,6 @@ fn pipeline(
     if let Some(m) = options.snap_m {
         snap_contacts(&mut target_field, m);
     }
-    let input_correspondences = input_field.correspondence_counts();
-    drop(prefit_field);
-    drop(input_field);
     let network_s = t1.elapsed().as_secs_f64();
     progress(Stage::Fitting);
     let t2 = Instant::now();

@@ -181,6 +181,35 @@ fn check_gradient(model: &HandModel, p: &HandParams, rng: &mut ChaCha8Rng, label
             .forward_state_subset(p, &[model.num_vertices() as u32])
             .is_err()
     );
+    // From a rest shape computed once, the subset pass is the same to the bit; the rest
+    // shape of other betas is refused.
+    let shaped = model.shaped(&p.betas).unwrap();
+    let via = model.forward_state_shaped(&shaped, p, &subset).unwrap();
+    let bits = |v: &[DVec3]| -> Vec<[u64; 3]> {
+        v.iter().map(|x| x.to_array().map(f64::to_bits)).collect()
+    };
+    assert_eq!(
+        bits(&via.output.vertices),
+        bits(&part.output.vertices),
+        "{label}"
+    );
+    assert_eq!(
+        bits(&via.output.joints),
+        bits(&part.output.joints),
+        "{label}"
+    );
+    assert_eq!(
+        via.jtr(model, &r_sub, Some(&rho)).to_vec(),
+        gs,
+        "{label}: Jᵀr from the rest shape"
+    );
+    let mut other = p.clone();
+    other.betas = p.betas.iter().map(|b| b + 0.1).collect();
+    assert!(
+        model
+            .forward_state_shaped(&shaped, &other, &subset)
+            .is_err()
+    );
 }
 
 #[test]
