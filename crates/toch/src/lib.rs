@@ -633,29 +633,33 @@ fn pipeline(
     let field_s = start.elapsed().as_secs_f64();
     progress(Stage::Denoising);
     let t1 = Instant::now();
-    let mapped_source = match &bridge {
-        Some(b) => Some(b.to_checkpoint(&source_field)?),
-        None => None,
-    };
-    let network_input = mapped_source.as_ref().unwrap_or(&source_field);
-    let mut target_field = match (target, options.denoiser) {
-        (Some(t), _) => {
-            let tgt = ObjectPoints::sample(t, options.num_points, options.seed)?;
-            // The field lives in the mirrored frame for left hands; so must the target.
-            let tgt = if source_field.mirrored {
-                tgt.mirrored()
-            } else {
-                tgt
-            };
-            toch_net::transfer(checkpoint, network_input, &tgt, &options.infer, device)?
+    // The fields the denoiser was given are freed here, before the fit (unless they are
+    // the result: `Denoiser::None`).
+    let mut target_field = {
+        let given = source_field;
+        let mapped_source = match &bridge {
+            Some(b) => Some(b.to_checkpoint(&given)?),
+            None => None,
+        };
+        let network_input = mapped_source.as_ref().unwrap_or(&given);
+        match (target, options.denoiser) {
+            (Some(t), _) => {
+                let tgt = ObjectPoints::sample(t, options.num_points, options.seed)?;
+                // The field lives in the mirrored frame for left hands; so must the target.
+                let tgt = if given.mirrored {
+                    tgt.mirrored()
+                } else {
+                    tgt
+                };
+                toch_net::transfer(checkpoint, network_input, &tgt, &options.infer, device)?
+            }
+            (None, Denoiser::Network) => {
+                toch_net::denoise(checkpoint, network_input, &options.infer, device)?
+            }
+            (None, Denoiser::Consensus(cfg)) => temporal_consensus(&given, &cfg)?,
+            (None, Denoiser::None) => given,
         }
-        (None, Denoiser::Network) => {
-            toch_net::denoise(checkpoint, network_input, &options.infer, device)?
-        }
-        (None, Denoiser::Consensus(cfg)) => temporal_consensus(&source_field, &cfg)?,
-        (None, Denoiser::None) => source_field,
     };
-    drop(mapped_source);
     // A bridge exists only when the network ran.
     if let Some(b) = &bridge {
         target_field = b.to_model(&target_field)?;
