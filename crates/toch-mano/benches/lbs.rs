@@ -1,4 +1,6 @@
 //! Forward pass and forward + Jᵀr per frame, single-threaded: `cargo bench -p toch-mano`.
+//! `forward_subset_all` is the fitter's pass before it shared the rest shape,
+//! `forward_from_rest_shape` its pass now.
 //!
 //! Models: the built-in hand (1,159 vertices, no pose blend shapes) and the MANO-layout
 //! golden model (778 vertices, 10 betas, full 135-column pose blend shapes, i.e. the
@@ -45,6 +47,21 @@ fn bench(c: &mut Criterion) {
         let r: Vec<DVec3> = (0..m.num_vertices())
             .map(|i| DVec3::splat((i as f64 * 0.1).sin()))
             .collect();
+        // A fitter's frame: every vertex posed from the sequence's rest shape, computed
+        // once outside the loop (`HandModel::shaped`).
+        let all: Vec<u32> = (0..m.num_vertices() as u32).collect();
+        let shaped = m.shaped(&p.betas).unwrap();
+        g.bench_function("forward_from_rest_shape", |b| {
+            b.iter(|| {
+                black_box(
+                    m.forward_state_shaped(&shaped, black_box(&p), &all)
+                        .unwrap(),
+                )
+            })
+        });
+        g.bench_function("forward_subset_all", |b| {
+            b.iter(|| black_box(m.forward_state_subset(black_box(&p), &all).unwrap()))
+        });
         g.bench_function("forward_plus_jtr", |b| {
             b.iter(|| {
                 let s = m.forward_state(black_box(&p)).unwrap();

@@ -646,11 +646,7 @@ fn pipeline(
             (Some(t), _) => {
                 let tgt = ObjectPoints::sample(t, options.num_points, options.seed)?;
                 // The field lives in the mirrored frame for left hands; so must the target.
-                let tgt = if given.mirrored {
-                    tgt.mirrored()
-                } else {
-                    tgt
-                };
+                let tgt = if given.mirrored { tgt.mirrored() } else { tgt };
                 toch_net::transfer(checkpoint, network_input, &tgt, &options.infer, device)?
             }
             (None, Denoiser::Network) => {
