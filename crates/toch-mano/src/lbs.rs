@@ -132,6 +132,16 @@ impl ShapedHand {
     }
 }
 
+/// `vertices` at the indices in `subset` (in range) and NaN elsewhere, so that a use of an
+/// unposed vertex is loud.
+fn only_subset(vertices: &[DVec3], subset: &[u32]) -> Vec<DVec3> {
+    let mut out = vec![DVec3::NAN; vertices.len()];
+    for &i in subset {
+        out[i as usize] = vertices[i as usize];
+    }
+    out
+}
+
 /// Dot product with four independent accumulators: the compiler can then use SIMD lanes
 /// (a single running sum forces strict sequential order). The order is fixed, so results
 /// are deterministic.
@@ -297,10 +307,7 @@ impl HandModel {
                 "the rest shape is of another model".into(),
             ));
         }
-        let mut v_shaped = vec![DVec3::NAN; self.num_vertices()];
-        for &i in subset {
-            v_shaped[i as usize] = shaped.v_shaped[i as usize];
-        }
+        let v_shaped = only_subset(&shaped.v_shaped, subset);
         self.pose_shaped(params, subset, v_shaped, shaped.rest_joints.clone())
     }
 
@@ -377,13 +384,7 @@ impl HandModel {
         // 1. Shape blend shapes.
         let mut v_shaped = match subset {
             None => self.p.v_template.clone(),
-            Some(sub) => {
-                let mut vs = vec![DVec3::NAN; v];
-                for &i in sub {
-                    vs[i as usize] = self.p.v_template[i as usize];
-                }
-                vs
-            }
+            Some(sub) => only_subset(&self.p.v_template, sub),
         };
         self.add_shape_blend(&betas, &mut v_shaped, posed.iter().copied());
 
