@@ -196,6 +196,8 @@ pub struct Overrides {
     pub threshold: Option<f64>,
     /// `--confidence` (weight network correspondences by their confidence).
     pub confidence: bool,
+    /// `--new-contacts` (the network may add correspondences).
+    pub new_contacts: bool,
     /// `--hold` (`average` or `off`).
     pub hold: Option<String>,
     /// `--consensus-radius`.
@@ -251,6 +253,10 @@ impl Overrides {
         if self.confidence {
             o.infer.confidence = true;
             flags += " --confidence";
+        }
+        if self.new_contacts {
+            o.infer.corrections_only = false;
+            flags += " --new-contacts";
         }
         for w in &self.weights {
             o.fit.weights.assign(w)?;

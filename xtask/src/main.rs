@@ -143,6 +143,10 @@ enum Cmd {
         /// `--confidence`).
         #[arg(long)]
         confidence: bool,
+        /// Let the network add correspondences where the field it corrects has none
+        /// (refine's `--new-contacts`).
+        #[arg(long)]
+        new_contacts: bool,
         /// Refine's hold averaging, `average` or `off`; default: refine's (`average`).
         #[arg(long, value_parser = ["average", "off"])]
         hold: Option<String>,
@@ -268,6 +272,7 @@ fn main() -> Result<()> {
             snap_mm,
             threshold,
             confidence,
+            new_contacts,
             hold,
             consensus_radius,
             consensus_share,
@@ -289,6 +294,7 @@ fn main() -> Result<()> {
                 snap_mm,
                 threshold,
                 confidence,
+                new_contacts,
                 hold,
                 consensus_radius,
                 consensus_share,

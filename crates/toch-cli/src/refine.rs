@@ -118,6 +118,14 @@ pub struct Args {
     /// counts fully; see docs/TRAINING.md).
     #[arg(long)]
     pub confidence: bool,
+    /// Let the network add correspondences where the field it corrects has none (a
+    /// residual checkpoint's own y and d there). Off by default: it keeps, drops and
+    /// corrects the field's correspondences only, because the ones the shipped
+    /// checkpoint adds changed nothing on the validation object, and not decoding them
+    /// saves a quarter of the network's time (docs/TRAINING.md). A checkpoint without a
+    /// residual decoder always decodes every point.
+    #[arg(long)]
+    pub new_contacts: bool,
     /// How overlapping windows are combined: `blend` (triangular weights) or `owner`
     /// (each frame from the window whose centre is nearest, as the official script).
     #[arg(long, default_value = "blend", value_parser = ["blend", "owner"])]
@@ -186,6 +194,7 @@ fn denoiser_words(
     source: FieldSource,
     transfer: bool,
     checkpoint: Option<&str>,
+    corrections: bool,
 ) -> String {
     let what = match (transfer, checkpoint) {
         (true, Some(c)) => format!("the network's transfer ({c})"),
@@ -193,10 +202,21 @@ fn denoiser_words(
         (false, Some(c)) => format!("denoiser `{}` ({c})", options.denoiser.name()),
         (false, None) => format!("denoiser `{}`", options.denoiser.name()),
     };
-    match source {
+    let what = match source {
         FieldSource::Input => what,
         FieldSource::TemporalFit => format!("{what} on the fields of the temporal fit"),
+    };
+    if corrections {
+        format!("{what} (it corrects their correspondences and adds none)")
+    } else {
+        what
     }
+}
+
+/// Whether the network only kept, dropped and corrected the correspondences of the field
+/// it was given: refine with a residual checkpoint, without `--new-contacts`.
+fn corrections_only(options: &RefineOptions, ck: &Checkpoint, transfer: bool) -> bool {
+    !transfer && options.network_corrects_only(ck)
 }
 
 /// What refine (or transfer) did, as the output's provenance member records it (and
@@ -224,6 +244,7 @@ fn report_json(
             "checkpoint_input_hand": ck.meta.input_hand,
             "checkpoint_prefit_differs": options.prefit_differs_from_training(ck),
             "checkpoint_hand_models": ck.meta.hand_models,
+            "corrections_only": corrections_only(options, ck, transfer),
             "template_map_through": r.mapped_through,
             "points": options.num_points,
             "hold": options.hold.map(|cfg| serde_json::json!({"config": cfg, "report": r.hold})),
@@ -289,6 +310,7 @@ fn finish(
         options.resolved_field_source(ck),
         transfer,
         checkpoint.as_deref(),
+        corrections_only(options, ck, transfer),
     );
     warn_if_empty(&source, outcome.counts, frames, options);
     if options.prefit_differs_from_training(ck) {
@@ -417,6 +439,7 @@ pub(crate) fn print_outcome(
         options.resolved_field_source(ck),
         false,
         checkpoint,
+        corrections_only(options, ck, false),
     );
     let outcome = Outcome::of(&r.target_field);
     let frames = r.sequence.len();
@@ -495,6 +518,13 @@ pub fn run(args: &Args) -> Result<()> {
             args.denoiser
         );
     }
+    if args.new_contacts && args.denoiser != "network" {
+        bail!(
+            "--new-contacts lets the network add correspondences; the `{}` denoiser is not \
+             the network",
+            args.denoiser
+        );
+    }
     let weights = args.fit_weights.resolve(
         RefineOptions::default().fit.weights,
         &[
@@ -534,6 +564,7 @@ pub fn run(args: &Args) -> Result<()> {
     options.fit.gate_m = args.gate_mm.map(|g| g * 1e-3);
     options.fit.max_distance_m = args.max_distance_mm.map(|m| m * 1e-3);
     set_contact_flags(&mut options, threshold, args.confidence);
+    options.infer.corrections_only = !args.new_contacts;
     options.infer.stitch = match args.stitch.as_str() {
         "owner" => toch_net::Stitch::Owner,
         _ => toch_net::Stitch::Blend,

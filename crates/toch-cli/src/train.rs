@@ -52,6 +52,11 @@ pub struct Args {
     /// configurations see the input's c at their queries.
     #[arg(long, default_value_t = TrainConfig::default().change_weight)]
     pub change_weight: f64,
+    /// Score only the query points where the input has a correspondence: train a model
+    /// that keeps, drops and corrects the input's correspondences, as refine uses a
+    /// residual checkpoint (without `--new-contacts`). Residual configurations only.
+    #[arg(long)]
+    pub input_correspondences_only: bool,
     /// Weight of the confidence head's loss (residual-confidence: the probability that a
     /// correspondence's y and d are right, which `refine --confidence` weights it by).
     #[arg(long, default_value_t = TrainConfig::default().confidence_weight)]
@@ -120,6 +125,13 @@ pub fn run(args: &Args) -> Result<()> {
             config.name
         );
     }
+    if args.input_correspondences_only && !config.query_field {
+        bail!(
+            "--input-correspondences-only needs a configuration whose queries see the input \
+             field (residual); `{}` does not",
+            config.name
+        );
+    }
     if let Some(n) = args.points {
         if n == 0 {
             bail!("--points must be at least 1");
@@ -164,6 +176,7 @@ pub fn run(args: &Args) -> Result<()> {
         y_weight: args.y_weight,
         d_weight: args.d_weight,
         change_weight: args.change_weight,
+        input_correspondences_only: args.input_correspondences_only,
         confidence_weight: args.confidence_weight,
         train_only_confidence: args.train_only_confidence,
         anchor_weight: args.anchor_weight,

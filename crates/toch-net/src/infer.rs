@@ -40,6 +40,14 @@ pub struct InferOptions {
     /// ([`TochField::confidence`], from [`contact_confidence`]), so that a fit weights a
     /// correspondence barely over the threshold less than a certain one.
     pub confidence: bool,
+    /// With a residual model ([`crate::NetConfig::query_field`]; others ignore it): the
+    /// denoised field keeps, drops and corrects the input's correspondences and adds none
+    /// where the input has none. Only the points with a correspondence in some frame of a
+    /// batch are decoded (the decoder sees one point at a time, so their outputs are
+    /// those of decoding every point). Refine's default: the contacts the shipped
+    /// checkpoint adds were measured to change nothing (docs/TRAINING.md), and skipping
+    /// them saves a quarter of the network's time.
+    pub corrections_only: bool,
 }
 
 impl Default for InferOptions {
@@ -50,6 +58,7 @@ impl Default for InferOptions {
             threshold: 0.5,
             batch: 4,
             confidence: false,
+            corrections_only: false,
         }
     }
 }
@@ -169,11 +178,30 @@ pub fn transfer(
         .reads_neighbours()
         .then(|| NeighbourTable::new(&dst.points, cfg.neighbours));
     let batch = opts.batch.max(1);
+    let corrects_only = opts.corrections_only && cfg.query_field;
     for (ci, chunk) in starts.chunks(batch).enumerate() {
         let b = chunk.len();
+        // Corrections only count where the input has a correspondence, and the decoder
+        // sees one point at a time: so only the points that have one in some frame of
+        // these windows are decoded, and the others read as no correspondence.
+        let decoded: Vec<usize> = if corrects_only {
+            let mut any = vec![false; nt];
+            for &s in chunk {
+                for ft in 0..t {
+                    let f = (s + ft).min(frames - 1);
+                    for (a, c) in any.iter_mut().zip(&source.c[f]) {
+                        *a |= *c;
+                    }
+                }
+            }
+            (0..nt).filter(|&i| any[i]).collect()
+        } else {
+            (0..nt).collect()
+        };
+        let nq = decoded.len();
         let mut input = vec![0.0f32; b * t * ns * 11];
         // With a residual decoder each frame's query carries the field at its (own) points.
-        let mut frame_query = vec![0.0f32; if cfg.query_field { b * t * nt * qd } else { 0 }];
+        let mut frame_query = vec![0.0f32; if cfg.query_field { b * t * nq * qd } else { 0 }];
         for (bi, &s) in chunk.iter().enumerate() {
             for ft in 0..t {
                 let f = (s + ft).min(frames - 1);
@@ -189,9 +217,9 @@ pub fn transfer(
                     }
                 }
                 if cfg.query_field {
-                    let base = (bi * t + ft) * nt * qd;
-                    for i in 0..nt {
-                        let o = base + i * qd;
+                    let base = (bi * t + ft) * nq * qd;
+                    for (k, &i) in decoded.iter().enumerate() {
+                        let o = base + k * qd;
                         frame_query[o..o + 6].copy_from_slice(&query[i * 6..i * 6 + 6]);
                         if source.c[f][i] {
                             frame_query[o + 6] = 1.0;
@@ -210,24 +238,46 @@ pub fn transfer(
                 }
             }
         }
-        let input = Tensor::from_vec(input, (b, t, ns, 11), device)?;
-        let q = if cfg.query_field {
-            Tensor::from_vec(frame_query, (b, t, nt, qd), device)?
+        let (mut prob, mut y, mut d, mut head) = if nq == 0 {
+            (Vec::new(), Vec::new(), Vec::new(), acc.head.then(Vec::new))
         } else {
-            Tensor::from_slice(&query, (1, 1, nt, 6), device)?
-                .broadcast_as((b, t, nt, 6))?
-                .contiguous()?
+            let input = Tensor::from_vec(input, (b, t, ns, 11), device)?;
+            let q = if cfg.query_field {
+                Tensor::from_vec(frame_query, (b, t, nq, qd), device)?
+            } else {
+                Tensor::from_slice(&query, (1, 1, nt, 6), device)?
+                    .broadcast_as((b, t, nt, 6))?
+                    .contiguous()?
+            };
+            let pred = model.infer(&input, &q)?;
+            let prob: Vec<f32> = candle_nn::ops::sigmoid(&pred.c_logit)?
+                .flatten_all()?
+                .to_vec1()?;
+            let y: Vec<f32> = pred.y.flatten_all()?.to_vec1()?;
+            let d: Vec<f32> = pred.d_dm.flatten_all()?.to_vec1()?;
+            let head: Option<Vec<f32>> = match &pred.conf_logit {
+                Some(q) if acc.head => Some(candle_nn::ops::sigmoid(q)?.flatten_all()?.to_vec1()?),
+                _ => None,
+            };
+            (prob, y, d, head)
         };
-        let pred = model.infer(&input, &q)?;
-        let prob: Vec<f32> = candle_nn::ops::sigmoid(&pred.c_logit)?
-            .flatten_all()?
-            .to_vec1()?;
-        let y: Vec<f32> = pred.y.flatten_all()?.to_vec1()?;
-        let d: Vec<f32> = pred.d_dm.flatten_all()?.to_vec1()?;
-        let head: Option<Vec<f32>> = match &pred.conf_logit {
-            Some(q) if acc.head => Some(candle_nn::ops::sigmoid(q)?.flatten_all()?.to_vec1()?),
-            _ => None,
-        };
+        if nq < nt {
+            // Back onto every point: probability 0 (no correspondence) where not decoded.
+            let scatter = |part: &[f32], width: usize| {
+                let mut full = vec![0.0f32; b * t * nt * width];
+                for (frame, values) in part.chunks(nq.max(1) * width).enumerate() {
+                    for (k, &i) in decoded.iter().enumerate() {
+                        let (to, from) = ((frame * nt + i) * width, k * width);
+                        full[to..to + width].copy_from_slice(&values[from..from + width]);
+                    }
+                }
+                full
+            };
+            prob = scatter(&prob, 1);
+            y = scatter(&y, 3);
+            d = scatter(&d, 1);
+            head = head.map(|h| scatter(&h, 1));
+        }
         for (bi, &s) in chunk.iter().enumerate() {
             for ft in 0..t {
                 let f = s + ft;
@@ -266,6 +316,14 @@ pub fn transfer(
         acc.finish_before(open_from.min(frames), opts.threshold, &mut out);
     }
     acc.finish_before(frames, opts.threshold, &mut out);
+    if corrects_only {
+        // The decoded points without a correspondence in this frame.
+        for (out_c, in_c) in out.c.iter_mut().zip(&source.c) {
+            for (o, i) in out_c.iter_mut().zip(in_c) {
+                *o &= *i;
+            }
+        }
+    }
     Ok(out)
 }
 

@@ -66,6 +66,13 @@ pub struct TrainConfig {
     /// Configurations without anchors ignore it. Older runs: 1.
     #[serde(default = "one")]
     pub anchor_weight: f64,
+    /// The loss covers only the query points where the input has a correspondence
+    /// (needs [`crate::NetConfig::query_field`]): the model is trained to keep, drop and
+    /// correct the input's correspondences, and nothing of it goes into generating
+    /// contacts where the input has none. For models decoded with
+    /// [`crate::InferOptions::corrections_only`]. Older runs: false.
+    #[serde(default)]
+    pub input_correspondences_only: bool,
     /// Seed of sampling and augmentation.
     pub seed: u64,
     /// Cap on training windows per epoch (0: all).
@@ -92,6 +99,7 @@ impl Default for TrainConfig {
             confidence_tolerance_d_m: confidence_tolerance_d_m(),
             train_only_confidence: false,
             anchor_weight: 1.0,
+            input_correspondences_only: false,
             seed: 0,
             max_windows_per_epoch: 0,
             augment: true,
@@ -204,21 +212,38 @@ fn softplus(x: &Tensor) -> candle_core::Result<Tensor> {
 /// The official loss: BCE with logits (positive weight) on c over all query points, plus
 /// `w_y`·MSE on y and `w_d`·weighted MSE on d (decimetres) over ground-truth contacts.
 /// With [`TrainConfig::change_weight`] ≠ 1 and the query field, each term is a mean
-/// weighted per point by that weight where the input's c differs from the truth's.
+/// weighted per point by that weight where the input's c differs from the truth's. With
+/// [`TrainConfig::input_correspondences_only`] every term covers only the query points
+/// where the input has a correspondence.
 pub fn loss(
     pred: &Prediction,
     t: &BatchTensors,
     config: &TrainConfig,
 ) -> Result<(Tensor, LossParts)> {
+    let corrects_only = config.input_correspondences_only;
     let c = &t.c;
     let query_dim = t.query.dim(D::Minus1)?;
-    // Per-point weight: 1, or `change_weight` where c_in (query channel 6) ≠ c.
-    let weight = if config.change_weight != 1.0 && query_dim > 6 {
-        let c_in = t.query.narrow(D::Minus1, 6, 1)?.squeeze(D::Minus1)?;
-        let changed = (c - &c_in)?.abs()?;
-        Some(changed.affine(config.change_weight - 1.0, 1.0)?)
+    if corrects_only && query_dim <= 6 {
+        return Err(NetError::Invalid(
+            "a loss over the input's correspondences alone needs a model that reads the input field at its query points (a residual decoder)".into(),
+        ));
+    }
+    let c_in = if query_dim > 6 {
+        Some(t.query.narrow(D::Minus1, 6, 1)?.squeeze(D::Minus1)?)
     } else {
         None
+    };
+    // Per-point weight: 1, or `change_weight` where c_in (query channel 6) ≠ c; times
+    // c_in when only the input's correspondences count.
+    let changed = match &c_in {
+        Some(c_in) if config.change_weight != 1.0 => {
+            Some((c - c_in)?.abs()?.affine(config.change_weight - 1.0, 1.0)?)
+        }
+        _ => None,
+    };
+    let weight = match (changed, c_in.filter(|_| corrects_only)) {
+        (Some(w), Some(s)) => Some((w * s)?),
+        (w, s) => w.or(s),
     };
     // −[pw·c·log σ(x) + (1 − c)·log(1 − σ(x))] = pw·c·softplus(−x) + (1 − c)·softplus(x)
     let bce_points = ((c * config.pos_weight)? * softplus(&pred.c_logit.neg()?)?)?
@@ -858,6 +883,56 @@ mod tests {
             (parts.d - (1.0 + 4.0 * 4.0) / 5.0).abs() < 1e-6,
             "{parts:?}"
         );
+    }
+
+    /// With `input_correspondences_only` the loss is the official one over the query points where
+    /// the input has a correspondence: here the first of two, so the second point's
+    /// prediction, however wrong, costs nothing. A model without the query field is
+    /// refused.
+    #[test]
+    fn a_corrector_is_scored_only_where_the_input_has_a_correspondence() {
+        let dev = Device::Cpu;
+        let mut query = vec![0.0f32; 22];
+        query[6] = 1.0;
+        let t = BatchTensors {
+            input: Tensor::zeros((1, 1, 1, 11), candle_core::DType::F32, &dev).unwrap(),
+            query: Tensor::from_slice(&query, (1, 1, 2, 11), &dev).unwrap(),
+            c: Tensor::new(&[[[1.0f32, 1.0]]], &dev).unwrap(),
+            y: Tensor::zeros((1, 1, 2, 3), candle_core::DType::F32, &dev).unwrap(),
+            d: Tensor::zeros((1, 1, 2), candle_core::DType::F32, &dev).unwrap(),
+            w: Tensor::ones((1, 1, 2), candle_core::DType::F32, &dev).unwrap(),
+        };
+        let predict = |second: f32| Prediction {
+            c_logit: Tensor::new(&[[[0.5f32, -second]]], &dev).unwrap(),
+            y: Tensor::new(&[[[[0.3f32, 0.0, 0.0], [second, 0.0, 0.0]]]], &dev).unwrap(),
+            d_dm: Tensor::new(&[[[1.0f32, second]]], &dev).unwrap(),
+            conf_logit: None,
+            y_anchor_logit: None,
+        };
+        let all_points = TrainConfig {
+            y_weight: 1.0,
+            d_weight: 1.0,
+            ..TrainConfig::default()
+        };
+        let config = TrainConfig {
+            input_correspondences_only: true,
+            ..all_points
+        };
+        let (_, a) = loss(&predict(0.0), &t, &config).unwrap();
+        let (_, b) = loss(&predict(7.0), &t, &config).unwrap();
+        assert_eq!(a, b);
+        // Point 1 alone: BCE 6·softplus(−0.5), y error 0.3 in one coordinate, d error 1 dm.
+        let bce = 6.0 * (1.0 + (-0.5f64).exp()).ln();
+        assert!((a.c - bce).abs() < 1e-6, "{a:?}");
+        assert!((a.y - 0.09 / 3.0).abs() < 1e-6, "{a:?}");
+        assert!((a.d - 1.0).abs() < 1e-6, "{a:?}");
+        let (_, all) = loss(&predict(7.0), &t, &all_points).unwrap();
+        assert!(all.total > a.total + 1.0, "{all:?} {a:?}");
+        let plain = BatchTensors {
+            query: Tensor::zeros((1, 1, 2, 6), candle_core::DType::F32, &dev).unwrap(),
+            ..t
+        };
+        assert!(loss(&predict(0.0), &plain, &config).is_err());
     }
 
     /// The confidence loss by hand. Points: A a true contact predicted exactly (target

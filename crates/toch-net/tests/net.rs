@@ -892,6 +892,54 @@ fn a_neighbour_decoder_starts_from_the_neighbours_mean() {
     }
 }
 
+/// With `corrections_only` the denoised field keeps, drops and corrects the input's
+/// correspondences and adds none: it is the full decoding's wherever the input has a
+/// correspondence (only those points are decoded), and has none elsewhere. Models
+/// without the residual decoder ignore the option.
+#[test]
+fn corrections_only_adds_no_correspondence_where_the_input_has_none() {
+    let config = tiny_residual();
+    let ck = Checkpoint::init(&config, common::meta(&config), 3, &cpu()).unwrap();
+    let pts = common::points(120);
+    let f = common::field(&pts, 40, 0.3, 0.002);
+    let all = InferOptions {
+        threshold: 0.3,
+        ..InferOptions::default()
+    };
+    let only = InferOptions {
+        corrections_only: true,
+        ..all
+    };
+    let a = denoise(&ck, &f, &all, &cpu()).unwrap();
+    let b = denoise(&ck, &f, &only, &cpu()).unwrap();
+    let (mut kept, mut refused) = (0, 0);
+    for t in 0..40 {
+        for i in 0..120 {
+            assert_eq!(b.c[t][i], a.c[t][i] && f.c[t][i], "{t} {i}");
+            if b.c[t][i] {
+                kept += 1;
+                assert_eq!((b.y[t][i], b.d[t][i]), (a.y[t][i], a.d[t][i]));
+            }
+            if a.c[t][i] && !f.c[t][i] {
+                refused += 1;
+            }
+        }
+    }
+    assert!(kept > 0 && refused > 0, "{kept} {refused}");
+    // A field with no correspondence at all decodes nothing and keeps nothing.
+    let mut empty = f.clone();
+    empty.c.iter_mut().flatten().for_each(|c| *c = false);
+    let e = denoise(&ck, &empty, &only, &cpu()).unwrap();
+    assert!(e.c.iter().flatten().all(|c| !c));
+    assert_eq!(e.num_frames(), 40);
+    let plain = NetConfig::tiny();
+    let p = Checkpoint::init(&plain, common::meta(&plain), 3, &cpu()).unwrap();
+    assert_eq!(
+        denoise(&p, &f, &only, &cpu()).unwrap(),
+        denoise(&p, &f, &all, &cpu()).unwrap()
+    );
+}
+
 /// A batch for a model with neighbours carries the residual model's query channels
 /// unchanged, then the neighbours' field: a fraction in steps of 1/k, and zeros where no
 /// neighbour has a correspondence.

@@ -712,6 +712,7 @@ fn refined_info(
         "field_source": options.resolved_field_source(ck).name(),
         "checkpoint_prefit_differs": options.prefit_differs_from_training(ck),
         "template_map_through": r.mapped_through,
+        "corrections_only": !transfer && options.network_corrects_only(ck),
         "hold": options.hold.map(|_| &r.hold),
         "correspondences": {
             "input_field": r.input_correspondences.total,
@@ -759,9 +760,11 @@ fn network_inputs(
 /// `--hold`); `penetration_weight` and `contact_weight` set the fit's object terms
 /// (refine's `--penetration-weight`, `--contact-weight`; default 100 and 3, 0 turns
 /// one off); `confidence=True` weights the network's correspondences by their
-/// confidence (refine's `--confidence`). The GIL is released while it runs.
+/// confidence (refine's `--confidence`); `new_contacts=True` lets a residual network add
+/// correspondences where the field it corrects has none (refine's `--new-contacts`;
+/// `corrections_only` in the dict says which ran). The GIL is released while it runs.
 #[pyfunction]
-#[pyo3(signature = (sequence, object, checkpoint = None, hand_model = None, denoiser = "network", points = 2000, corr_weight = None, max_distance_mm = None, hold = true, penetration_weight = None, contact_weight = None, confidence = false))]
+#[pyo3(signature = (sequence, object, checkpoint = None, hand_model = None, denoiser = "network", points = 2000, corr_weight = None, max_distance_mm = None, hold = true, penetration_weight = None, contact_weight = None, confidence = false, new_contacts = false))]
 #[allow(clippy::too_many_arguments)] // the keyword arguments a user names
 fn refine<'py>(
     py: Python<'py>,
@@ -777,6 +780,7 @@ fn refine<'py>(
     penetration_weight: Option<f64>,
     contact_weight: Option<f64>,
     confidence: bool,
+    new_contacts: bool,
 ) -> PyResult<(Sequence, Bound<'py, PyAny>)> {
     let seq = &sequence.inner;
     let device = Device::Cpu;
@@ -812,6 +816,7 @@ fn refine<'py>(
     }
     options.fit.max_distance_m = max_distance_mm.map(|m| m * 1e-3);
     options.infer.confidence = confidence;
+    options.infer.corrections_only = !new_contacts;
     let r = py
         .detach(|| toch::refine(seq, &object.inner, &model, &ck, &options, &device))
         .map_err(pipeline_err)?;

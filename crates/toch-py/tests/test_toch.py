@@ -183,6 +183,8 @@ def test_refine_equals_the_cli_bit_for_bit(data):
     assert info["checkpoint_prefit_differs"] is False
     assert info["correspondences"]["fitted_field"] > 0
     assert info["correspondences"]["fitted_field_mean_confidence"] is None
+    # It corrects the temporal fit's correspondences and adds none, unless new_contacts.
+    assert info["corrections_only"] is True
     mine = refined.to_arrays()
     theirs = toch.Sequence.load(out).to_arrays()
     for k in ["hand_pose", "hand_global_orient", "hand_transl", "hand_betas", "hand_verts",
@@ -213,6 +215,16 @@ def test_refine_equals_the_cli_bit_for_bit(data):
     np.testing.assert_array_equal(objectless.to_arrays()["hand_verts"],
                                   toch.Sequence.load(bare).to_arrays()["hand_verts"])
     assert not np.array_equal(objectless.to_arrays()["hand_verts"], mine["hand_verts"])
+    # new_contacts equals the CLI's --new-contacts, bit for bit.
+    free = data["dir"] / "refined_cli_new_contacts.npz"
+    run("refine", "--object", CAN, "--seq", data["noisy"], "--out", free, "--points", 500,
+        "--new-contacts")
+    added, info = toch.refine(toch.Sequence.load(data["noisy"]), toch.Mesh.load(CAN),
+                              points=500, new_contacts=True)
+    assert info["corrections_only"] is False
+    assert info["correspondences"]["fitted_field"] >= default_info["correspondences"]["fitted_field"]
+    np.testing.assert_array_equal(added.to_arrays()["hand_verts"],
+                                  toch.Sequence.load(free).to_arrays()["hand_verts"])
     with pytest.raises(toch.InvalidInputError, match="contact"):
         toch.refine(toch.Sequence.load(data["noisy"]), toch.Mesh.load(CAN), points=500,
                     contact_weight=float("nan"))

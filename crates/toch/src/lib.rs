@@ -196,6 +196,15 @@ impl RefineOptions {
             (None, _) => FieldSource::Input,
         }
     }
+
+    /// Whether refine's network, with `checkpoint`, only keeps, drops and corrects the
+    /// correspondences of the fields it is given and adds none: a residual checkpoint
+    /// with [`InferOptions::corrections_only`] (refine's default).
+    pub fn network_corrects_only(&self, checkpoint: &Checkpoint) -> bool {
+        self.denoiser == Denoiser::Network
+            && checkpoint.meta.config.query_field
+            && self.infer.corrections_only
+    }
 }
 
 /// Refine's weight of the penetration term ([`toch_fit::FitWeights::penetration`]).
@@ -227,6 +236,7 @@ impl Default for RefineOptions {
             field: FieldConfig::default(),
             infer: InferOptions {
                 threshold: calibrated_threshold(6.0),
+                corrections_only: true,
                 ..InferOptions::default()
             },
             fit: FitConfig {

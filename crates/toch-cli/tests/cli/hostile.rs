@@ -389,6 +389,20 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["--confidence", "`consensus` denoiser gives none"],
         ),
         (
+            // Only the network can add correspondences; refused before any file is read.
+            args(&[
+                "refine",
+                "--object",
+                &cube,
+                "--seq",
+                &p("no_such_sequence.npz"),
+                "--denoiser",
+                "none",
+                "--new-contacts",
+            ]),
+            vec!["--new-contacts", "`none` denoiser is not the network"],
+        ),
+        (
             // A threshold of 1 keeps no point, and NaN none either: refused, not run,
             // and before any file is read (the sequences named here do not exist).
             args(&[

@@ -199,6 +199,16 @@ fn synth_perturb_build_refine_eval_export() {
     let produced = report["correspondences"]["fitted_field"].as_u64().unwrap();
     assert!(produced > 0, "{report}");
     assert!(!stderr.contains("produced no correspondences"), "{stderr}");
+    // By default the network only keeps, drops and corrects the correspondences of the
+    // field it is given; `--new-contacts` lets it add some, so the same network then has
+    // at least as many (the default's are a subset of them).
+    assert_eq!(report["corrections_only"], true, "{report}");
+    let (free, _) = refine_json(&["--new-contacts"], "refined_new_contacts.npz");
+    assert_eq!(free["corrections_only"], false, "{free}");
+    assert!(
+        free["correspondences"]["fitted_field"].as_u64().unwrap() >= produced,
+        "{free}"
+    );
     // The output records how it was made: the same report, fitting weights included
     // (refine's default leaves the observability weighting off).
     let z = toch_formats::Npz::read(d("refined_net.npz")).unwrap();

@@ -102,6 +102,8 @@ def refine(
     hold: bool = True,
     penetration_weight: Optional[float] = None,
     contact_weight: Optional[float] = None,
+    confidence: bool = False,
+    new_contacts: bool = False,
 ) -> Tuple[Sequence, dict[str, Any]]: ...
 def transfer(
     sequence: Sequence,
