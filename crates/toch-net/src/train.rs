@@ -827,23 +827,29 @@ mod tests {
     use super::*;
     use candle_core::Var;
 
+    /// Two query points, both true contacts at y = 0, d = 0; the input has a
+    /// correspondence at the first only (query channels: x (3), n (3), c_in, y_in (3),
+    /// d_in).
+    fn two_contacts_one_in_the_input(dev: &Device) -> BatchTensors {
+        let mut query = vec![0.0f32; 22];
+        query[6] = 1.0;
+        BatchTensors {
+            input: Tensor::zeros((1, 1, 1, 11), candle_core::DType::F32, dev).unwrap(),
+            query: Tensor::from_slice(&query, (1, 1, 2, 11), dev).unwrap(),
+            c: Tensor::new(&[[[1.0f32, 1.0]]], dev).unwrap(),
+            y: Tensor::zeros((1, 1, 2, 3), candle_core::DType::F32, dev).unwrap(),
+            d: Tensor::zeros((1, 1, 2), candle_core::DType::F32, dev).unwrap(),
+            w: Tensor::ones((1, 1, 2), candle_core::DType::F32, dev).unwrap(),
+        }
+    }
+
     /// Two query points, both true contacts; the input has a correspondence at the
     /// first only. The loss with `change_weight` is the per-point weighted mean computed
     /// by hand, and `change_weight = 1` is the official loss.
     #[test]
     fn change_weight_weights_the_points_whose_contact_changes() {
         let dev = Device::Cpu;
-        // Query channels: x (3), n (3), c_in, y_in (3), d_in.
-        let mut query = vec![0.0f32; 22];
-        query[6] = 1.0;
-        let t = BatchTensors {
-            input: Tensor::zeros((1, 1, 1, 11), candle_core::DType::F32, &dev).unwrap(),
-            query: Tensor::from_slice(&query, (1, 1, 2, 11), &dev).unwrap(),
-            c: Tensor::new(&[[[1.0f32, 1.0]]], &dev).unwrap(),
-            y: Tensor::zeros((1, 1, 2, 3), candle_core::DType::F32, &dev).unwrap(),
-            d: Tensor::zeros((1, 1, 2), candle_core::DType::F32, &dev).unwrap(),
-            w: Tensor::ones((1, 1, 2), candle_core::DType::F32, &dev).unwrap(),
-        };
+        let t = two_contacts_one_in_the_input(&dev);
         // Logit 0 everywhere; y errors 0.3 and 0.6 (one coordinate); d errors 1, 2 dm.
         let pred = Prediction {
             c_logit: Tensor::zeros((1, 1, 2), candle_core::DType::F32, &dev).unwrap(),
@@ -892,16 +898,7 @@ mod tests {
     #[test]
     fn a_corrector_is_scored_only_where_the_input_has_a_correspondence() {
         let dev = Device::Cpu;
-        let mut query = vec![0.0f32; 22];
-        query[6] = 1.0;
-        let t = BatchTensors {
-            input: Tensor::zeros((1, 1, 1, 11), candle_core::DType::F32, &dev).unwrap(),
-            query: Tensor::from_slice(&query, (1, 1, 2, 11), &dev).unwrap(),
-            c: Tensor::new(&[[[1.0f32, 1.0]]], &dev).unwrap(),
-            y: Tensor::zeros((1, 1, 2, 3), candle_core::DType::F32, &dev).unwrap(),
-            d: Tensor::zeros((1, 1, 2), candle_core::DType::F32, &dev).unwrap(),
-            w: Tensor::ones((1, 1, 2), candle_core::DType::F32, &dev).unwrap(),
-        };
+        let t = two_contacts_one_in_the_input(&dev);
         let predict = |second: f32| Prediction {
             c_logit: Tensor::new(&[[[0.5f32, -second]]], &dev).unwrap(),
             y: Tensor::new(&[[[[0.3f32, 0.0, 0.0], [second, 0.0, 0.0]]]], &dev).unwrap(),
