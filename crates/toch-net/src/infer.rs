@@ -46,7 +46,7 @@ pub struct InferOptions {
     /// batch are decoded (the decoder sees one point at a time, so their outputs are
     /// those of decoding every point). Refine's default: the contacts the shipped
     /// checkpoint adds were measured to change nothing (docs/TRAINING.md), and skipping
-    /// them saves a quarter of the network's time.
+    /// them took a quarter off the network's time on the demo (docs/BENCHMARKS.md).
     pub corrections_only: bool,
 }
 
