@@ -122,8 +122,8 @@ pub struct Args {
     /// residual checkpoint's own y and d there). Off by default: it keeps, drops and
     /// corrects the field's correspondences only, because the ones the shipped
     /// checkpoint adds changed nothing on the validation object, and not decoding them
-    /// took a quarter off the network's time on the demo (docs/TRAINING.md). A checkpoint without a
-    /// residual decoder always decodes every point.
+    /// took a quarter off the network's time on the demo (docs/TRAINING.md). A
+    /// checkpoint without a residual decoder always decodes every point.
     #[arg(long)]
     pub new_contacts: bool,
     /// How overlapping windows are combined: `blend` (triangular weights) or `owner`

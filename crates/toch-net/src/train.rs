@@ -891,10 +891,10 @@ mod tests {
         );
     }
 
-    /// With `input_correspondences_only` the loss is the official one over the query points where
-    /// the input has a correspondence: here the first of two, so the second point's
-    /// prediction, however wrong, costs nothing. A model without the query field is
-    /// refused.
+    /// With `input_correspondences_only` the loss is the official one over the query
+    /// points where the input has a correspondence: here the first of two, so the second
+    /// point's prediction, however wrong, costs nothing. A model without the query field
+    /// is refused.
     #[test]
     fn a_corrector_is_scored_only_where_the_input_has_a_correspondence() {
         let dev = Device::Cpu;
