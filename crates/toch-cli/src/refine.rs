@@ -232,7 +232,7 @@ fn report_json(
     let toch_field::CorrespondenceCounts {
         total: target_c,
         frames: target_frames,
-    } = r.target_field.correspondence_counts();
+    } = r.target_correspondences;
     let field_source = options.resolved_field_source(ck);
     let command = if transfer { "transfer" } else { "refine" };
     crate::common::json_document(
@@ -253,7 +253,7 @@ fn report_json(
                 "input_field": input_c,
                 "fitted_field": target_c,
                 "fitted_field_frames": target_frames,
-                "fitted_field_mean_confidence": r.target_field.mean_confidence(),
+                "fitted_field_mean_confidence": r.target_mean_confidence,
             },
             "fit": {
                 "weights": crate::common::weights_json(&options.fit.weights),
@@ -281,7 +281,7 @@ struct Inputs<'a> {
 
 /// Writes the result with its provenance, then says what happened.
 fn finish(
-    mut r: Refined,
+    r: Refined,
     options: &RefineOptions,
     ck: &Checkpoint,
     transfer: bool,
@@ -293,11 +293,7 @@ fn finish(
     rep["input_pose"] = inputs.pose;
     let checkpoint = toch::checkpoint_name(inputs.checkpoint, options, transfer);
     rep["checkpoint"] = serde_json::json!(checkpoint);
-    let outcome = Outcome::of(&r.target_field);
-    // The field is counted; its memory (~34 kB per frame) is not held while the output is
-    // written.
-    let f = &mut r.target_field;
-    (f.c, f.d, f.y, f.confidence) = (Vec::new(), Vec::new(), Vec::new(), None);
+    let outcome = Outcome::of(&r);
     // The file records how it was made, not how long that took: the same input gives
     // the same bytes.
     crate::common::write_sequence(&r.sequence, out, &crate::common::provenance_of(&rep))?;
@@ -441,7 +437,7 @@ pub(crate) fn print_outcome(
         checkpoint,
         corrections_only(options, ck, false),
     );
-    let outcome = Outcome::of(&r.target_field);
+    let outcome = Outcome::of(r);
     let frames = r.sequence.len();
     warn_if_empty(&source, outcome.counts, frames, options);
     for line in outcome_lines(r, options, &source, outcome) {
@@ -457,10 +453,10 @@ struct Outcome {
 }
 
 impl Outcome {
-    fn of(field: &toch_field::TochField) -> Outcome {
+    fn of(r: &Refined) -> Outcome {
         Outcome {
-            counts: field.correspondence_counts(),
-            mean_confidence: field.mean_confidence(),
+            counts: r.target_correspondences,
+            mean_confidence: r.target_mean_confidence,
         }
     }
 }
@@ -558,6 +554,9 @@ pub fn run(args: &Args) -> Result<()> {
         field_source: args.field_source.as_deref().and_then(FieldSource::parse),
         snap_m: args.snap_mm.map(|m| m * 1e-3),
         hold: (args.hold == "average").then(toch_fit::HoldConfig::default),
+        // Only the fields' counts are reported: their ~34 kB a frame is freed before the
+        // fit.
+        keep_target_field: false,
         ..RefineOptions::default()
     };
     options.fit.weights = weights;
@@ -604,7 +603,10 @@ pub fn transfer(args: &TransferArgs) -> Result<()> {
     let (_, target) = load_object(&args.target_object, ObjectUse::Compute, None)?;
     let device = Device::Cpu;
     let ck = toch::load_transfer_checkpoint(args.checkpoint.as_deref(), &device)?;
-    let mut options = RefineOptions::default();
+    let mut options = RefineOptions {
+        keep_target_field: false,
+        ..RefineOptions::default()
+    };
     set_contact_flags(&mut options, threshold, args.confidence);
     let r =
         toch::transfer(&seq, &source, &target, &model, &ck, &options, &device).map_err(|e| {

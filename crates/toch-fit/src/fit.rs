@@ -4,6 +4,7 @@ use glam::{DMat3, DVec3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
+use std::borrow::Cow;
 use toch_field::{CanonicalTemplate, Sequence, TochField};
 use toch_geom::SdfGrid;
 use toch_mano::mirror::mirror_params;
@@ -400,6 +401,19 @@ pub fn fit_sequence_with_object(
     fit_sequence_from(model, field, init, None, config, object)
 }
 
+/// [`fit_sequence_with_object`] of a field it owns: the field is freed as soon as its
+/// correspondences are built, before the solver runs (at 2,000 points a field takes
+/// ~34 kB a frame; the correspondences a tenth of that). The same fit, to the bit.
+pub fn fit_sequence_with_object_owned(
+    model: &HandModel,
+    field: TochField,
+    init: &Sequence,
+    config: &FitConfig,
+    object: Option<&SdfGrid>,
+) -> Result<(Sequence, FitReport)> {
+    fit_sequence_impl(model, Cow::Owned(field), init, None, config, object)
+}
+
 /// [`fit_sequence_with_object`] started from `start` instead of `init` (with
 /// [`Init::Input`]): `init` stays what the data terms pull toward, what the gate measures
 /// against and where the object is. A start from a temporal fit of `init` (the optimum
@@ -412,6 +426,19 @@ pub fn fit_sequence_with_object(
 pub fn fit_sequence_from(
     model: &HandModel,
     field: &TochField,
+    init: &Sequence,
+    start: Option<&Sequence>,
+    config: &FitConfig,
+    object: Option<&SdfGrid>,
+) -> Result<(Sequence, FitReport)> {
+    fit_sequence_impl(model, Cow::Borrowed(field), init, start, config, object)
+}
+
+/// [`fit_sequence_from`]; an owned `field` is dropped once its correspondences are
+/// built.
+fn fit_sequence_impl(
+    model: &HandModel,
+    field: Cow<'_, TochField>,
     init: &Sequence,
     start: Option<&Sequence>,
     config: &FitConfig,
@@ -466,7 +493,8 @@ pub fn fit_sequence_from(
         }
         None => f32::INFINITY,
     };
-    let corrs = correspondences_within(field, &template, cap);
+    let corrs = correspondences_within(&field, &template, cap);
+    drop(field);
     let m = DMat3::from_diagonal(DVec3::new(-1.0, 1.0, 1.0));
     let frame_pose = |f: usize| {
         let (r, t) = (init.object_rotation(f), init.obj_transl[f]);

@@ -26,7 +26,8 @@ mod solve;
 pub use error::{FitError, Result};
 pub use fit::{
     FitConfig, FitReport, Init, OBJECT_GRID_MARGIN_M, correspondences, correspondences_within,
-    fit_sequence, fit_sequence_from, fit_sequence_with_object, fit_window, penetration_grid,
+    fit_sequence, fit_sequence_from, fit_sequence_with_object, fit_sequence_with_object_owned,
+    fit_window, penetration_grid,
 };
 pub use hold::{HoldConfig, HoldReport, average_holds, hold_segments};
 pub use objective::{Correspondence, Evaluation, FitWeights, Objective, PoseParam};

@@ -88,13 +88,14 @@ impl Preconditioner {
     fn gauss_newton(objective: &Objective, x: &[f64], free: &[usize]) -> Preconditioner {
         let hb = objective.hessian_blocks(x);
         let (s, fl) = (objective.model.num_betas(), objective.frame_len());
-        // (indices into x, offset of the block in x, the block, its width)
-        let mut groups: Vec<(Vec<usize>, usize, &[f64], usize)> = Vec::new();
+        let mut blocks = Vec::with_capacity(hb.frames.len() + 1);
         let shape: Vec<usize> = free.iter().copied().filter(|&i| i < s).collect();
         if !shape.is_empty() {
-            groups.push((shape, 0, &hb.shape, s));
+            blocks.push(Self::factor(shape, 0, &hb.shape, s));
         }
-        for (t, block) in hb.frames.iter().enumerate() {
+        // Each frame's block is freed once it is factored: at 4,000 frames the blocks
+        // alone are ~80 MB, which would otherwise sit beside their factors.
+        for (t, block) in hb.frames.into_iter().enumerate() {
             let o = s + t * fl;
             let idx: Vec<usize> = free
                 .iter()
@@ -102,39 +103,43 @@ impl Preconditioner {
                 .filter(|&i| (o..o + fl).contains(&i))
                 .collect();
             if !idx.is_empty() {
-                groups.push((idx, o, block, fl));
+                blocks.push(Self::factor(idx, o, &block, fl));
             }
         }
-        let blocks = groups
-            .into_iter()
-            .map(|(idx, o, h, n)| {
-                let m = idx.len();
-                let at = |p: usize, q: usize| h[(idx[p] - o) * n + (idx[q] - o)];
-                // Damping caps each block's condition number near 1e5: directions whose
-                // only curvature is a weak prior, or none (fingers nothing observes),
-                // would otherwise take Newton steps that fling them about — steps the
-                // cost does not see and the hand does.
-                let top = (0..m).map(|p| at(p, p)).fold(0.0, f64::max);
-                let damp = top * 1e-5 + f64::MIN_POSITIVE.sqrt();
-                let a = faer::Mat::<f64>::from_fn(m, m, |p, q| {
-                    at(p, q) + if p == q { damp } else { 0.0 }
-                });
-                let l = match a.llt(faer::Side::Lower) {
-                    Ok(llt) => llt.L().to_owned(),
-                    // Not positive definite (only with non-finite input): the diagonal.
-                    Err(_) => faer::Mat::<f64>::from_fn(m, m, |p, q| {
-                        if p == q {
-                            at(p, p).max(damp).sqrt()
-                        } else {
-                            0.0
-                        }
-                    }),
-                };
-                let finite = (0..m).all(|q| (0..m).all(|p| l[(p, q)].is_finite()));
-                (idx, finite.then_some(l))
-            })
-            .collect();
         Preconditioner { blocks }
+    }
+
+    /// The block of the parameters `idx` (into `x`) of the row-major `n × n` Hessian
+    /// block `h` that starts at `o` in `x`: the indices and the damped block's lower
+    /// Cholesky factor (`None` when it is not finite).
+    fn factor(
+        idx: Vec<usize>,
+        o: usize,
+        h: &[f64],
+        n: usize,
+    ) -> (Vec<usize>, Option<faer::Mat<f64>>) {
+        let m = idx.len();
+        let at = |p: usize, q: usize| h[(idx[p] - o) * n + (idx[q] - o)];
+        // Damping caps each block's condition number near 1e5: directions whose only
+        // curvature is a weak prior, or none (fingers nothing observes), would otherwise
+        // take Newton steps that fling them about — steps the cost does not see and the
+        // hand does.
+        let top = (0..m).map(|p| at(p, p)).fold(0.0, f64::max);
+        let damp = top * 1e-5 + f64::MIN_POSITIVE.sqrt();
+        let a = faer::Mat::<f64>::from_fn(m, m, |p, q| at(p, q) + if p == q { damp } else { 0.0 });
+        let l = match a.llt(faer::Side::Lower) {
+            Ok(llt) => llt.L().to_owned(),
+            // Not positive definite (only with non-finite input): the diagonal.
+            Err(_) => faer::Mat::<f64>::from_fn(m, m, |p, q| {
+                if p == q {
+                    at(p, p).max(damp).sqrt()
+                } else {
+                    0.0
+                }
+            }),
+        };
+        let finite = (0..m).all(|q| (0..m).all(|p| l[(p, q)].is_finite()));
+        (idx, finite.then_some(l))
     }
 
     /// Number of free parameters.

@@ -703,7 +703,7 @@ fn refined_info(
     checkpoint: Option<&std::path::Path>,
     transfer: bool,
 ) -> serde_json::Value {
-    let counts = r.target_field.correspondence_counts();
+    let counts = r.target_correspondences;
     // Named only where the network ran, as in `refine --json`.
     let checkpoint = toch::checkpoint_name(checkpoint, options, transfer);
     serde_json::json!({
@@ -718,7 +718,7 @@ fn refined_info(
             "input_field": r.input_correspondences.total,
             "fitted_field": counts.total,
             "fitted_field_frames": counts.frames,
-            "fitted_field_mean_confidence": r.target_field.mean_confidence(),
+            "fitted_field_mean_confidence": r.target_mean_confidence,
         },
         "fit": {
             "correspondences": r.fit.correspondences,
@@ -794,6 +794,7 @@ fn refine<'py>(
                 ))
             })?,
         hold: hold.then(toch_fit::HoldConfig::default),
+        keep_target_field: false,
         ..toch::RefineOptions::default()
     };
     if let Some(w) = corr_weight {
@@ -845,6 +846,7 @@ fn transfer<'py>(
     let (model, ck) = network_inputs(seq, hand_model, checkpoint.as_deref(), true, &device)?;
     let options = toch::RefineOptions {
         num_points: points,
+        keep_target_field: false,
         ..toch::RefineOptions::default()
     };
     let r = py

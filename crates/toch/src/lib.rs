@@ -101,6 +101,11 @@ pub struct RefineOptions {
     /// terms keep. Everything downstream (fields, the temporal fit, the final fit's data
     /// terms) sees the averaged input.
     pub hold: Option<toch_fit::HoldConfig>,
+    /// Return the fields the hand was fitted to ([`Refined::target_field`]). With
+    /// `false` they are freed before the final fit, and only their counts are returned
+    /// ([`Refined::target_correspondences`]): at 2,000 points a field takes ~34 kB a
+    /// frame, 136 MB of a 4,000-frame refine's peak.
+    pub keep_target_field: bool,
 }
 
 /// What turns the fields of the input into the fields the hand is fitted to.
@@ -253,6 +258,7 @@ impl Default for RefineOptions {
             field_source: None,
             snap_m: None,
             hold: Some(toch_fit::HoldConfig::default()),
+            keep_target_field: true,
         }
     }
 }
@@ -278,8 +284,14 @@ pub struct Refined {
     /// Correspondences in the fields of the input (the fields themselves are freed before
     /// the fit: at 2,000 points they take ~34 kB a frame).
     pub input_correspondences: CorrespondenceCounts,
-    /// Fields the hand was fitted to (denoised, or the input's when not denoising).
-    pub target_field: TochField,
+    /// Fields the hand was fitted to (denoised, or the input's when not denoising);
+    /// `None` when [`RefineOptions::keep_target_field`] is off.
+    pub target_field: Option<TochField>,
+    /// Correspondences in [`Refined::target_field`] (counted before it is freed).
+    pub target_correspondences: CorrespondenceCounts,
+    /// Their mean confidence ([`TochField::mean_confidence`]; `None` when the fields
+    /// carry none).
+    pub target_mean_confidence: Option<f32>,
     /// The checkpoint's hand model, when the fields were mapped into its canonical space
     /// for the network and back ([`SpaceBridge`]); `None` when no map was needed.
     pub mapped_through: Option<String>,
@@ -686,12 +698,28 @@ fn pipeline(
         Some(t) => grid_of(t)?,
         None => source_grid,
     };
-    let (sequence, fit) =
-        fit_sequence_with_object(model, &target_field, seq, &options.fit, grid.as_ref())?;
+    let target_correspondences = target_field.correspondence_counts();
+    let target_mean_confidence = target_field.mean_confidence();
+    let (sequence, fit, target_field) = if options.keep_target_field {
+        let (s, f) =
+            fit_sequence_with_object(model, &target_field, seq, &options.fit, grid.as_ref())?;
+        (s, f, Some(target_field))
+    } else {
+        let (s, f) = toch_fit::fit_sequence_with_object_owned(
+            model,
+            target_field,
+            seq,
+            &options.fit,
+            grid.as_ref(),
+        )?;
+        (s, f, None)
+    };
     Ok(Refined {
         sequence,
         input_correspondences,
         target_field,
+        target_correspondences,
+        target_mean_confidence,
         mapped_through: bridge.map(|b| b.checkpoint_model().to_string()),
         hold,
         fit,

@@ -74,9 +74,11 @@ fn a_remeshed_model_refines_within_ten_percent_of_the_native_run() {
     let b = refine(&noisy, &can, &other, &ck, &options, &device).unwrap();
     assert_eq!(a.mapped_through, None);
     assert_eq!(b.mapped_through.as_deref(), Some(native.name()));
-    assert!(b.target_field.correspondence_counts().total > 0);
+    assert!(b.target_correspondences.total > 0);
     assert!(
         b.target_field
+            .as_ref()
+            .unwrap()
             .space
             .same_as(&toch_field::CanonicalTemplate::new(&other).unwrap().space)
     );

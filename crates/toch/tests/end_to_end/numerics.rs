@@ -123,7 +123,13 @@ fn awkward_rotations_and_far_hands_give_finite_output() {
                 .unwrap();
             assert!(
                 input.d.iter().flatten().all(|d| d.is_finite())
-                    && r.target_field.d.iter().flatten().all(|d| d.is_finite()),
+                    && r.target_field
+                        .as_ref()
+                        .unwrap()
+                        .d
+                        .iter()
+                        .flatten()
+                        .all(|d| d.is_finite()),
                 "{what}"
             );
             let report = evaluate(&eval_object, &r.sequence, &seq, &model, &config).unwrap();

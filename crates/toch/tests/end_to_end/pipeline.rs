@@ -54,15 +54,44 @@ fn refine_runs_on_both_sides_and_keeps_the_sequence_shape() {
         let r = refine(&noisy, &can, &model, &ck, &options(), &device).unwrap();
         assert_eq!(r.sequence.len(), noisy.len());
         assert_eq!(r.sequence.side, side);
-        assert_eq!(r.target_field.mirrored, side == Side::Left);
+        assert_eq!(
+            r.target_field.as_ref().unwrap().mirrored,
+            side == Side::Left
+        );
         assert!(r.input_correspondences.total > 0 && r.input_correspondences.frames > 0);
-        assert_eq!(r.target_field.num_points(), 400);
+        assert_eq!(r.target_field.as_ref().unwrap().num_points(), 400);
         let verts = r.sequence.hand_verts.as_ref().unwrap();
         assert!(verts.iter().flatten().all(|v| v.is_finite()));
         // The object poses are the input's.
         assert_eq!(r.sequence.obj_transl, noisy.obj_transl);
         assert!(r.times.total_s >= r.times.fit_s);
     }
+}
+
+/// Freeing the fitted field before the fit (`keep_target_field: false`, as the CLI
+/// does) changes nothing but what is returned: the same sequence to the bit, the same
+/// report, and the field's counts.
+#[test]
+fn a_refine_that_frees_its_field_fits_the_same_hand() {
+    let can = mesh("005_tomato_soup_can");
+    let device = Device::Cpu;
+    let ck = toch::default_checkpoint(&device).unwrap();
+    let model = HandModel::builtin(Side::Right).unwrap();
+    let (_, noisy) = noisy_sequence(&can, Side::Right);
+    let kept = refine(&noisy, &can, &model, &ck, &options(), &device).unwrap();
+    let freeing = RefineOptions {
+        keep_target_field: false,
+        ..options()
+    };
+    let freed = refine(&noisy, &can, &model, &ck, &freeing, &device).unwrap();
+    let field = kept.target_field.as_ref().unwrap();
+    assert!(freed.target_field.is_none());
+    assert_eq!(kept.target_correspondences, field.correspondence_counts());
+    assert!(kept.target_correspondences.total > 0);
+    assert_eq!(freed.target_correspondences, kept.target_correspondences);
+    assert_eq!(freed.target_mean_confidence, field.mean_confidence());
+    assert_eq!(freed.sequence, kept.sequence);
+    assert_eq!(freed.fit, kept.fit);
 }
 
 #[test]
@@ -78,6 +107,8 @@ fn transfer_decodes_on_the_target_object() {
     let bb = brick.aabb();
     assert!(
         r.target_field
+            .as_ref()
+            .unwrap()
             .points
             .iter()
             .all(|p| p.cmpge(bb.min - 1e-4).all() && p.cmple(bb.max + 1e-4).all())
@@ -149,9 +180,9 @@ fn the_dataset_prefit_is_the_hand_refine_computes_its_fields_from() {
         .compute(&hand.hand_vertices_object_frame(&model).unwrap())
         .unwrap();
     assert!(field.correspondence_counts().total > 0);
-    assert_eq!(field.c, r.target_field.c);
-    assert_eq!(field.d, r.target_field.d);
-    assert_eq!(field.y, r.target_field.y);
+    assert_eq!(field.c, r.target_field.as_ref().unwrap().c);
+    assert_eq!(field.d, r.target_field.as_ref().unwrap().d);
+    assert_eq!(field.y, r.target_field.as_ref().unwrap().y);
     // Without the hold averaging the prefit is another hand.
     let plain =
         toch::temporal_fit_with_object(&model, &noisy, &options.fit, grid.as_ref()).unwrap();
