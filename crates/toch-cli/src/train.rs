@@ -57,6 +57,10 @@ pub struct Args {
     /// residual checkpoint (without `--new-contacts`). Residual configurations only.
     #[arg(long)]
     pub input_correspondences_only: bool,
+    /// With --input-correspondences-only: the contact flag's loss still covers every
+    /// query point, and only the y and d terms are restricted.
+    #[arg(long, requires = "input_correspondences_only")]
+    pub contact_loss_everywhere: bool,
     /// Weight of the confidence head's loss (residual-confidence: the probability that a
     /// correspondence's y and d are right, which `refine --confidence` weights it by).
     #[arg(long, default_value_t = TrainConfig::default().confidence_weight)]
@@ -177,6 +181,7 @@ pub fn run(args: &Args) -> Result<()> {
         d_weight: args.d_weight,
         change_weight: args.change_weight,
         input_correspondences_only: args.input_correspondences_only,
+        contact_loss_everywhere: args.contact_loss_everywhere,
         confidence_weight: args.confidence_weight,
         train_only_confidence: args.train_only_confidence,
         anchor_weight: args.anchor_weight,

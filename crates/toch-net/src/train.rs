@@ -73,6 +73,13 @@ pub struct TrainConfig {
     /// [`crate::InferOptions::corrections_only`]. Older runs: false.
     #[serde(default)]
     pub input_correspondences_only: bool,
+    /// With [`TrainConfig::input_correspondences_only`], the contact flag's BCE still
+    /// covers every query point; only the y and d terms are restricted to the input's
+    /// correspondences. The encoder then still learns where the truth's contacts are,
+    /// without the regeneration of y and d that a random start does not learn. Older
+    /// runs: false.
+    #[serde(default)]
+    pub contact_loss_everywhere: bool,
     /// Seed of sampling and augmentation.
     pub seed: u64,
     /// Cap on training windows per epoch (0: all).
@@ -100,6 +107,7 @@ impl Default for TrainConfig {
             train_only_confidence: false,
             anchor_weight: 1.0,
             input_correspondences_only: false,
+            contact_loss_everywhere: false,
             seed: 0,
             max_windows_per_epoch: 0,
             augment: true,
@@ -241,22 +249,32 @@ pub fn loss(
         }
         _ => None,
     };
-    let weight = match (changed, c_in.filter(|_| corrects_only)) {
+    let restrict = c_in.filter(|_| corrects_only);
+    let weight = match (changed.clone(), restrict) {
         (Some(w), Some(s)) => Some((w * s)?),
         (w, s) => w.or(s),
+    };
+    // The contact flag's own weight: the same, or unrestricted when asked.
+    let c_weight = if config.contact_loss_everywhere {
+        changed
+    } else {
+        weight.clone()
     };
     // −[pw·c·log σ(x) + (1 − c)·log(1 − σ(x))] = pw·c·softplus(−x) + (1 − c)·softplus(x)
     let bce_points = ((c * config.pos_weight)? * softplus(&pred.c_logit.neg()?)?)?
         .add(&(c.affine(-1.0, 1.0)? * softplus(&pred.c_logit)?)?)?;
-    let (bce, contacts) = match &weight {
+    let bce = match &c_weight {
         Some(w) => {
             let total_w = w.sum_all()?.to_scalar::<f32>()? as f64;
-            let bce = (bce_points * w)?
+            (bce_points * w)?
                 .sum_all()?
-                .affine(1.0 / total_w.max(1e-12), 0.0)?;
-            (bce, (c * w)?)
+                .affine(1.0 / total_w.max(1e-12), 0.0)?
         }
-        None => (bce_points.mean_all()?, c.clone()),
+        None => bce_points.mean_all()?,
+    };
+    let contacts = match &weight {
+        Some(w) => (c * w)?,
+        None => c.clone(),
     };
     let m = (contacts.sum_all()?.to_scalar::<f32>()? as f64).max(1.0);
     let ly = (pred.y.broadcast_sub(&t.y)?.sqr()?.sum(D::Minus1)? * &contacts)?
@@ -930,6 +948,39 @@ mod tests {
             ..t
         };
         assert!(loss(&predict(0.0), &plain, &config).is_err());
+    }
+
+    /// With `contact_loss_everywhere` as well, the contact flag's BCE is the mean over
+    /// both points while y and d still cost nothing at the second: the second point's
+    /// y and d are free, its logit is not.
+    #[test]
+    fn a_corrector_can_keep_the_contact_loss_over_every_point() {
+        let dev = Device::Cpu;
+        let t = two_contacts_one_in_the_input(&dev);
+        let predict = |logit: f32, second: f32| Prediction {
+            c_logit: Tensor::new(&[[[0.5f32, logit]]], &dev).unwrap(),
+            y: Tensor::new(&[[[[0.3f32, 0.0, 0.0], [second, 0.0, 0.0]]]], &dev).unwrap(),
+            d_dm: Tensor::new(&[[[1.0f32, second]]], &dev).unwrap(),
+            conf_logit: None,
+            y_anchor_logit: None,
+        };
+        let config = TrainConfig {
+            y_weight: 1.0,
+            d_weight: 1.0,
+            input_correspondences_only: true,
+            contact_loss_everywhere: true,
+            ..TrainConfig::default()
+        };
+        let (_, a) = loss(&predict(-1.0, 0.0), &t, &config).unwrap();
+        let (_, b) = loss(&predict(-1.0, 7.0), &t, &config).unwrap();
+        assert_eq!(a, b);
+        let sp = |x: f64| (1.0 + (-x).exp()).ln();
+        let bce = 6.0 * (sp(0.5) + sp(-1.0)) / 2.0;
+        assert!((a.c - bce).abs() < 1e-6, "{a:?}");
+        assert!((a.y - 0.09 / 3.0).abs() < 1e-6, "{a:?}");
+        assert!((a.d - 1.0).abs() < 1e-6, "{a:?}");
+        let (_, c) = loss(&predict(3.0, 0.0), &t, &config).unwrap();
+        assert!(c.c < a.c - 1.0, "{c:?} {a:?}");
     }
 
     /// The confidence loss by hand. Points: A a true contact predicted exactly (target
