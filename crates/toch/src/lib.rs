@@ -630,27 +630,24 @@ fn pipeline(
     // the source for the temporal fit, the target (when there is one) for the final fit.
     let grid_of = |mesh: &Mesh| object_grid(mesh, options);
     let source_grid = grid_of(source)?;
-    // With the temporal fit as the source, this is [`field_source_hand`] (the hold
-    // averaging is done above, as the final fit needs it too).
-    let prefit = match options.resolved_field_source(checkpoint) {
-        FieldSource::Input => None,
-        FieldSource::TemporalFit => Some(temporal_fit_with_object(
-            model,
-            seq,
-            &options.fit,
-            source_grid.as_ref(),
-        )?),
-    };
-    // Only one sequence-long field lives before the network (a field is ~34 kB per frame
-    // at 2,000 points): of the input's, a prefit needs only its counts.
+    // Only one sequence-long field lives at a time before the network (a field is ~34 kB
+    // a frame at 2,000 points, a frame's posed vertices 18 kB): of the input's, a prefit
+    // needs only its counts, so it is computed and freed before the prefit runs.
     let input_field = fc.compute(&hands(seq, model)?)?;
     let input_correspondences = input_field.correspondence_counts();
-    let source_field = match prefit {
-        Some(p) => {
+    let source_field = match options.resolved_field_source(checkpoint) {
+        FieldSource::Input => input_field,
+        FieldSource::TemporalFit => {
             drop(input_field);
-            fc.compute(&hands(&p, model)?)?
+            // With the temporal fit as the source, this is [`field_source_hand`] (the
+            // hold averaging is done above, as the final fit needs it too).
+            let prefit = temporal_fit_with_object(model, seq, &options.fit, source_grid.as_ref())?;
+            // The prefit's posed vertices (world frame) are not needed beside the
+            // object-frame ones the field is computed from.
+            let hand = hands(&prefit, model)?;
+            drop(prefit);
+            fc.compute(&hand)?
         }
-        None => input_field,
     };
     let field_s = start.elapsed().as_secs_f64();
     progress(Stage::Denoising);
