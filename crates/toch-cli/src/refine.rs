@@ -293,7 +293,6 @@ fn finish(
     rep["input_pose"] = inputs.pose;
     let checkpoint = toch::checkpoint_name(inputs.checkpoint, options, transfer);
     rep["checkpoint"] = serde_json::json!(checkpoint);
-    let outcome = Outcome::of(&r);
     // The file records how it was made, not how long that took: the same input gives
     // the same bytes.
     crate::common::write_sequence(&r.sequence, out, &crate::common::provenance_of(&rep))?;
@@ -308,7 +307,7 @@ fn finish(
         checkpoint.as_deref(),
         corrections_only(options, ck, transfer),
     );
-    warn_if_empty(&source, outcome.counts, frames, options);
+    warn_if_empty(&source, r.target_correspondences, frames, options);
     if options.prefit_differs_from_training(ck) {
         eprintln!(
             "warning: the checkpoint was trained on fields of a temporal fit made with \
@@ -331,7 +330,7 @@ fn finish(
                 "the checkpoint was trained on another hand model: fields were mapped to `{m}`'s canonical space for the network and back (template map)"
             );
         }
-        for line in outcome_lines(&r, options, &source, outcome) {
+        for line in outcome_lines(&r, options, &source) {
             println!("{line}");
         }
         println!(
@@ -374,20 +373,15 @@ fn warn_if_empty(
 
 /// What hold averaging and the denoiser did, one line each (the hold line only when
 /// hold averaging was on).
-fn outcome_lines(
-    r: &Refined,
-    options: &RefineOptions,
-    source: &str,
-    outcome: Outcome,
-) -> Vec<String> {
-    let counts = outcome.counts;
+fn outcome_lines(r: &Refined, options: &RefineOptions, source: &str) -> Vec<String> {
+    let counts = r.target_correspondences;
     let frames = r.sequence.len();
     let input_c = r.input_correspondences.total;
     let mut lines = Vec::new();
     if options.hold.is_some() {
         lines.push(hold_words(&r.hold, frames));
     }
-    let confidence = match outcome.mean_confidence {
+    let confidence = match r.target_mean_confidence {
         Some(w) => format!("mean confidence {w:.2}; "),
         None => String::new(),
     };
@@ -437,27 +431,10 @@ pub(crate) fn print_outcome(
         checkpoint,
         corrections_only(options, ck, false),
     );
-    let outcome = Outcome::of(r);
     let frames = r.sequence.len();
-    warn_if_empty(&source, outcome.counts, frames, options);
-    for line in outcome_lines(r, options, &source, outcome) {
+    warn_if_empty(&source, r.target_correspondences, frames, options);
+    for line in outcome_lines(r, options, &source) {
         println!("{line}");
-    }
-}
-
-/// What the fitted field held, kept for the summary once the field itself is freed.
-#[derive(Debug, Clone, Copy)]
-struct Outcome {
-    counts: toch_field::CorrespondenceCounts,
-    mean_confidence: Option<f32>,
-}
-
-impl Outcome {
-    fn of(r: &Refined) -> Outcome {
-        Outcome {
-            counts: r.target_correspondences,
-            mean_confidence: r.target_mean_confidence,
-        }
     }
 }
 
