@@ -14,6 +14,7 @@ use toch_field::{ObjectPoints, TochField};
 use crate::checkpoint::Checkpoint;
 use crate::data::NormalisedPoints;
 use crate::error::{NetError, Result};
+use crate::model::{INFER_POINTS_PER_PASS, TemporalPointAE};
 use crate::neighbours::{NeighbourTable, neighbour_field};
 
 /// How overlapping windows are combined.
@@ -146,7 +147,7 @@ pub fn transfer(
     let qd = cfg.query_dim();
     let src = NormalisedPoints::new(&source.points, &source.normals);
     let dst = NormalisedPoints::new(&target.points, &target.normals);
-    let (ns, nt) = (src.points.len(), dst.points.len());
+    let nt = dst.points.len();
     let starts = inference_windows(frames, t, opts.stride.max(1));
     let model = ck.inference_model()?;
     // Overlapping predictions are accumulated for the frames still open (from `lo`, the
@@ -177,6 +178,8 @@ pub fn transfer(
     let table = cfg
         .reads_neighbours()
         .then(|| NeighbourTable::new(&dst.points, cfg.neighbours));
+    let features = frame_features(&model, source, &src, device)?;
+    let width = features.len() / frames;
     let batch = opts.batch.max(1);
     let corrects_only = opts.corrections_only && cfg.query_field;
     for (ci, chunk) in starts.chunks(batch).enumerate() {
@@ -199,23 +202,13 @@ pub fn transfer(
             (0..nt).collect()
         };
         let nq = decoded.len();
-        let mut input = vec![0.0f32; b * t * ns * 11];
+        let mut window_features = Vec::with_capacity(b * t * width);
         // With a residual decoder each frame's query carries the field at its (own) points.
         let mut frame_query = vec![0.0f32; if cfg.query_field { b * t * nq * qd } else { 0 }];
         for (bi, &s) in chunk.iter().enumerate() {
             for ft in 0..t {
                 let f = (s + ft).min(frames - 1);
-                let base = (bi * t + ft) * ns * 11;
-                for i in 0..ns {
-                    let o = base + i * 11;
-                    input[o..o + 3].copy_from_slice(&src.points[i].to_array());
-                    input[o + 8..o + 11].copy_from_slice(&src.normals[i].to_array());
-                    if source.c[f][i] {
-                        input[o + 3] = 1.0;
-                        input[o + 4..o + 7].copy_from_slice(&source.y[f][i].to_array());
-                        input[o + 7] = source.d[f][i];
-                    }
-                }
+                window_features.extend_from_slice(&features[f * width..(f + 1) * width]);
                 if cfg.query_field {
                     let base = (bi * t + ft) * nq * qd;
                     for (k, &i) in decoded.iter().enumerate() {
@@ -241,7 +234,7 @@ pub fn transfer(
         let (mut prob, mut y, mut d, mut head) = if nq == 0 {
             (Vec::new(), Vec::new(), Vec::new(), acc.head.then(Vec::new))
         } else {
-            let input = Tensor::from_vec(input, (b, t, ns, 11), device)?;
+            let g = Tensor::from_vec(window_features, (b, t, width), device)?;
             let q = if cfg.query_field {
                 Tensor::from_vec(frame_query, (b, t, nq, qd), device)?
             } else {
@@ -249,7 +242,7 @@ pub fn transfer(
                     .broadcast_as((b, t, nt, 6))?
                     .contiguous()?
             };
-            let pred = model.infer(&input, &q)?;
+            let pred = model.infer_from_features(&g, &q)?;
             let prob: Vec<f32> = candle_nn::ops::sigmoid(&pred.c_logit)?
                 .flatten_all()?
                 .to_vec1()?;
@@ -323,6 +316,42 @@ pub fn transfer(
                 *o &= *i;
             }
         }
+    }
+    Ok(out)
+}
+
+/// The encoder's per-frame features of every frame of `source` (`frames × a3`, row
+/// major; [`TemporalPointAE::frame_features_in_passes`]), each computed once: the
+/// windows overlap (by half at the default stride), and a frame's feature does not
+/// depend on the window it is in. The input is built a pass at a time, so that only
+/// [`INFER_POINTS_PER_PASS`] points' input lives at once.
+fn frame_features(
+    model: &TemporalPointAE,
+    source: &TochField,
+    src: &NormalisedPoints,
+    device: &Device,
+) -> Result<Vec<f32>> {
+    let (frames, ns) = (source.num_frames(), src.points.len());
+    let per_pass = (INFER_POINTS_PER_PASS / ns.max(1)).max(1);
+    let mut out = Vec::new();
+    for start in (0..frames).step_by(per_pass) {
+        let len = per_pass.min(frames - start);
+        let mut input = vec![0.0f32; len * ns * 11];
+        for (k, f) in (start..start + len).enumerate() {
+            for i in 0..ns {
+                let o = (k * ns + i) * 11;
+                input[o..o + 3].copy_from_slice(&src.points[i].to_array());
+                input[o + 8..o + 11].copy_from_slice(&src.normals[i].to_array());
+                if source.c[f][i] {
+                    input[o + 3] = 1.0;
+                    input[o + 4..o + 7].copy_from_slice(&source.y[f][i].to_array());
+                    input[o + 7] = source.d[f][i];
+                }
+            }
+        }
+        let input = Tensor::from_vec(input, (len, ns, 11), device)?;
+        let g = model.frame_features_in_passes(&input, per_pass)?;
+        out.extend(g.flatten_all()?.to_vec1::<f32>()?);
     }
     Ok(out)
 }

@@ -143,8 +143,21 @@ impl TemporalPointAE {
     /// result is the same to the bit; only the size of the live activations changes.
     fn encode_in_passes(&self, input: &Tensor, frames_per_pass: usize) -> Result<Tensor> {
         let (b, t, n, c) = input.dims4()?;
-        let frames = input.reshape((b * t, n, c))?;
-        let g = in_passes(b * t, frames_per_pass, |start, len| {
+        let g = self.frame_features_in_passes(&input.reshape((b * t, n, c))?, frames_per_pass)?;
+        self.latents(&g.reshape((b, t, ()))?)
+    }
+
+    /// The encoder's per-frame PointNet: frames `(F, N, 11)` → one global feature per
+    /// frame `(F, a3)`, run on at most `frames_per_pass` frames at a time. It sees one
+    /// frame at a time, so a frame's feature is the same to the bit whatever else is in
+    /// the pass; inference computes it once per frame for all the windows that overlap
+    /// there ([`TemporalPointAE::latents`] then reads them).
+    pub fn frame_features_in_passes(
+        &self,
+        frames: &Tensor,
+        frames_per_pass: usize,
+    ) -> Result<Tensor> {
+        let g = in_passes(frames.dim(0)?, frames_per_pass, |start, len| {
             let mut h = frames.narrow(0, start, len)?;
             // Every block ends in its ReLU (see `PointNetBlock`).
             for block in &self.enc[..3] {
@@ -152,8 +165,14 @@ impl TemporalPointAE {
             }
             Ok(vec![self.enc[3].forward(&h)?]) // (frames, a3)
         })?;
-        let g = g[0].reshape((b, t, ()))?;
-        self.fc_latent.forward(&self.enc_rnn.forward(&g)?)
+        Ok(g.into_iter().next().expect("one output"))
+    }
+
+    /// The encoder's temporal part: per-frame features `(B, T, a3)` (of
+    /// [`TemporalPointAE::frame_features_in_passes`]) → latents `z = W · BiGRU(g)`
+    /// `(B, T, latent)`.
+    pub fn latents(&self, features: &Tensor) -> Result<Tensor> {
+        self.fc_latent.forward(&self.enc_rnn.forward(features)?)
     }
 
     /// Decodes latents `(B, T, latent)` on query points `(B, T, N, Q)`: position and
@@ -320,6 +339,14 @@ impl TemporalPointAE {
         let frames_per_pass = (INFER_POINTS_PER_PASS / n).max(1);
         let z = self.encode_in_passes(input, frames_per_pass)?;
         self.decode_in_passes(&z, query, frames_per_pass, false)
+    }
+
+    /// [`TemporalPointAE::infer`] from the per-frame features `(B, T, a3)` of the input
+    /// ([`TemporalPointAE::frame_features_in_passes`]) instead of the input itself: the
+    /// same result to the bit.
+    pub fn infer_from_features(&self, features: &Tensor, query: &Tensor) -> Result<Prediction> {
+        let frames_per_pass = (INFER_POINTS_PER_PASS / query.dim(2)?.max(1)).max(1);
+        self.decode_in_passes(&self.latents(features)?, query, frames_per_pass, false)
     }
 }
 

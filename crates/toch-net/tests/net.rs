@@ -1119,7 +1119,8 @@ fn y_anchors_make_the_decoders_own_y_a_point_among_them() {
 
 /// Inference runs the per-frame layers in passes of ~16 k points; the result must be the
 /// one-pass forward's to the bit, for the paper's decoder, the residual one, the residual
-/// one with the confidence head, and with it and y anchors.
+/// one with the confidence head, and with it and y anchors; and so must inference from
+/// per-frame encoder features computed in passes of their own.
 #[test]
 fn inference_in_passes_is_the_forward_to_the_bit() {
     for (query_field, confidence_head, y_anchors, point_temporal_radius, neighbours) in [
@@ -1145,6 +1146,15 @@ fn inference_in_passes_is_the_forward_to_the_bit() {
         let q = Tensor::rand(0f32, 1f32, (2, 30, n, config.query_dim()), &cpu()).unwrap();
         let one = ck.model.forward(&x, &q).unwrap();
         let passes = ck.model.infer(&x, &q).unwrap();
+        // Denoising computes each frame's encoder feature once, in passes of its own (7
+        // frames here), and decodes the windows from them.
+        let features = ck
+            .model
+            .frame_features_in_passes(&x.reshape((60, n, 11)).unwrap(), 7)
+            .unwrap()
+            .reshape((2, 30, ()))
+            .unwrap();
+        let from_features = ck.model.infer_from_features(&features, &q).unwrap();
         let bits = |t: &Tensor| -> Vec<u32> {
             t.flatten_all()
                 .unwrap()
@@ -1167,5 +1177,21 @@ fn inference_in_passes_is_the_forward_to_the_bit() {
             "confidence, {query_field}"
         );
         assert_eq!(one.conf_logit.is_some(), confidence_head);
+        for (a, b, what) in [
+            (&one.c_logit, &from_features.c_logit, "c"),
+            (&one.y, &from_features.y, "y"),
+            (&one.d_dm, &from_features.d_dm, "d"),
+        ] {
+            assert_eq!(
+                bits(a),
+                bits(b),
+                "{what} from the frame features, {query_field}"
+            );
+        }
+        assert_eq!(
+            one.conf_logit.as_ref().map(bits),
+            from_features.conf_logit.as_ref().map(bits),
+            "confidence from the frame features"
+        );
     }
 }
