@@ -194,6 +194,8 @@ pub struct Overrides {
     pub snap_mm: Option<f64>,
     /// `--threshold` (σ(logit) of a correspondence).
     pub threshold: Option<f64>,
+    /// `--stride` (frames between the network's windows).
+    pub stride: Option<usize>,
     /// `--confidence` (weight network correspondences by their confidence).
     pub confidence: bool,
     /// `--new-contacts` (the network may add correspondences).
@@ -249,6 +251,13 @@ impl Overrides {
             }
             o.infer.threshold = t as f32;
             flags += &format!(" --threshold {t}");
+        }
+        if let Some(s) = self.stride {
+            if s == 0 {
+                bail!("--stride must be at least 1 frame");
+            }
+            o.infer.stride = s;
+            flags += &format!(" --stride {s}");
         }
         if self.confidence {
             o.infer.confidence = true;

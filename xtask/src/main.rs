@@ -139,6 +139,10 @@ enum Cmd {
         /// (printed only).
         #[arg(long)]
         threshold: Option<f64>,
+        /// Frames between the starts of the network's windows; default: refine's, 15
+        /// (printed only).
+        #[arg(long)]
+        stride: Option<usize>,
         /// Weight the network's correspondences by their confidence (refine's
         /// `--confidence`).
         #[arg(long)]
@@ -271,6 +275,7 @@ fn main() -> Result<()> {
             field_source,
             snap_mm,
             threshold,
+            stride,
             confidence,
             new_contacts,
             hold,
@@ -293,6 +298,7 @@ fn main() -> Result<()> {
                 field_source,
                 snap_mm,
                 threshold,
+                stride,
                 confidence,
                 new_contacts,
                 hold,
