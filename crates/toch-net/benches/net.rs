@@ -1,10 +1,12 @@
 //! Speed of the auto-encoder on the CPU: inference per frame at N = 2000 points (`paper`,
-//! `small`, and the residual decoders with and without the per-point temporal context), and a training step (forward + backward + Adam) of `small`.
+//! `small`, and the residual decoders with and without the per-point temporal context),
+//! refine's network stage (`toch_net::denoise` over a 111-frame field, corrections only),
+//! and a training step (forward + backward + Adam) of `small`.
 
 use candle_core::{DType, Device, Tensor};
 use criterion::{Criterion, criterion_group, criterion_main};
 use toch_net::train::{Adam, BatchTensors, TrainConfig, loss};
-use toch_net::{CHECKPOINT_FORMAT, Checkpoint, CheckpointMeta, NetConfig};
+use toch_net::{CHECKPOINT_FORMAT, Checkpoint, CheckpointMeta, InferOptions, NetConfig};
 
 fn checkpoint(config: &NetConfig) -> Checkpoint {
     let meta = CheckpointMeta {
@@ -40,6 +42,63 @@ fn inference(c: &mut Criterion) {
             b.iter(|| ck.model.forward(&x, &q).unwrap())
         });
     }
+    g.finish();
+}
+
+/// Refine's network stage on the demo's shape: 111 frames of 2,000 points, of which a
+/// fixed 8 % have a correspondence in every frame (the demo's fields of the temporal fit
+/// have 7 % a frame), denoised as refine does (overlapping windows at stride 15, the
+/// decoder on the points with a correspondence only). The weights are random: the
+/// arithmetic does not depend on them.
+fn denoise(c: &mut Criterion) {
+    let mut g = c.benchmark_group("denoise_111_frames_2000_points");
+    g.sample_size(10);
+    let ck = checkpoint(&NetConfig::residual());
+    let (frames, n) = (111, 2000);
+    let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+    let mut next = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        (rng >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let points: Vec<glam::Vec3> = (0..n)
+        .map(|_| glam::Vec3::new(next(), next(), next()) * 0.1)
+        .collect();
+    let normals: Vec<glam::Vec3> = (0..n)
+        .map(|_| glam::Vec3::new(next() - 0.5, next() - 0.5, next() - 0.5).normalize())
+        .collect();
+    let touched: Vec<bool> = (0..n).map(|i| i % 12 == 0).collect();
+    let field = toch_field::TochField {
+        points,
+        normals,
+        c: vec![touched.clone(); frames],
+        d: (0..frames)
+            .map(|_| (0..n).map(|_| 0.01 * next()).collect())
+            .collect(),
+        y: (0..frames)
+            .map(|_| {
+                (0..n)
+                    .map(|_| glam::Vec3::new(next(), next(), next()))
+                    .collect()
+            })
+            .collect(),
+        cutoff_m: 0.1,
+        space: toch_field::CanonicalSpace {
+            scale: 1.0,
+            centre: glam::DVec3::ZERO,
+        },
+        model: "bench".into(),
+        mirrored: false,
+        confidence: None,
+    };
+    let opts = InferOptions {
+        corrections_only: true,
+        ..InferOptions::default()
+    };
+    g.bench_function("residual_corrections_only", |b| {
+        b.iter(|| toch_net::denoise(&ck, &field, &opts, &Device::Cpu).unwrap())
+    });
     g.finish();
 }
 
@@ -85,5 +144,5 @@ fn training(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, inference, training);
+criterion_group!(benches, inference, denoise, training);
 criterion_main!(benches);
