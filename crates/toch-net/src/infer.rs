@@ -178,8 +178,7 @@ pub fn transfer(
     let table = cfg
         .reads_neighbours()
         .then(|| NeighbourTable::new(&dst.points, cfg.neighbours));
-    let features = frame_features(&model, source, &src, device)?;
-    let width = features.len() / frames;
+    let mut features = FrameFeatures::new(&model, source, &src, device);
     let batch = opts.batch.max(1);
     let corrects_only = opts.corrections_only && cfg.query_field;
     for (ci, chunk) in starts.chunks(batch).enumerate() {
@@ -202,13 +201,25 @@ pub fn transfer(
             (0..nt).collect()
         };
         let nq = decoded.len();
-        let mut window_features = Vec::with_capacity(b * t * width);
+        // The windows' frames (the padding repeats the last), encoded once each, and only
+        // for windows that are decoded.
+        let window_frames: Vec<usize> = chunk
+            .iter()
+            .flat_map(|&s| (0..t).map(move |ft| (s + ft).min(frames - 1)))
+            .collect();
+        let mut window_features = Vec::new();
+        if nq > 0 {
+            features.ensure(&window_frames)?;
+            window_features.reserve(window_frames.len() * features.width);
+            for &f in &window_frames {
+                window_features.extend_from_slice(features.of(f));
+            }
+        }
         // With a residual decoder each frame's query carries the field at its (own) points.
         let mut frame_query = vec![0.0f32; if cfg.query_field { b * t * nq * qd } else { 0 }];
         for (bi, &s) in chunk.iter().enumerate() {
             for ft in 0..t {
                 let f = (s + ft).min(frames - 1);
-                window_features.extend_from_slice(&features[f * width..(f + 1) * width]);
                 if cfg.query_field {
                     let base = (bi * t + ft) * nq * qd;
                     for (k, &i) in decoded.iter().enumerate() {
@@ -234,7 +245,7 @@ pub fn transfer(
         let (mut prob, mut y, mut d, mut head) = if nq == 0 {
             (Vec::new(), Vec::new(), Vec::new(), acc.head.then(Vec::new))
         } else {
-            let g = Tensor::from_vec(window_features, (b, t, width), device)?;
+            let g = Tensor::from_vec(window_features, (b, t, features.width), device)?;
             let q = if cfg.query_field {
                 Tensor::from_vec(frame_query, (b, t, nq, qd), device)?
             } else {
@@ -320,40 +331,86 @@ pub fn transfer(
     Ok(out)
 }
 
-/// The encoder's per-frame features of every frame of `source` (`frames × a3`, row
-/// major; [`TemporalPointAE::frame_features_in_passes`]), each computed once: the
-/// windows overlap (by half at the default stride), and a frame's feature does not
-/// depend on the window it is in. The input is built a pass at a time, so that only
+/// The encoder's per-frame features of `source`'s frames (`a3` values a frame;
+/// [`TemporalPointAE::frame_features_in_passes`]), each computed once, when a window that
+/// is decoded first reaches it: the windows overlap (by half at the default stride), and
+/// a frame's feature does not depend on the window it is in. Frames that no decoded
+/// window covers (with corrections only, those of windows without a correspondence) are
+/// never encoded. The input is built a pass at a time, so that only
 /// [`INFER_POINTS_PER_PASS`] points' input lives at once.
-fn frame_features(
-    model: &TemporalPointAE,
-    source: &TochField,
-    src: &NormalisedPoints,
-    device: &Device,
-) -> Result<Vec<f32>> {
-    let (frames, ns) = (source.num_frames(), src.points.len());
-    let per_pass = (INFER_POINTS_PER_PASS / ns.max(1)).max(1);
-    let mut out = Vec::new();
-    for start in (0..frames).step_by(per_pass) {
-        let len = per_pass.min(frames - start);
-        let mut input = vec![0.0f32; len * ns * 11];
-        for (k, f) in (start..start + len).enumerate() {
-            for i in 0..ns {
-                let o = (k * ns + i) * 11;
-                input[o..o + 3].copy_from_slice(&src.points[i].to_array());
-                input[o + 8..o + 11].copy_from_slice(&src.normals[i].to_array());
-                if source.c[f][i] {
-                    input[o + 3] = 1.0;
-                    input[o + 4..o + 7].copy_from_slice(&source.y[f][i].to_array());
-                    input[o + 7] = source.d[f][i];
+struct FrameFeatures<'a> {
+    model: &'a TemporalPointAE,
+    source: &'a TochField,
+    src: &'a NormalisedPoints,
+    device: &'a Device,
+    /// Values a frame (the encoder's last width).
+    width: usize,
+    /// `frames × width`, row major; a row is valid once `done`.
+    values: Vec<f32>,
+    done: Vec<bool>,
+}
+
+impl<'a> FrameFeatures<'a> {
+    fn new(
+        model: &'a TemporalPointAE,
+        source: &'a TochField,
+        src: &'a NormalisedPoints,
+        device: &'a Device,
+    ) -> FrameFeatures<'a> {
+        let width = model.config().encoder_widths[3];
+        let frames = source.num_frames();
+        FrameFeatures {
+            model,
+            source,
+            src,
+            device,
+            width,
+            values: vec![0.0; frames * width],
+            done: vec![false; frames],
+        }
+    }
+
+    /// Computes the features of those of `frames` not yet computed.
+    fn ensure(&mut self, frames: &[usize]) -> Result<()> {
+        let mut todo: Vec<usize> = frames.iter().copied().filter(|&f| !self.done[f]).collect();
+        todo.sort_unstable();
+        todo.dedup();
+        let ns = self.src.points.len();
+        let per_pass = (INFER_POINTS_PER_PASS / ns.max(1)).max(1);
+        for pass in todo.chunks(per_pass) {
+            let mut input = vec![0.0f32; pass.len() * ns * 11];
+            for (k, &f) in pass.iter().enumerate() {
+                for i in 0..ns {
+                    let o = (k * ns + i) * 11;
+                    input[o..o + 3].copy_from_slice(&self.src.points[i].to_array());
+                    input[o + 8..o + 11].copy_from_slice(&self.src.normals[i].to_array());
+                    if self.source.c[f][i] {
+                        input[o + 3] = 1.0;
+                        input[o + 4..o + 7].copy_from_slice(&self.source.y[f][i].to_array());
+                        input[o + 7] = self.source.d[f][i];
+                    }
                 }
             }
+            let input = Tensor::from_vec(input, (pass.len(), ns, 11), self.device)?;
+            let g: Vec<f32> = self
+                .model
+                .frame_features_in_passes(&input, per_pass)?
+                .flatten_all()?
+                .to_vec1()?;
+            for (k, &f) in pass.iter().enumerate() {
+                self.values[f * self.width..(f + 1) * self.width]
+                    .copy_from_slice(&g[k * self.width..(k + 1) * self.width]);
+                self.done[f] = true;
+            }
         }
-        let input = Tensor::from_vec(input, (len, ns, 11), device)?;
-        let g = model.frame_features_in_passes(&input, per_pass)?;
-        out.extend(g.flatten_all()?.to_vec1::<f32>()?);
+        Ok(())
     }
-    Ok(out)
+
+    /// The feature of frame `f` (computed by [`FrameFeatures::ensure`]).
+    fn of(&self, f: usize) -> &[f32] {
+        debug_assert!(self.done[f]);
+        &self.values[f * self.width..(f + 1) * self.width]
+    }
 }
 
 /// Weighted sums of overlapping window predictions for the frames from `lo` on.
@@ -608,5 +665,71 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Frame features are computed only for the frames asked for, once each, and equal
+    /// the per-frame PointNet run on all the frames at once, to the bit.
+    #[test]
+    fn frame_features_are_computed_once_and_only_where_asked() {
+        let config = crate::NetConfig::tiny();
+        let meta = crate::CheckpointMeta {
+            format: crate::CHECKPOINT_FORMAT.into(),
+            config: config.clone(),
+            hand_models: vec!["toy".into()],
+            canonical_scale: 1.0,
+            canonical_centre: [0.0; 3],
+            training: serde_json::Value::Null,
+            metrics: serde_json::Value::Null,
+            input_hand: "input".into(),
+        };
+        let device = Device::Cpu;
+        let ck = Checkpoint::init(&config, meta, 5, &device).unwrap();
+        let model = ck.inference_model().unwrap();
+        let (frames, n) = (6usize, 40usize);
+        let points: Vec<Vec3> = (0..n)
+            .map(|i| {
+                Vec3::new(
+                    i as f32 * 0.01,
+                    (i % 7) as f32 * 0.01,
+                    (i % 3) as f32 * 0.02,
+                )
+            })
+            .collect();
+        let normals = vec![Vec3::Z; n];
+        let field = TochField {
+            c: (0..frames)
+                .map(|f| (0..n).map(|i| (i + f) % 5 == 0).collect())
+                .collect(),
+            d: (0..frames)
+                .map(|f| (0..n).map(|i| 0.001 * (i + f) as f32).collect())
+                .collect(),
+            y: (0..frames)
+                .map(|f| (0..n).map(|i| Vec3::splat(0.01 * (i * f) as f32)).collect())
+                .collect(),
+            points: points.clone(),
+            normals: normals.clone(),
+            cutoff_m: 0.1,
+            space: toch_field::CanonicalSpace {
+                scale: 1.0,
+                centre: glam::DVec3::ZERO,
+            },
+            model: "toy".into(),
+            mirrored: false,
+            confidence: None,
+        };
+        let src = NormalisedPoints::new(&points, &normals);
+        let mut features = FrameFeatures::new(&model, &field, &src, &device);
+        features.ensure(&[4, 1, 4]).unwrap();
+        assert_eq!(features.done, [false, true, false, false, true, false]);
+        // Every frame at once, in one pass.
+        let mut all = FrameFeatures::new(&model, &field, &src, &device);
+        all.ensure(&(0..frames).collect::<Vec<_>>()).unwrap();
+        assert!(all.done.iter().all(|d| *d));
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for f in [1, 4] {
+            assert_eq!(bits(features.of(f)), bits(all.of(f)), "frame {f}");
+        }
+        // Frames differ, so the rows are not one value copied.
+        assert_ne!(bits(all.of(0)), bits(all.of(1)));
     }
 }
