@@ -202,7 +202,7 @@ pub fn transfer(
         };
         let nq = decoded.len();
         // The windows' frames (the padding repeats the last), encoded once each, and only
-        // for windows that are decoded.
+        // when the batch is decoded.
         let window_frames: Vec<usize> = chunk
             .iter()
             .flat_map(|&s| (0..t).map(move |ft| (s + ft).min(frames - 1)))
@@ -335,8 +335,8 @@ pub fn transfer(
 /// [`TemporalPointAE::frame_features_in_passes`]), each computed once, when a window that
 /// is decoded first reaches it: the windows overlap (by half at the default stride), and
 /// a frame's feature does not depend on the window it is in. Frames that no decoded
-/// window covers (with corrections only, those of windows without a correspondence) are
-/// never encoded. The input is built a pass at a time, so that only
+/// window covers are never encoded (with corrections only, a batch of windows none of
+/// whose frames has a correspondence is neither encoded nor decoded). The input is built a pass at a time, so that only
 /// [`INFER_POINTS_PER_PASS`] points' input lives at once.
 struct FrameFeatures<'a> {
     model: &'a TemporalPointAE,
@@ -348,6 +348,8 @@ struct FrameFeatures<'a> {
     /// `frames × width`, row major; a row is valid once `done`.
     values: Vec<f32>,
     done: Vec<bool>,
+    /// Frames encoded so far.
+    encoded: usize,
 }
 
 impl<'a> FrameFeatures<'a> {
@@ -367,6 +369,7 @@ impl<'a> FrameFeatures<'a> {
             width,
             values: vec![0.0; frames * width],
             done: vec![false; frames],
+            encoded: 0,
         }
     }
 
@@ -402,6 +405,7 @@ impl<'a> FrameFeatures<'a> {
                     .copy_from_slice(&g[k * self.width..(k + 1) * self.width]);
                 self.done[f] = true;
             }
+            self.encoded += pass.len();
         }
         Ok(())
     }
@@ -667,8 +671,9 @@ mod tests {
         }
     }
 
-    /// Frame features are computed only for the frames asked for, once each, and equal
-    /// the per-frame PointNet run on all the frames at once, to the bit.
+    /// Frame features are computed only for the frames asked for, once each (in passes
+    /// of 5 frames at 3,000 points), and equal the per-frame PointNet run in one pass on
+    /// an input built here as the network reads it (`[p, c, y, d, n]`), to the bit.
     #[test]
     fn frame_features_are_computed_once_and_only_where_asked() {
         let config = crate::NetConfig::tiny();
@@ -685,26 +690,27 @@ mod tests {
         let device = Device::Cpu;
         let ck = Checkpoint::init(&config, meta, 5, &device).unwrap();
         let model = ck.inference_model().unwrap();
-        let (frames, n) = (6usize, 40usize);
+        let (frames, n) = (14usize, 3000usize);
+        assert!(INFER_POINTS_PER_PASS / n < 7, "several passes");
         let points: Vec<Vec3> = (0..n)
-            .map(|i| {
-                Vec3::new(
-                    i as f32 * 0.01,
-                    (i % 7) as f32 * 0.01,
-                    (i % 3) as f32 * 0.02,
-                )
-            })
+            .map(|i| Vec3::new((i % 17) as f32, (i % 23) as f32, (i % 29) as f32) * 0.003)
             .collect();
-        let normals = vec![Vec3::Z; n];
+        let normals: Vec<Vec3> = (0..n)
+            .map(|i| Vec3::new(1.0, (i % 5) as f32 - 2.0, 0.5).normalize())
+            .collect();
         let field = TochField {
             c: (0..frames)
-                .map(|f| (0..n).map(|i| (i + f) % 5 == 0).collect())
+                .map(|f| (0..n).map(|i| (i + 3 * f) % 7 == 0).collect())
                 .collect(),
             d: (0..frames)
-                .map(|f| (0..n).map(|i| 0.001 * (i + f) as f32).collect())
+                .map(|f| (0..n).map(|i| 0.0001 * ((i + f) % 50) as f32).collect())
                 .collect(),
             y: (0..frames)
-                .map(|f| (0..n).map(|i| Vec3::splat(0.01 * (i * f) as f32)).collect())
+                .map(|f| {
+                    (0..n)
+                        .map(|i| Vec3::new(0.1 * f as f32, (i % 11) as f32 * 0.05, -0.2))
+                        .collect()
+                })
                 .collect(),
             points: points.clone(),
             normals: normals.clone(),
@@ -718,18 +724,49 @@ mod tests {
             confidence: None,
         };
         let src = NormalisedPoints::new(&points, &normals);
+        let asked = [11usize, 1, 4, 11, 6, 2, 9, 4, 13, 0, 12];
         let mut features = FrameFeatures::new(&model, &field, &src, &device);
-        features.ensure(&[4, 1, 4]).unwrap();
-        assert_eq!(features.done, [false, true, false, false, true, false]);
-        // Every frame at once, in one pass.
-        let mut all = FrameFeatures::new(&model, &field, &src, &device);
-        all.ensure(&(0..frames).collect::<Vec<_>>()).unwrap();
-        assert!(all.done.iter().all(|d| *d));
+        features.ensure(&asked).unwrap();
+        features.ensure(&[4, 1]).unwrap();
+        let mut unique = asked.to_vec();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(features.encoded, unique.len(), "each frame encoded once");
+        for f in 0..frames {
+            assert_eq!(features.done[f], unique.contains(&f), "frame {f}");
+        }
+        // The reference: the input of every frame, built here, in one pass.
+        let mut x = vec![0f32; frames * n * 11];
+        for f in 0..frames {
+            for i in 0..n {
+                let o = (f * n + i) * 11;
+                x[o..o + 3].copy_from_slice(&src.points[i].to_array());
+                x[o + 8..o + 11].copy_from_slice(&src.normals[i].to_array());
+                if field.c[f][i] {
+                    x[o + 3] = 1.0;
+                    x[o + 4..o + 7].copy_from_slice(&field.y[f][i].to_array());
+                    x[o + 7] = field.d[f][i];
+                }
+            }
+        }
+        let x = Tensor::from_vec(x, (frames, n, 11), &device).unwrap();
+        let all: Vec<f32> = model
+            .frame_features_in_passes(&x, usize::MAX)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let width = features.width;
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        for f in [1, 4] {
-            assert_eq!(bits(features.of(f)), bits(all.of(f)), "frame {f}");
+        for &f in &unique {
+            assert_eq!(
+                bits(features.of(f)),
+                bits(&all[f * width..(f + 1) * width]),
+                "frame {f}"
+            );
         }
         // Frames differ, so the rows are not one value copied.
-        assert_ne!(bits(all.of(0)), bits(all.of(1)));
+        assert_ne!(bits(features.of(0)), bits(features.of(1)));
     }
 }

@@ -369,6 +369,90 @@ fn inference_on_short_and_long_sequences() {
     assert!(denoise(&ck, &empty, &InferOptions::default(), &cpu()).is_err());
 }
 
+/// One window (a sequence of exactly T frames, and one shorter than T, padded with its
+/// last frame) denoises to what the network returns for that window's input, built here
+/// as the network reads it: every frame's points `[p, c, y, d, n]` (normalised points)
+/// and the queries `[p, n]`, with the field at the query for a residual decoder. So the
+/// per-frame features `denoise` gathers are those of the right frames, in order.
+#[test]
+fn one_window_denoises_to_the_networks_reading_of_it() {
+    use toch_net::data::NormalisedPoints;
+    for query_field in [false, true] {
+        let mut config = NetConfig::tiny();
+        config.query_field = query_field;
+        let ck = Checkpoint::init(&config, common::meta(&config), 4, &cpu()).unwrap();
+        let model = ck.inference_model().unwrap();
+        let t = config.window;
+        let pts = common::points(150);
+        for frames in [5, t] {
+            let f = common::field(&pts, frames, 0.7, 0.003);
+            let opts = InferOptions {
+                stitch: Stitch::Owner,
+                threshold: 0.5,
+                ..InferOptions::default()
+            };
+            let out = denoise(&ck, &f, &opts, &cpu()).unwrap();
+            let norm = NormalisedPoints::new(&f.points, &f.normals);
+            let n = f.num_points();
+            let qd = config.query_dim();
+            let (mut x, mut q) = (vec![0f32; t * n * 11], vec![0f32; t * n * qd]);
+            for ft in 0..t {
+                let fr = ft.min(frames - 1);
+                for i in 0..n {
+                    let (o, oq) = ((ft * n + i) * 11, (ft * n + i) * qd);
+                    let (p, nn) = (norm.points[i].to_array(), norm.normals[i].to_array());
+                    x[o..o + 3].copy_from_slice(&p);
+                    x[o + 8..o + 11].copy_from_slice(&nn);
+                    q[oq..oq + 3].copy_from_slice(&p);
+                    q[oq + 3..oq + 6].copy_from_slice(&nn);
+                    if f.c[fr][i] {
+                        let y = f.y[fr][i].to_array();
+                        x[o + 3] = 1.0;
+                        x[o + 4..o + 7].copy_from_slice(&y);
+                        x[o + 7] = f.d[fr][i];
+                        if query_field {
+                            q[oq + 6] = 1.0;
+                            q[oq + 7..oq + 10].copy_from_slice(&y);
+                            q[oq + 10] = f.d[fr][i];
+                        }
+                    }
+                }
+            }
+            let x = Tensor::from_vec(x, (1, t, n, 11), &cpu()).unwrap();
+            let q = Tensor::from_vec(q, (1, t, n, qd), &cpu()).unwrap();
+            let pred = model.infer(&x, &q).unwrap();
+            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let prob = flat(&candle_nn::ops::sigmoid(&pred.c_logit).unwrap());
+            let (y, d) = (flat(&pred.y), flat(&pred.d_dm));
+            let mut contacts = 0;
+            for fr in 0..frames {
+                for i in 0..n {
+                    let k = fr * n + i;
+                    assert_eq!(
+                        out.c[fr][i],
+                        prob[k] > 0.5,
+                        "{query_field} frame {fr} point {i}"
+                    );
+                    if out.c[fr][i] {
+                        contacts += 1;
+                        let yk = glam::Vec3::new(y[3 * k], y[3 * k + 1], y[3 * k + 2]);
+                        assert!(
+                            (out.y[fr][i] - yk).length() < 1e-6,
+                            "{query_field} {fr} {i}"
+                        );
+                        let dk = (d[k] * 0.1).min(f.cutoff_m);
+                        assert!((out.d[fr][i] - dk).abs() < 1e-7, "{query_field} {fr} {i}");
+                    }
+                }
+            }
+            assert!(
+                contacts > 0,
+                "{query_field}, {frames} frames: no contact to compare"
+            );
+        }
+    }
+}
+
 /// The confidence a denoised field can carry: 0 at the threshold, 1 at certainty,
 /// growing with the probability; turning it on changes nothing else; it is 0 where c
 /// is false and shrinks for the same correspondence as the threshold rises.
