@@ -14,7 +14,7 @@ use toch_field::{ObjectPoints, TochField};
 use crate::checkpoint::Checkpoint;
 use crate::data::NormalisedPoints;
 use crate::error::{NetError, Result};
-use crate::model::{INFER_POINTS_PER_PASS, TemporalPointAE};
+use crate::model::{TemporalPointAE, frames_per_pass};
 use crate::neighbours::{NeighbourTable, neighbour_field};
 
 /// How overlapping windows are combined.
@@ -183,17 +183,20 @@ pub fn transfer(
     let corrects_only = opts.corrections_only && cfg.query_field;
     for (ci, chunk) in starts.chunks(batch).enumerate() {
         let b = chunk.len();
+        // The frame read at each of the batch's window slots (window by window; the
+        // padding repeats the last frame).
+        let window_frames: Vec<usize> = chunk
+            .iter()
+            .flat_map(|&s| (0..t).map(move |ft| (s + ft).min(frames - 1)))
+            .collect();
         // Corrections only count where the input has a correspondence, and the decoder
         // sees one point at a time: so only the points that have one in some frame of
         // these windows are decoded, and the others read as no correspondence.
         let decoded: Vec<usize> = if corrects_only {
             let mut any = vec![false; nt];
-            for &s in chunk {
-                for ft in 0..t {
-                    let f = (s + ft).min(frames - 1);
-                    for (a, c) in any.iter_mut().zip(&source.c[f]) {
-                        *a |= *c;
-                    }
+            for &f in &window_frames {
+                for (a, c) in any.iter_mut().zip(&source.c[f]) {
+                    *a |= *c;
                 }
             }
             (0..nt).filter(|&i| any[i]).collect()
@@ -201,12 +204,7 @@ pub fn transfer(
             (0..nt).collect()
         };
         let nq = decoded.len();
-        // The windows' frames (the padding repeats the last), encoded once each, and only
-        // when the batch is decoded.
-        let window_frames: Vec<usize> = chunk
-            .iter()
-            .flat_map(|&s| (0..t).map(move |ft| (s + ft).min(frames - 1)))
-            .collect();
+        // Each frame is encoded once, and only when a batch that reads it is decoded.
         let mut window_features = Vec::new();
         if nq > 0 {
             features.ensure(&window_frames)?;
@@ -217,27 +215,24 @@ pub fn transfer(
         }
         // With a residual decoder each frame's query carries the field at its (own) points.
         let mut frame_query = vec![0.0f32; if cfg.query_field { b * t * nq * qd } else { 0 }];
-        for (bi, &s) in chunk.iter().enumerate() {
-            for ft in 0..t {
-                let f = (s + ft).min(frames - 1);
-                if cfg.query_field {
-                    let base = (bi * t + ft) * nq * qd;
-                    for (k, &i) in decoded.iter().enumerate() {
-                        let o = base + k * qd;
-                        frame_query[o..o + 6].copy_from_slice(&query[i * 6..i * 6 + 6]);
-                        if source.c[f][i] {
-                            frame_query[o + 6] = 1.0;
-                            frame_query[o + 7..o + 10].copy_from_slice(&source.y[f][i].to_array());
-                            frame_query[o + 10] = source.d[f][i];
-                        }
-                        if let Some(table) = &table {
-                            frame_query[o + 11..o + 16].copy_from_slice(&neighbour_field(
-                                table.of(i),
-                                &source.c[f],
-                                &source.y[f],
-                                &source.d[f],
-                            ));
-                        }
+        if cfg.query_field {
+            for (w, &f) in window_frames.iter().enumerate() {
+                let base = w * nq * qd;
+                for (k, &i) in decoded.iter().enumerate() {
+                    let o = base + k * qd;
+                    frame_query[o..o + 6].copy_from_slice(&query[i * 6..i * 6 + 6]);
+                    if source.c[f][i] {
+                        frame_query[o + 6] = 1.0;
+                        frame_query[o + 7..o + 10].copy_from_slice(&source.y[f][i].to_array());
+                        frame_query[o + 10] = source.d[f][i];
+                    }
+                    if let Some(table) = &table {
+                        frame_query[o + 11..o + 16].copy_from_slice(&neighbour_field(
+                            table.of(i),
+                            &source.c[f],
+                            &source.y[f],
+                            &source.d[f],
+                        ));
                     }
                 }
             }
@@ -332,12 +327,13 @@ pub fn transfer(
 }
 
 /// The encoder's per-frame features of `source`'s frames (`a3` values a frame;
-/// [`TemporalPointAE::frame_features_in_passes`]), each computed once, when a window that
-/// is decoded first reaches it: the windows overlap (by half at the default stride), and
-/// a frame's feature does not depend on the window it is in. Frames that no decoded
-/// window covers are never encoded (with corrections only, a batch of windows none of
-/// whose frames has a correspondence is neither encoded nor decoded). The input is built a pass at a time, so that only
-/// [`INFER_POINTS_PER_PASS`] points' input lives at once.
+/// [`TemporalPointAE::frame_features_in_passes`]), each computed once, when the first
+/// batch of windows that is decoded reads it: the windows overlap (by half at the
+/// default stride), and a frame's feature does not depend on the window it is in. Frames
+/// that no decoded batch reads are never encoded (with corrections only, a batch of
+/// windows none of whose frames has a correspondence is neither encoded nor decoded).
+/// The input is built a pass at a time, so that only
+/// [`INFER_POINTS_PER_PASS`](crate::INFER_POINTS_PER_PASS) points' input lives at once.
 struct FrameFeatures<'a> {
     model: &'a TemporalPointAE,
     source: &'a TochField,
@@ -379,7 +375,7 @@ impl<'a> FrameFeatures<'a> {
         todo.sort_unstable();
         todo.dedup();
         let ns = self.src.points.len();
-        let per_pass = (INFER_POINTS_PER_PASS / ns.max(1)).max(1);
+        let per_pass = frames_per_pass(ns);
         for pass in todo.chunks(per_pass) {
             let mut input = vec![0.0f32; pass.len() * ns * 11];
             for (k, &f) in pass.iter().enumerate() {
@@ -691,7 +687,7 @@ mod tests {
         let ck = Checkpoint::init(&config, meta, 5, &device).unwrap();
         let model = ck.inference_model().unwrap();
         let (frames, n) = (14usize, 3000usize);
-        assert!(INFER_POINTS_PER_PASS / n < 7, "several passes");
+        assert!(frames_per_pass(n) < 7, "several passes");
         let points: Vec<Vec3> = (0..n)
             .map(|i| Vec3::new((i % 17) as f32, (i % 23) as f32, (i % 29) as f32) * 0.003)
             .collect();

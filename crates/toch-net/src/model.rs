@@ -335,24 +335,29 @@ impl TemporalPointAE {
     /// the live activations stay a few megabytes whatever the batch (a batch of four
     /// 30-frame windows of 2,000 points held ~250 MB per layer at once).
     pub fn infer(&self, input: &Tensor, query: &Tensor) -> Result<Prediction> {
-        let n = input.dim(2)?.max(query.dim(2)?).max(1);
-        let frames_per_pass = (INFER_POINTS_PER_PASS / n).max(1);
-        let z = self.encode_in_passes(input, frames_per_pass)?;
-        self.decode_in_passes(&z, query, frames_per_pass, false)
+        let per_pass = frames_per_pass(input.dim(2)?.max(query.dim(2)?));
+        let z = self.encode_in_passes(input, per_pass)?;
+        self.decode_in_passes(&z, query, per_pass, false)
     }
 
     /// [`TemporalPointAE::infer`] from the per-frame features `(B, T, a3)` of the input
     /// ([`TemporalPointAE::frame_features_in_passes`]) instead of the input itself: the
     /// same result to the bit.
     pub fn infer_from_features(&self, features: &Tensor, query: &Tensor) -> Result<Prediction> {
-        let frames_per_pass = (INFER_POINTS_PER_PASS / query.dim(2)?.max(1)).max(1);
-        self.decode_in_passes(&self.latents(features)?, query, frames_per_pass, false)
+        let per_pass = frames_per_pass(query.dim(2)?);
+        self.decode_in_passes(&self.latents(features)?, query, per_pass, false)
     }
 }
 
 /// Points (frames × points per frame) per pass of the per-frame layers in
 /// [`TemporalPointAE::infer`].
 pub const INFER_POINTS_PER_PASS: usize = 16 * 1024;
+
+/// Frames per pass of the per-frame layers at `points` points a frame: as many as fit in
+/// [`INFER_POINTS_PER_PASS`], at least one.
+pub(crate) fn frames_per_pass(points: usize) -> usize {
+    (INFER_POINTS_PER_PASS / points.max(1)).max(1)
+}
 
 /// Runs `f(start, len)` over `frames` in passes of at most `per_pass` frames and
 /// concatenates each of its outputs along the first axis (no copy for a single pass).
