@@ -61,6 +61,20 @@ pub struct Args {
     /// query point, and only the y and d terms are restricted.
     #[arg(long, requires = "input_correspondences_only")]
     pub contact_loss_everywhere: bool,
+    /// The contact flag's target at an input correspondence is whether it is right: the
+    /// truth has a contact there and the input's y and d are within --keep-tolerance-mm
+    /// of the truth's. Residual configurations only.
+    #[arg(long)]
+    pub keep_target: bool,
+    /// Tolerances of --keep-target on y (on the canonical hand) and d, millimetres.
+    #[arg(
+        long,
+        value_name = "Y_MM,D_MM",
+        value_delimiter = ',',
+        default_values_t = [9.65, 5.0],
+        requires = "keep_target"
+    )]
+    pub keep_tolerance_mm: Vec<f64>,
     /// Weight of the confidence head's loss (residual-confidence: the probability that a
     /// correspondence's y and d are right, which `refine --confidence` weights it by).
     #[arg(long, default_value_t = TrainConfig::default().confidence_weight)]
@@ -129,6 +143,20 @@ pub fn run(args: &Args) -> Result<()> {
             config.name
         );
     }
+    let keep_tolerance_mm = &args.keep_tolerance_mm;
+    if keep_tolerance_mm.len() != 2 || !keep_tolerance_mm.iter().all(|x| x.is_finite() && *x > 0.0)
+    {
+        bail!(
+            "--keep-tolerance-mm takes two positive numbers, Y_MM,D_MM, not {keep_tolerance_mm:?}"
+        );
+    }
+    if args.keep_target && !config.query_field {
+        bail!(
+            "--keep-target needs a configuration whose queries see the input field \
+             (residual); `{}` does not",
+            config.name
+        );
+    }
     if args.input_correspondences_only && !config.query_field {
         bail!(
             "--input-correspondences-only needs a configuration whose queries see the input \
@@ -182,6 +210,10 @@ pub fn run(args: &Args) -> Result<()> {
         change_weight: args.change_weight,
         input_correspondences_only: args.input_correspondences_only,
         contact_loss_everywhere: args.contact_loss_everywhere,
+        keep_target: args.keep_target,
+        // y is compared on the canonical hand, scaled by the dataset's factor.
+        keep_tolerance_y: keep_tolerance_mm[0] * 1e-3 * m.canonical_scale,
+        keep_tolerance_d_m: keep_tolerance_mm[1] * 1e-3,
         confidence_weight: args.confidence_weight,
         train_only_confidence: args.train_only_confidence,
         anchor_weight: args.anchor_weight,

@@ -80,6 +80,23 @@ pub struct TrainConfig {
     /// runs: false.
     #[serde(default)]
     pub contact_loss_everywhere: bool,
+    /// The contact flag's target where the input has a correspondence is a decision:
+    /// keep it only if it is right, that is if the truth has a contact there and the
+    /// input's y and d are within [`TrainConfig::keep_tolerance_y`] and
+    /// [`TrainConfig::keep_tolerance_d_m`] of the truth's. Refine keeps or drops
+    /// the input's correspondences by the flag, so the flag is trained on what makes one
+    /// worth keeping, not on the truth's contact alone. Elsewhere, and in the y and d
+    /// terms, the target is the truth's. Needs [`crate::NetConfig::query_field`]. Older
+    /// runs: false.
+    #[serde(default)]
+    pub keep_target: bool,
+    /// τ_y of [`TrainConfig::keep_target`], canonical units (the default 0.05 ≈ 10 mm at
+    /// TOCH's scale of 5.18 per metre).
+    #[serde(default = "confidence_tolerance_y")]
+    pub keep_tolerance_y: f64,
+    /// τ_d of [`TrainConfig::keep_target`], metres.
+    #[serde(default = "confidence_tolerance_d_m")]
+    pub keep_tolerance_d_m: f64,
     /// Seed of sampling and augmentation.
     pub seed: u64,
     /// Cap on training windows per epoch (0: all).
@@ -108,6 +125,9 @@ impl Default for TrainConfig {
             anchor_weight: 1.0,
             input_correspondences_only: false,
             contact_loss_everywhere: false,
+            keep_target: false,
+            keep_tolerance_y: confidence_tolerance_y(),
+            keep_tolerance_d_m: confidence_tolerance_d_m(),
             seed: 0,
             max_windows_per_epoch: 0,
             augment: true,
@@ -236,6 +256,11 @@ pub fn loss(
             "a loss over the input's correspondences alone needs a model that reads the input field at its query points (a residual decoder)".into(),
         ));
     }
+    if config.keep_target && query_dim <= 6 {
+        return Err(NetError::Invalid(
+            "a keep-or-drop target needs a model that reads the input field at its query points (a residual decoder)".into(),
+        ));
+    }
     let c_in = if query_dim > 6 {
         Some(t.query.narrow(D::Minus1, 6, 1)?.squeeze(D::Minus1)?)
     } else {
@@ -249,7 +274,7 @@ pub fn loss(
         }
         _ => None,
     };
-    let restrict = c_in.filter(|_| corrects_only);
+    let restrict = c_in.clone().filter(|_| corrects_only);
     let weight = match (changed.clone(), restrict) {
         (Some(w), Some(s)) => Some((w * s)?),
         (w, s) => w.or(s),
@@ -260,9 +285,24 @@ pub fn loss(
     } else {
         weight.clone()
     };
+    // The flag's target: the truth's contact, or where the input has a correspondence
+    // whether that one is right (`keep_target`).
+    let c_flag = match (&c_in, config.keep_target) {
+        (Some(c_in), true) => {
+            let y_in = t.query.narrow(D::Minus1, 7, 3)?;
+            let d_in = t.query.narrow(D::Minus1, 10, 1)?.squeeze(D::Minus1)?;
+            let ty = config.keep_tolerance_y;
+            let y_ok = (y_in - &t.y)?.sqr()?.sum(D::Minus1)?.le(ty * ty)?;
+            let d_ok = (d_in - &t.d)?.abs()?.le(config.keep_tolerance_d_m)?;
+            let right = (y_ok.to_dtype(c.dtype())? * d_ok.to_dtype(c.dtype())?)?;
+            // c · (c_in·right + 1 − c_in)
+            (c * ((c_in * right)? + c_in.affine(-1.0, 1.0)?)?)?
+        }
+        _ => c.clone(),
+    };
     // −[pw·c·log σ(x) + (1 − c)·log(1 − σ(x))] = pw·c·softplus(−x) + (1 − c)·softplus(x)
-    let bce_points = ((c * config.pos_weight)? * softplus(&pred.c_logit.neg()?)?)?
-        .add(&(c.affine(-1.0, 1.0)? * softplus(&pred.c_logit)?)?)?;
+    let bce_points = ((&c_flag * config.pos_weight)? * softplus(&pred.c_logit.neg()?)?)?
+        .add(&(c_flag.affine(-1.0, 1.0)? * softplus(&pred.c_logit)?)?)?;
     let bce = match &c_weight {
         Some(w) => {
             let total_w = w.sum_all()?.to_scalar::<f32>()? as f64;
@@ -981,6 +1021,69 @@ mod tests {
         assert!((a.d - 1.0).abs() < 1e-6, "{a:?}");
         let (_, c) = loss(&predict(3.0, 0.0), &t, &config).unwrap();
         assert!(c.c < a.c - 1.0, "{c:?} {a:?}");
+    }
+
+    /// With `keep_target` the flag's target at an input correspondence is whether it is
+    /// right. Three true contacts with an input correspondence: A right, B with y off by
+    /// more than τ_y, C with d off by more than τ_d; D a true contact the input lacks
+    /// (target 1 whatever the input says there). Logit 0 everywhere, so each point costs
+    /// 6·ln 2 with target 1 and ln 2 with target 0.
+    #[test]
+    fn the_keep_target_keeps_only_the_right_correspondences() {
+        let dev = Device::Cpu;
+        let ty = TrainConfig::default().keep_tolerance_y as f32;
+        let td = TrainConfig::default().keep_tolerance_d_m as f32;
+        let mut query = vec![0.0f32; 4 * 11];
+        for p in 0..3 {
+            query[p * 11 + 6] = 1.0;
+        }
+        query[11 + 7] = 1.5 * ty; // B: y off
+        query[22 + 10] = -1.5 * td; // C: d off
+        query[7] = 0.5 * ty; // A: y and d within the tolerances
+        query[10] = 0.5 * td;
+        query[33 + 7] = 9.0; // D: no input correspondence, its y channel ignored
+        let t = BatchTensors {
+            input: Tensor::zeros((1, 1, 1, 11), candle_core::DType::F32, &dev).unwrap(),
+            query: Tensor::from_slice(&query, (1, 1, 4, 11), &dev).unwrap(),
+            c: Tensor::new(&[[[1.0f32, 1.0, 1.0, 1.0]]], &dev).unwrap(),
+            y: Tensor::zeros((1, 1, 4, 3), candle_core::DType::F32, &dev).unwrap(),
+            d: Tensor::zeros((1, 1, 4), candle_core::DType::F32, &dev).unwrap(),
+            w: Tensor::ones((1, 1, 4), candle_core::DType::F32, &dev).unwrap(),
+        };
+        let pred = Prediction {
+            c_logit: Tensor::zeros((1, 1, 4), candle_core::DType::F32, &dev).unwrap(),
+            y: Tensor::zeros((1, 1, 4, 3), candle_core::DType::F32, &dev).unwrap(),
+            d_dm: Tensor::zeros((1, 1, 4), candle_core::DType::F32, &dev).unwrap(),
+            conf_logit: None,
+            y_anchor_logit: None,
+        };
+        let ln2 = std::f64::consts::LN_2;
+        let keep = TrainConfig {
+            keep_target: true,
+            ..TrainConfig::default()
+        };
+        let (_, k) = loss(&pred, &t, &keep).unwrap();
+        // Targets 1, 0, 0, 1.
+        assert!(
+            (k.c - (6.0 + 1.0 + 1.0 + 6.0) * ln2 / 4.0).abs() < 1e-6,
+            "{k:?}"
+        );
+        // Without it every target is 1; y and d are scored alike either way.
+        let (_, plain) = loss(&pred, &t, &TrainConfig::default()).unwrap();
+        assert!((plain.c - 6.0 * ln2).abs() < 1e-6, "{plain:?}");
+        assert_eq!((k.y, k.d), (plain.y, plain.d));
+        // Over the input's correspondences alone: A, B, C with targets 1, 0, 0.
+        let restricted = TrainConfig {
+            input_correspondences_only: true,
+            ..keep
+        };
+        let (_, r) = loss(&pred, &t, &restricted).unwrap();
+        assert!((r.c - (6.0 + 1.0 + 1.0) * ln2 / 3.0).abs() < 1e-6, "{r:?}");
+        let plain_query = BatchTensors {
+            query: Tensor::zeros((1, 1, 4, 6), candle_core::DType::F32, &dev).unwrap(),
+            ..t
+        };
+        assert!(loss(&pred, &plain_query, &keep).is_err());
     }
 
     /// The confidence loss by hand. Points: A a true contact predicted exactly (target

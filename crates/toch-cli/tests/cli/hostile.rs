@@ -707,6 +707,33 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["--change-weight", "positive"],
         ),
         (
+            // The keep-or-drop target reads the input field at the query points too.
+            args(&[
+                "train",
+                "--data",
+                &p("not_a_dataset"),
+                "--keep-target",
+                "--out",
+                "OUT",
+            ]),
+            vec!["--keep-target", "residual", "`small`"],
+        ),
+        (
+            args(&[
+                "train",
+                "--data",
+                &p("not_a_dataset"),
+                "--config",
+                "residual",
+                "--keep-target",
+                "--keep-tolerance-mm",
+                "10,0",
+                "--out",
+                "OUT",
+            ]),
+            vec!["--keep-tolerance-mm", "two positive numbers"],
+        ),
+        (
             // A CPU-only build says how to get a CUDA one; a CUDA build without a GPU
             // says there is no usable device. Either way, before any data is read.
             args(&[
