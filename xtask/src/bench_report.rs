@@ -96,6 +96,27 @@ impl Acc {
         )
     }
 
+    /// Every figure of [`Acc::row`] and [`Acc::phase_row`] at full precision.
+    fn metrics(&self) -> serde_json::Value {
+        let n = self.n.max(1.0);
+        let [all, contact, approach] = self.phase_mpjpe;
+        let [n_all, n_contact, n_approach] = self.phase_frames;
+        let mean = |sum: f64, frames: f64| (frames > 0.0).then(|| sum / frames);
+        serde_json::json!({
+            "mpjpe_mm": self.mpjpe / n,
+            "mpvpe_mm": self.mpvpe / n,
+            "iv_cm3": self.iv / n,
+            "contact_iou_pct": self.ciou / n,
+            "pd_mm": self.pd / n,
+            "ad_mm": mean(self.ad, self.ad_frames),
+            "mpjpe_contact_frames_mm": mean(contact, n_contact),
+            "mpjpe_approach_frames_mm": mean(approach, n_approach),
+            "mpjpe_far_frames_mm": mean(all - contact - approach, n_all - n_contact - n_approach),
+            "mpjpe_held_frames_mm": mean(self.held_mpjpe, self.held_frames),
+            "mpjpe_not_held_frames_mm": mean(all - self.held_mpjpe, n_all - self.held_frames),
+        })
+    }
+
     fn row(&self, label: &str) -> String {
         let n = self.n.max(1.0);
         format!(
@@ -410,6 +431,7 @@ pub fn sequence_flags(ks: &std::ops::Range<usize>) -> String {
     }
 }
 
+/// Runs the report; returns every row's metrics at full precision (for `--json`).
 pub fn run(
     ks: std::ops::Range<usize>,
     split_name: &str,
@@ -418,7 +440,7 @@ pub fn run(
     protocols: Option<&str>,
     only_methods: Option<&str>,
     hand_model: &str,
-) -> Result<()> {
+) -> Result<serde_json::Value> {
     let (options, flags) = overrides.apply()?;
     let wanted: Vec<bool> = match only_methods {
         None => vec![true; METHOD_KEYS.len()],
@@ -625,9 +647,24 @@ pub fn run(
     }
     md += "The paper's own GRAB-B numbers, for reference (real GRAB, the paper's model): MPJPE 17.3 → 10.3 mm, IV 2.20 → 1.78 cm³, C-IoU 1.76 → 26.6 %.\n\n";
     md += END;
+    let protocols: serde_json::Map<String, serde_json::Value> = rows
+        .iter()
+        .enumerate()
+        .map(|(pi, row)| {
+            let by_method: serde_json::Map<String, serde_json::Value> = METHOD_KEYS
+                .iter()
+                .enumerate()
+                .filter(|(mi, _)| wanted[*mi])
+                .map(|(mi, key)| (key.to_string(), table[pi][mi].metrics()))
+                .collect();
+            (row.key.to_string(), by_method.into())
+        })
+        .collect();
+    let metrics =
+        serde_json::json!({ "command": command, "frames": frames, "protocols": protocols });
     if !write_doc {
         println!("{md}");
-        return Ok(());
+        return Ok(metrics);
     }
     let doc_path = Path::new("docs/BENCHMARKS.md");
     let doc = std::fs::read_to_string(doc_path)?;
@@ -637,5 +674,5 @@ pub fn run(
     };
     toch_formats::write_atomic(doc_path, new.as_bytes())?;
     println!("{md}");
-    Ok(())
+    Ok(metrics)
 }

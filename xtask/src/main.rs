@@ -177,6 +177,10 @@ enum Cmd {
         /// MANO file (.pkl/.npz); another than `builtin` is printed only.
         #[arg(long, default_value = "builtin")]
         hand_model: String,
+        /// Also write every row's metrics at full precision to this JSON file (for
+        /// comparing runs finer than the tables' one decimal).
+        #[arg(long, value_name = "FILE")]
+        json: Option<std::path::PathBuf>,
     },
     /// Score a checkpoint's denoised fields against ground-truth fields on synthetic
     /// sequences of the validation (or test) objects, for each stitching rule and
@@ -285,6 +289,7 @@ fn main() -> Result<()> {
             methods,
             weights,
             hand_model,
+            json,
         } => bench_report::run(
             bench_report::sequence_range(first_sequence, sequences)?,
             &split,
@@ -309,7 +314,14 @@ fn main() -> Result<()> {
             protocols.as_deref(),
             methods.as_deref(),
             &hand_model,
-        ),
+        )
+        .and_then(|metrics| match json {
+            Some(path) => Ok(toch_formats::write_atomic(
+                &path,
+                serde_json::to_string_pretty(&metrics)?.as_bytes(),
+            )?),
+            None => Ok(()),
+        }),
         Cmd::NetEval {
             checkpoint,
             split,

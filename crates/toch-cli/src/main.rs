@@ -3,6 +3,7 @@
 //! Subcommands are thin: they parse arguments, call the library crates, and print or
 //! write files. All logic lives in the crates below.
 
+mod average;
 mod common;
 mod dataset;
 mod demo;
@@ -83,6 +84,8 @@ enum Command {
     Dataset(dataset::Args),
     /// Train the denoising auto-encoder on dataset shards.
     Train(train::Args),
+    /// Average the weights of checkpoints fine-tuned from one warm start (a model soup).
+    Average(average::Args),
     /// Refine a noisy sequence: fields, auto-encoder, hand fitting.
     Refine(refine::Args),
     /// Grasp transfer: decode a sequence's fields on another object and fit the hand.
@@ -111,6 +114,7 @@ fn main() -> ExitCode {
         Command::Perturb(args) => perturb::run(&args),
         Command::Dataset(args) => dataset::run(&args),
         Command::Train(args) => train::run(&args),
+        Command::Average(args) => average::run(&args),
         Command::Refine(args) => refine::run(&args),
         Command::Transfer(args) => refine::transfer(&args),
         Command::Eval(args) => eval::run(&args),

@@ -136,13 +136,6 @@ pub fn run(args: &Args) -> Result<()> {
              with --init"
         );
     }
-    if args.change_weight != 1.0 && !config.query_field {
-        bail!(
-            "--change-weight needs a configuration whose queries see the input field \
-             (residual); `{}` does not",
-            config.name
-        );
-    }
     let keep_tolerance_mm = &args.keep_tolerance_mm;
     if keep_tolerance_mm.len() != 2 || !keep_tolerance_mm.iter().all(|x| x.is_finite() && *x > 0.0)
     {
@@ -150,17 +143,20 @@ pub fn run(args: &Args) -> Result<()> {
             "--keep-tolerance-mm takes two positive numbers, Y_MM,D_MM, not {keep_tolerance_mm:?}"
         );
     }
-    if args.keep_target && !config.query_field {
+    let field_options = [
+        ("--change-weight", args.change_weight != 1.0),
+        ("--keep-target", args.keep_target),
+        (
+            "--input-correspondences-only",
+            args.input_correspondences_only,
+        ),
+    ];
+    if !config.query_field
+        && let Some((flag, _)) = field_options.iter().find(|(_, set)| *set)
+    {
         bail!(
-            "--keep-target needs a configuration whose queries see the input field \
-             (residual); `{}` does not",
-            config.name
-        );
-    }
-    if args.input_correspondences_only && !config.query_field {
-        bail!(
-            "--input-correspondences-only needs a configuration whose queries see the input \
-             field (residual); `{}` does not",
+            "{flag} needs a configuration whose queries see the input field (residual); `{}` \
+             does not",
             config.name
         );
     }

@@ -334,6 +334,88 @@ impl Checkpoint {
         Ok(())
     }
 
+    /// The element-wise mean of several checkpoints' weights: a "model soup" (Wortsman
+    /// et al., ICML 2022). Runs fine-tuned from one warm start with different seeds stay
+    /// in one basin of the loss, so the mean of their weights is itself a model, often
+    /// better than each of them and no slower to run. Runs from different random starts
+    /// are not in one basin, and their mean is not a model; nothing here can tell.
+    ///
+    /// All must have the same layers ([`NetConfig::architecture`]), canonical hand space
+    /// and input hand ([`CheckpointMeta::input_hand`]), else a clear error naming the
+    /// first that differs. The mean is summed in f64 in the order given, so the result
+    /// does not depend on anything else. The description is the first's, with
+    /// `training` set to the caller's account of the sources and no metrics.
+    pub fn average(sources: &[&Checkpoint], training: serde_json::Value) -> Result<Checkpoint> {
+        let Some(first) = sources.first() else {
+            return Err(NetError::Invalid(
+                "averaging needs at least one checkpoint".into(),
+            ));
+        };
+        let base = &first.meta;
+        for (i, s) in sources.iter().enumerate().skip(1) {
+            let m = &s.meta;
+            let differs = if m.config.architecture() != base.config.architecture() {
+                Some(format!(
+                    "it is the `{}` configuration, the first is `{}`: their layers differ",
+                    m.config.name, base.config.name
+                ))
+            } else if !base.has_canonical_space(m.canonical_scale, m.canonical_centre) {
+                Some(format!(
+                    "its canonical hand space (trained on {}) is not the first's ({})",
+                    m.hand_models.join(", "),
+                    base.hand_models.join(", ")
+                ))
+            } else if m.input_hand != base.input_hand {
+                Some(format!(
+                    "it was trained on the fields of the `{}` hand, the first on those of the `{}` hand",
+                    m.input_hand, base.input_hand
+                ))
+            } else {
+                None
+            };
+            if let Some(why) = differs {
+                return Err(NetError::Invalid(format!(
+                    "checkpoint {} of {} cannot be averaged with the first: {why}",
+                    i + 1,
+                    sources.len()
+                )));
+            }
+        }
+        let meta = CheckpointMeta {
+            training,
+            metrics: serde_json::Value::Null,
+            ..base.clone()
+        };
+        let device = first.model_device()?;
+        let ck = Checkpoint::init(&meta.config.clone(), meta, 0, &device)?;
+        let maps = sources
+            .iter()
+            .map(|s| {
+                s.named_vars()
+                    .map(|v| v.into_iter().collect::<std::collections::HashMap<_, _>>())
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let n = sources.len() as f64;
+        for (name, var) in ck.named_vars()? {
+            let mut sum: Option<Tensor> = None;
+            for map in &maps {
+                let t = map[&name]
+                    .as_tensor()
+                    .to_device(&device)?
+                    .to_dtype(DType::F64)?;
+                sum = Some(match sum {
+                    Some(acc) => (acc + t)?,
+                    None => t,
+                });
+            }
+            if let Some(sum) = sum {
+                var.set(&(sum / n)?.to_dtype(DType::F32)?)?;
+            }
+        }
+        ck.flush_subnormal_weights()?;
+        Ok(ck)
+    }
+
     /// Sets the anchors of [`NetConfig::y_anchors`] (`K` canonical points, for example
     /// from [`crate::y_anchors_from`]); an error if the model has none or `K` differs.
     pub fn set_y_anchors(&mut self, anchors: &[[f32; 3]]) -> Result<()> {

@@ -2,6 +2,28 @@
 
 use serde::{Deserialize, Serialize};
 
+/// Where each part of a query point's channels starts ([`NetConfig::query_dim`]). The
+/// dataset, inference, the model and the loss all read and write queries by these.
+pub mod query_channel {
+    /// Position (3), then normal (3), in the object frame.
+    pub const POSITION: usize = 0;
+    /// The input field's contact flag `c` (1), with [`super::NetConfig::query_field`].
+    pub const FIELD: usize = 6;
+    /// The input field's `y` (3), on the canonical hand.
+    pub const FIELD_Y: usize = FIELD + 1;
+    /// The input field's `d` (1), metres.
+    pub const FIELD_D: usize = FIELD_Y + 3;
+    /// The fraction of the point's neighbours with a correspondence (1), with
+    /// [`super::NetConfig::neighbours`].
+    pub const NEIGHBOURS: usize = FIELD_D + 1;
+    /// The neighbours' mean `y` (3).
+    pub const NEIGHBOURS_Y: usize = NEIGHBOURS + 1;
+    /// The neighbours' mean `d` (1), metres.
+    pub const NEIGHBOURS_D: usize = NEIGHBOURS_Y + 3;
+    /// One past the last channel.
+    pub const END: usize = NEIGHBOURS_D + 1;
+}
+
 /// Widths and sizes of a [`crate::TemporalPointAE`].
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct NetConfig {
@@ -192,14 +214,15 @@ impl NetConfig {
         }
     }
 
-    /// Per-point channels of a query: position and normal (6), plus the input field's
-    /// `c, y, d` (5) with [`NetConfig::query_field`], plus the neighbours' fraction with a
-    /// correspondence, mean y and mean d (5) with [`NetConfig::neighbours`].
+    /// Per-point channels of a query ([`query_channel`]): position and normal (6), plus
+    /// the input field's `c, y, d` (5) with [`NetConfig::query_field`], plus the
+    /// neighbours' fraction with a correspondence, mean y and mean d (5) with
+    /// [`NetConfig::neighbours`].
     pub fn query_dim(&self) -> usize {
         match (self.query_field, self.reads_neighbours()) {
-            (false, _) => 6,
-            (true, false) => 11,
-            (true, true) => 16,
+            (false, _) => query_channel::FIELD,
+            (true, false) => query_channel::NEIGHBOURS,
+            (true, true) => query_channel::END,
         }
     }
 

@@ -20,6 +20,7 @@ use rayon::prelude::*;
 use toch_field::{FieldShard, Manifest, ObjectPoints, SparseField};
 
 use crate::config::NetConfig;
+use crate::config::query_channel::{FIELD, FIELD_D, FIELD_Y, NEIGHBOURS, POSITION};
 use crate::error::{NetError, Result};
 use crate::neighbours::{NeighbourTable, neighbour_field};
 
@@ -286,8 +287,8 @@ impl FieldDataset {
                     let x = rot * obj.points[p as usize];
                     let nn = rot * obj.normals[p as usize];
                     let o = (base_q + k) * qd;
-                    out.query[o..o + 3].copy_from_slice(&x.to_array());
-                    out.query[o + 3..o + 6].copy_from_slice(&nn.to_array());
+                    out.query[o + POSITION..o + POSITION + 3].copy_from_slice(&x.to_array());
+                    out.query[o + POSITION + 3..o + FIELD].copy_from_slice(&nn.to_array());
                 }
                 if config.query_field {
                     fill_query_field(noisy, frame, &slot, base_q, qd, &mut out.query);
@@ -295,7 +296,7 @@ impl FieldDataset {
                 if let Some(table) = &table {
                     dense.set(noisy, frame);
                     for (k, &p) in perm[ne..ne + nq].iter().enumerate() {
-                        let o = (base_q + k) * qd + 11;
+                        let o = (base_q + k) * qd + NEIGHBOURS;
                         out.query[o..o + 5].copy_from_slice(&neighbour_field(
                             table.of(p as usize),
                             &dense.c,
@@ -372,9 +373,9 @@ fn fill_query_field(
         let s = slot[i as usize];
         if s < 0 && s != i32::MIN {
             let o = (base_q + (-(s + 1)) as usize) * qd;
-            query[o + 6] = 1.0;
-            query[o + 7..o + 10].copy_from_slice(&yv.to_array());
-            query[o + 10] = dv;
+            query[o + FIELD] = 1.0;
+            query[o + FIELD_Y..o + FIELD_D].copy_from_slice(&yv.to_array());
+            query[o + FIELD_D] = dv;
         }
     }
 }

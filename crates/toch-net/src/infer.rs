@@ -12,6 +12,7 @@ use glam::Vec3;
 use toch_field::{ObjectPoints, TochField};
 
 use crate::checkpoint::Checkpoint;
+use crate::config::query_channel::{END, FIELD, FIELD_D, FIELD_Y, NEIGHBOURS};
 use crate::data::NormalisedPoints;
 use crate::error::{NetError, Result};
 use crate::model::{TemporalPointAE, frames_per_pass};
@@ -220,14 +221,15 @@ pub fn transfer(
                 let base = w * nq * qd;
                 for (k, &i) in decoded.iter().enumerate() {
                     let o = base + k * qd;
-                    frame_query[o..o + 6].copy_from_slice(&query[i * 6..i * 6 + 6]);
+                    frame_query[o..o + FIELD].copy_from_slice(&query[i * 6..i * 6 + 6]);
                     if source.c[f][i] {
-                        frame_query[o + 6] = 1.0;
-                        frame_query[o + 7..o + 10].copy_from_slice(&source.y[f][i].to_array());
-                        frame_query[o + 10] = source.d[f][i];
+                        frame_query[o + FIELD] = 1.0;
+                        frame_query[o + FIELD_Y..o + FIELD_D]
+                            .copy_from_slice(&source.y[f][i].to_array());
+                        frame_query[o + FIELD_D] = source.d[f][i];
                     }
                     if let Some(table) = &table {
-                        frame_query[o + 11..o + 16].copy_from_slice(&neighbour_field(
+                        frame_query[o + NEIGHBOURS..o + END].copy_from_slice(&neighbour_field(
                             table.of(i),
                             &source.c[f],
                             &source.y[f],

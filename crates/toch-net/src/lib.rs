@@ -29,7 +29,7 @@ pub mod neighbours;
 pub mod train;
 
 pub use checkpoint::{CHECKPOINT_FORMAT, Checkpoint, CheckpointMeta};
-pub use config::NetConfig;
+pub use config::{NetConfig, query_channel};
 pub use error::{NetError, Result};
 pub use infer::{
     InferOptions, Stitch, check_compatible, check_space, contact_confidence, denoise, transfer,

@@ -4,7 +4,7 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::config::NetConfig;
+use crate::config::{NetConfig, query_channel};
 use crate::layers::{BiGru, PointLinear, PointNetBlock, PointTemporal};
 
 /// What the decoder predicts for each query point of each frame.
@@ -297,20 +297,25 @@ impl TemporalPointAE {
         if let Some((corr_nb, dist_nb)) = &self.dec_nb {
             // Where some neighbours have a correspondence, a correction of their mean y
             // and d; where none has, the decoder's own y and d.
-            let near = q.narrow(2, 11, 1)?.gt(0f32)?.to_dtype(h.dtype())?;
+            let near = q
+                .narrow(2, query_channel::NEIGHBOURS, 1)?
+                .gt(0f32)?
+                .to_dtype(h.dtype())?;
             let far = (1.0 - &near)?;
-            let y_nb = (q.narrow(2, 12, 3)? + corr_nb.forward(&h)?)?;
-            let d_nb = ((q.narrow(2, 15, 1)? * 10.0)? + dist_nb.forward(&h)?)?;
+            let y_nb = (q.narrow(2, query_channel::NEIGHBOURS_Y, 3)? + corr_nb.forward(&h)?)?;
+            let d_nb =
+                ((q.narrow(2, query_channel::NEIGHBOURS_D, 1)? * 10.0)? + dist_nb.forward(&h)?)?;
             y = (y.broadcast_mul(&far)? + y_nb.broadcast_mul(&near)?)?;
             d_dm = (d_dm.broadcast_mul(&far)? + d_nb.broadcast_mul(&near)?)?;
         }
         if let Some((corr_res, dist_res)) = &self.dec_res {
             // Where the input has a correspondence, a correction of its y and d (d in
             // decimetres); elsewhere the decoder's own y and d, as without the field.
-            let c_in = q.narrow(2, 6, 1)?;
+            let c_in = q.narrow(2, query_channel::FIELD, 1)?;
             let keep = (1.0 - &c_in)?;
-            let y_in = (q.narrow(2, 7, 3)? + corr_res.forward(&h)?)?;
-            let d_in = ((q.narrow(2, 10, 1)? * 10.0)? + dist_res.forward(&h)?)?;
+            let y_in = (q.narrow(2, query_channel::FIELD_Y, 3)? + corr_res.forward(&h)?)?;
+            let d_in =
+                ((q.narrow(2, query_channel::FIELD_D, 1)? * 10.0)? + dist_res.forward(&h)?)?;
             y = (y.broadcast_mul(&keep)? + y_in.broadcast_mul(&c_in)?)?;
             d_dm = (d_dm.broadcast_mul(&keep)? + d_in.broadcast_mul(&c_in)?)?;
         }

@@ -12,6 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{Checkpoint, CheckpointMeta};
+use crate::config::query_channel;
 use crate::data::{Batch, FieldDataset, Sampling};
 use crate::error::{NetError, Result};
 use crate::model::Prediction;
@@ -91,7 +92,9 @@ pub struct TrainConfig {
     #[serde(default)]
     pub keep_target: bool,
     /// τ_y of [`TrainConfig::keep_target`], canonical units (the default 0.05 ≈ 10 mm at
-    /// TOCH's scale of 5.18 per metre).
+    /// TOCH's scale of 5.18 per metre). Canonical units are the dataset's: a tolerance in
+    /// millimetres on the hand is that times the manifest's canonical scale per metre
+    /// (`toch-cli train --keep-tolerance-mm` converts it so).
     #[serde(default = "confidence_tolerance_y")]
     pub keep_tolerance_y: f64,
     /// τ_d of [`TrainConfig::keep_target`], metres.
@@ -148,6 +151,25 @@ fn confidence_tolerance_d_m() -> f64 {
 }
 
 impl TrainConfig {
+    /// Refuses the options that need a model reading the input field at its query
+    /// points ([`crate::NetConfig::query_field`]) when the model does not.
+    pub fn check_query_field(&self, model_reads_field: bool) -> Result<()> {
+        let needs = if self.input_correspondences_only {
+            "a loss over the input's correspondences alone"
+        } else if self.keep_target {
+            "a keep-or-drop target"
+        } else {
+            return Ok(());
+        };
+        if model_reads_field {
+            return Ok(());
+        }
+        Err(NetError::Invalid(format!(
+            "{needs} needs a model that reads the input field at its query points (a \
+             residual decoder)"
+        )))
+    }
+
     /// The learning rate at fractional epoch `e` (PyTorch's CosineAnnealingWarmRestarts
     /// stepped every iteration).
     pub fn lr_at(&self, e: f64) -> f64 {
@@ -250,19 +272,16 @@ pub fn loss(
 ) -> Result<(Tensor, LossParts)> {
     let corrects_only = config.input_correspondences_only;
     let c = &t.c;
-    let query_dim = t.query.dim(D::Minus1)?;
-    if corrects_only && query_dim <= 6 {
-        return Err(NetError::Invalid(
-            "a loss over the input's correspondences alone needs a model that reads the input field at its query points (a residual decoder)".into(),
-        ));
+    let reads_field = t.query.dim(D::Minus1)? > query_channel::FIELD;
+    if !reads_field {
+        config.check_query_field(false)?;
     }
-    if config.keep_target && query_dim <= 6 {
-        return Err(NetError::Invalid(
-            "a keep-or-drop target needs a model that reads the input field at its query points (a residual decoder)".into(),
-        ));
-    }
-    let c_in = if query_dim > 6 {
-        Some(t.query.narrow(D::Minus1, 6, 1)?.squeeze(D::Minus1)?)
+    let c_in = if reads_field {
+        Some(
+            t.query
+                .narrow(D::Minus1, query_channel::FIELD, 1)?
+                .squeeze(D::Minus1)?,
+        )
     } else {
         None
     };
@@ -289,8 +308,11 @@ pub fn loss(
     // whether that one is right (`keep_target`).
     let c_flag = match (&c_in, config.keep_target) {
         (Some(c_in), true) => {
-            let y_in = t.query.narrow(D::Minus1, 7, 3)?;
-            let d_in = t.query.narrow(D::Minus1, 10, 1)?.squeeze(D::Minus1)?;
+            let y_in = t.query.narrow(D::Minus1, query_channel::FIELD_Y, 3)?;
+            let d_in = t
+                .query
+                .narrow(D::Minus1, query_channel::FIELD_D, 1)?
+                .squeeze(D::Minus1)?;
             let ty = config.keep_tolerance_y;
             let y_ok = (y_in - &t.y)?.sqr()?.sum(D::Minus1)?.le(ty * ty)?;
             let d_ok = (d_in - &t.d)?.abs()?.le(config.keep_tolerance_d_m)?;
@@ -767,6 +789,7 @@ pub fn train(
         path: out.display().to_string(),
         source: e,
     })?;
+    config.check_query_field(ck.meta.config.query_field)?;
     let mut named = ck.named_vars()?;
     if config.train_only_confidence {
         if !ck.meta.config.confidence_head {

@@ -312,6 +312,66 @@ fn checkpoints_for_another_model_or_hand_are_refused() {
     assert!(e.contains("canonical space"), "{e}");
 }
 
+/// `Checkpoint::average` is the mean of its sources, weight by weight (checked on every
+/// tensor against a mean computed here), one checkpoint averages to itself, and models
+/// of other layers, another hand space or another input hand are refused.
+#[test]
+fn averaging_checkpoints_takes_the_mean_of_each_weight_and_refuses_other_models() {
+    let config = NetConfig::tiny();
+    let a = Checkpoint::init(&config, common::meta(&config), 1, &cpu()).unwrap();
+    let b = Checkpoint::init(&config, common::meta(&config), 2, &cpu()).unwrap();
+    let c = Checkpoint::init(&config, common::meta(&config), 3, &cpu()).unwrap();
+    let training = serde_json::json!({ "averaged": ["a", "b", "c"] });
+    let soup = Checkpoint::average(&[&a, &b, &c], training.clone()).unwrap();
+    assert_eq!(soup.meta.training, training);
+    assert_eq!(soup.meta.config, config);
+    let values = |ck: &Checkpoint| -> Vec<(String, Vec<f32>)> {
+        ck.named_vars()
+            .unwrap()
+            .into_iter()
+            .map(|(k, v)| (k, v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()))
+            .collect()
+    };
+    let (va, vb, vc, vs) = (values(&a), values(&b), values(&c), values(&soup));
+    assert_eq!(vs.len(), va.len());
+    let mut differing = 0;
+    for (((ka, xa), (_, xb)), ((_, xc), (ks, xs))) in va.iter().zip(&vb).zip(vc.iter().zip(&vs)) {
+        assert_eq!(ka, ks);
+        for (i, s) in xs.iter().enumerate() {
+            let mean = (xa[i] as f64 + xb[i] as f64 + xc[i] as f64) / 3.0;
+            assert!(
+                (*s as f64 - mean).abs() <= 1e-7 * (1.0 + mean.abs()),
+                "{ka}[{i}]"
+            );
+            differing += usize::from(xa[i] != xb[i]);
+        }
+    }
+    // The sources differ, so the mean is not any one of them.
+    assert!(differing > 100, "{differing}");
+    let alone = Checkpoint::average(&[&a], serde_json::Value::Null).unwrap();
+    assert_eq!(values(&alone), va);
+
+    let refused = |sources: &[&Checkpoint], words: &[&str]| {
+        let e = Checkpoint::average(sources, serde_json::Value::Null)
+            .unwrap_err()
+            .to_string();
+        assert!(words.iter().all(|w| e.contains(w)), "{e}");
+    };
+    let small = NetConfig::small();
+    let other = Checkpoint::init(&small, common::meta(&small), 0, &cpu()).unwrap();
+    refused(&[&a, &other], &["checkpoint 2 of 2", "layers differ"]);
+    let mut far = Checkpoint::init(&config, common::meta(&config), 4, &cpu()).unwrap();
+    far.meta.canonical_scale *= 2.0;
+    refused(
+        &[&a, &b, &far],
+        &["checkpoint 3 of 3", "canonical hand space"],
+    );
+    let mut fitted = Checkpoint::init(&config, common::meta(&config), 5, &cpu()).unwrap();
+    fitted.meta.input_hand = "temporal-fit".into();
+    refused(&[&a, &fitted], &["temporal-fit"]);
+    refused(&[], &["at least one"]);
+}
+
 /// `copy_weights_from` (`train --init`) gives a model with the source's outputs, with
 /// other points per window allowed; other widths or another hand space are refused and
 /// leave the model as it was.

@@ -243,6 +243,13 @@ fn every_command_refuses_broken_input_cleanly() {
     let f = setup();
     let cube = fixture("077_rubiks_cube.ply").display().to_string();
     let p = |n: &str| f.p(n);
+    let ck = |n: &str| {
+        crate::common::root()
+            .join("fixtures/checkpoints")
+            .join(n)
+            .display()
+            .to_string()
+    };
     // (arguments with OUT for the output path, words the one-line error must contain)
     let cases: Vec<(Vec<String>, Vec<&str>)> = vec![
         (args(&["inspect", &p("cut_mesh.ply")]), vec!["cut_mesh.ply"]),
@@ -723,6 +730,17 @@ fn every_command_refuses_broken_input_cleanly() {
                 "train",
                 "--data",
                 &p("not_a_dataset"),
+                "--input-correspondences-only",
+                "--out",
+                "OUT",
+            ]),
+            vec!["--input-correspondences-only", "residual", "`small`"],
+        ),
+        (
+            args(&[
+                "train",
+                "--data",
+                &p("not_a_dataset"),
                 "--config",
                 "residual",
                 "--keep-target",
@@ -732,6 +750,27 @@ fn every_command_refuses_broken_input_cleanly() {
                 "OUT",
             ]),
             vec!["--keep-tolerance-mm", "two positive numbers"],
+        ),
+        (
+            // The mean of two models of other layers is no model.
+            args(&[
+                "average",
+                &ck("small"),
+                &ck("residual-cascade-v2"),
+                "--out",
+                "OUT",
+            ]),
+            vec!["checkpoint 2 of 2", "`residual`", "layers differ"],
+        ),
+        (
+            args(&[
+                "average",
+                &ck("small"),
+                &p("no_such_checkpoint"),
+                "--out",
+                "OUT",
+            ]),
+            vec!["no_such_checkpoint", "no such file"],
         ),
         (
             // A CPU-only build says how to get a CUDA one; a CUDA build without a GPU
