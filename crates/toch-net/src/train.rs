@@ -154,16 +154,15 @@ impl TrainConfig {
     /// Refuses the options that need a model reading the input field at its query
     /// points ([`crate::NetConfig::query_field`]) when the model does not.
     pub fn check_query_field(&self, model_reads_field: bool) -> Result<()> {
-        let needs = if self.input_correspondences_only {
+        let needs = if model_reads_field {
+            return Ok(());
+        } else if self.input_correspondences_only {
             "a loss over the input's correspondences alone"
         } else if self.keep_target {
             "a keep-or-drop target"
         } else {
             return Ok(());
         };
-        if model_reads_field {
-            return Ok(());
-        }
         Err(NetError::Invalid(format!(
             "{needs} needs a model that reads the input field at its query points (a \
              residual decoder)"
@@ -273,9 +272,7 @@ pub fn loss(
     let corrects_only = config.input_correspondences_only;
     let c = &t.c;
     let reads_field = t.query.dim(D::Minus1)? > query_channel::FIELD;
-    if !reads_field {
-        config.check_query_field(false)?;
-    }
+    config.check_query_field(reads_field)?;
     let c_in = if reads_field {
         Some(
             t.query
