@@ -73,47 +73,51 @@ impl Acc {
         }
     }
 
-    /// MPJPE over the contact frames, the approach frames and the rest (the hand far
-    /// from the object), mm, each with its share of the frames.
-    fn phase_row(&self, label: &str) -> String {
+    /// MPJPE (mm, `None` without frames) and frames of the contact frames, the approach
+    /// frames, the rest (the hand far from the object), the held frames and the others.
+    fn phases(&self) -> [(Option<f64>, f64); 5] {
         let [all, contact, approach] = self.phase_mpjpe;
         let [n_all, n_contact, n_approach] = self.phase_frames;
-        let n_far = n_all - n_contact - n_approach;
-        let cell = |sum: f64, n: f64| {
-            if n > 0.0 {
-                format!("{:.1} ({:.0} %)", sum / n, 100.0 * n / n_all.max(1.0))
-            } else {
-                "n/a".into()
-            }
-        };
-        format!(
-            "| {label} | {} | {} | {} | {} | {} |\n",
-            cell(contact, n_contact),
-            cell(approach, n_approach),
-            cell(all - contact - approach, n_far),
-            cell(self.held_mpjpe, self.held_frames),
-            cell(all - self.held_mpjpe, n_all - self.held_frames)
-        )
+        let phase = |sum: f64, n: f64| ((n > 0.0).then(|| sum / n), n);
+        [
+            phase(contact, n_contact),
+            phase(approach, n_approach),
+            phase(all - contact - approach, n_all - n_contact - n_approach),
+            phase(self.held_mpjpe, self.held_frames),
+            phase(all - self.held_mpjpe, n_all - self.held_frames),
+        ]
     }
 
-    /// Every figure of [`Acc::row`] and [`Acc::phase_row`] at full precision.
+    /// [`Acc::phases`] as a table row, each MPJPE with its share of the frames.
+    fn phase_row(&self, label: &str) -> String {
+        let n_all = self.phase_frames[0];
+        let cells: Vec<String> = self
+            .phases()
+            .iter()
+            .map(|(mean, n)| match mean {
+                Some(m) => format!("{m:.1} ({:.0} %)", 100.0 * n / n_all.max(1.0)),
+                None => "n/a".into(),
+            })
+            .collect();
+        format!("| {label} | {} |\n", cells.join(" | "))
+    }
+
+    /// Every figure of [`Acc::row`] and [`Acc::phases`] at full precision.
     fn metrics(&self) -> serde_json::Value {
         let n = self.n.max(1.0);
-        let [all, contact, approach] = self.phase_mpjpe;
-        let [n_all, n_contact, n_approach] = self.phase_frames;
-        let mean = |sum: f64, frames: f64| (frames > 0.0).then(|| sum / frames);
+        let [contact, approach, far, held, not_held] = self.phases().map(|(mean, _)| mean);
         serde_json::json!({
             "mpjpe_mm": self.mpjpe / n,
             "mpvpe_mm": self.mpvpe / n,
             "iv_cm3": self.iv / n,
             "contact_iou_pct": self.ciou / n,
             "pd_mm": self.pd / n,
-            "ad_mm": mean(self.ad, self.ad_frames),
-            "mpjpe_contact_frames_mm": mean(contact, n_contact),
-            "mpjpe_approach_frames_mm": mean(approach, n_approach),
-            "mpjpe_far_frames_mm": mean(all - contact - approach, n_all - n_contact - n_approach),
-            "mpjpe_held_frames_mm": mean(self.held_mpjpe, self.held_frames),
-            "mpjpe_not_held_frames_mm": mean(all - self.held_mpjpe, n_all - self.held_frames),
+            "ad_mm": (self.ad_frames > 0.0).then(|| self.ad / self.ad_frames),
+            "mpjpe_contact_frames_mm": contact,
+            "mpjpe_approach_frames_mm": approach,
+            "mpjpe_far_frames_mm": far,
+            "mpjpe_held_frames_mm": held,
+            "mpjpe_not_held_frames_mm": not_held,
         })
     }
 

@@ -397,20 +397,17 @@ impl Checkpoint {
             .collect::<Result<Vec<_>>>()?;
         let n = sources.len() as f64;
         for (name, var) in ck.named_vars()? {
-            let mut sum: Option<Tensor> = None;
-            for map in &maps {
-                let t = map[&name]
+            let of = |map: &std::collections::HashMap<String, candle_core::Var>| {
+                map[&name]
                     .as_tensor()
                     .to_device(&device)?
-                    .to_dtype(DType::F64)?;
-                sum = Some(match sum {
-                    Some(acc) => (acc + t)?,
-                    None => t,
-                });
+                    .to_dtype(DType::F64)
+            };
+            let mut sum = of(&maps[0])?;
+            for map in &maps[1..] {
+                sum = (sum + of(map)?)?;
             }
-            if let Some(sum) = sum {
-                var.set(&(sum / n)?.to_dtype(DType::F32)?)?;
-            }
+            var.set(&(sum / n)?.to_dtype(DType::F32)?)?;
         }
         ck.flush_subnormal_weights()?;
         Ok(ck)

@@ -251,7 +251,7 @@ fn every_command_refuses_broken_input_cleanly() {
             .to_string()
     };
     // (arguments with OUT for the output path, words the one-line error must contain)
-    let cases: Vec<(Vec<String>, Vec<&str>)> = vec![
+    let mut cases: Vec<(Vec<String>, Vec<&str>)> = vec![
         (args(&["inspect", &p("cut_mesh.ply")]), vec!["cut_mesh.ply"]),
         (args(&["inspect", &p("empty.ply")]), vec!["empty.ply"]),
         (args(&["inspect", &p("inf.ply")]), vec!["inf.ply"]),
@@ -687,19 +687,6 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["--y-weight", "≥ 0"],
         ),
         (
-            // Only a residual configuration's queries carry the input's c.
-            args(&[
-                "train",
-                "--data",
-                &p("not_a_dataset"),
-                "--change-weight",
-                "3",
-                "--out",
-                "OUT",
-            ]),
-            vec!["--change-weight", "residual", "`small`"],
-        ),
-        (
             args(&[
                 "train",
                 "--data",
@@ -712,29 +699,6 @@ fn every_command_refuses_broken_input_cleanly() {
                 "OUT",
             ]),
             vec!["--change-weight", "positive"],
-        ),
-        (
-            // The keep-or-drop target reads the input field at the query points too.
-            args(&[
-                "train",
-                "--data",
-                &p("not_a_dataset"),
-                "--keep-target",
-                "--out",
-                "OUT",
-            ]),
-            vec!["--keep-target", "residual", "`small`"],
-        ),
-        (
-            args(&[
-                "train",
-                "--data",
-                &p("not_a_dataset"),
-                "--input-correspondences-only",
-                "--out",
-                "OUT",
-            ]),
-            vec!["--input-correspondences-only", "residual", "`small`"],
         ),
         (
             args(&[
@@ -786,6 +750,17 @@ fn every_command_refuses_broken_input_cleanly() {
             vec!["--cuda", "CUDA"],
         ),
     ];
+    // Only a residual configuration's queries carry the input field: each option that
+    // reads it is refused with the default `small`.
+    for flag in [
+        &["--change-weight", "3"][..],
+        &["--keep-target"],
+        &["--input-correspondences-only"],
+    ] {
+        let mut argv = args(&["train", "--data", &p("not_a_dataset"), "--out", "OUT"]);
+        argv.extend(args(flag));
+        cases.push((argv, vec![flag[0], "residual", "`small`"]));
+    }
     let mut failures = Vec::new();
     for (i, (argv, needles)) in cases.iter().enumerate() {
         let out_path = f.dir.path().join(format!("out_{i}.npz"));
