@@ -91,19 +91,15 @@ def floors(n, fps):
     """Summed over the n frames of a hold, for AR(1) and then i.i.d. noise: refine's
     window, one average over the hold, the GLS mean."""
     idx = np.arange(n)
+    lag = np.abs(idx[:, None] - idx[None, :])
+    # Row t: frame t's window weights, cut at 3 sigma (as hold.rs) and to the hold.
+    sigma = WINDOW_S * fps
+    weights = np.where(lag <= np.ceil(3 * sigma), np.exp(-0.5 * (lag / sigma) ** 2), 0.0)
+    weights /= weights.sum(axis=1, keepdims=True)
+    plain, ones = np.full(n, 1.0 / n), np.ones(n)
     out = []
-    for corr in (RHO ** np.abs(idx[:, None] - idx[None, :]), np.eye(n)):
-        sigma = WINDOW_S * fps
-        reach = int(np.ceil(3 * sigma))
-        window = 0.0
-        for t in range(n):
-            lo, hi = max(0, t - reach), min(n, t + reach + 1)
-            w = np.zeros(n)
-            w[lo:hi] = np.exp(-0.5 * ((idx[lo:hi] - t) / sigma) ** 2)
-            w /= w.sum()
-            window += np.sqrt(w @ corr @ w)
-        plain = np.full(n, 1.0 / n)
-        ones = np.ones(n)
+    for corr in (RHO**lag, np.eye(n)):
+        window = np.sqrt(np.einsum("ti,ij,tj->t", weights, corr, weights)).sum()
         gls = 1.0 / np.sqrt(ones @ np.linalg.solve(corr, ones))
         out += [window, n * np.sqrt(plain @ corr @ plain), n * gls]
     return np.array(out)
